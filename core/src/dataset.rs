@@ -1,0 +1,245 @@
+//! The on-disk benchmark format: its folder layout, the `benchmark.json` manifest, and a typed
+//! reader that checks what it reads.
+//!
+//! ```text
+//! <root>/benchmark.json                         manifest (this module's `Manifest`)
+//! <root>/scene.toml                             the fully resolved scene configuration
+//! <root>/scene/meshes/<group>.ply               the scene geometry (world frame), one file per material group
+//! <root>/scene/textures/<name>.png              textures the meshes use
+//! <root>/sequences/<seq>/poses.txt              TUM, world_from_vehicle, one line per frame
+//! <root>/sequences/<seq>/<cam>/rgb/NNNNNN.png   8-bit sRGB
+//! <root>/sequences/<seq>/<cam>/depth/NNNNNN.png 16-bit z-depth, value = metres * depth_scale
+//! <root>/recording.rrd                          Rerun recording (recording-shard-I-of-N.rrd per shard)
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::depth::{DepthMap, read_depth_png};
+use crate::image_io::read_rgb_png;
+use crate::pose_io::{StampedPose, read_tum};
+use crate::{Error, Result, Rig, RigCamera, atomic};
+
+/// The manifest format this build reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// `benchmark.json`: everything needed to interpret the dataset.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    pub format_version: u32,
+    pub tool: ToolInfo,
+    pub renderer: RendererInfo,
+    pub scene: SceneInfo,
+    /// Stored depth value per metre (`value = z * depth_scale`).
+    pub depth_scale: f64,
+    /// Depths beyond this are stored as 0 (invalid), metres.
+    pub max_depth_m: f64,
+    pub fps: f64,
+    pub weathers: Vec<WeatherInfo>,
+    pub rig: RigInfo,
+    pub sequences: Vec<SequenceInfo>,
+    /// Split name (`train`, `val`, `test`) to the sequences recorded in it.
+    pub splits: BTreeMap<String, Vec<String>>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ToolInfo {
+    pub name: String,
+    pub version: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct RendererInfo {
+    pub name: String,
+    pub version: String,
+    pub drjit_version: String,
+    pub variant: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SceneInfo {
+    pub name: String,
+    pub seed: u64,
+    /// The resolved scene configuration, relative to the root.
+    pub config: String,
+    /// Mesh files (relative to the root) by material group.
+    pub meshes: BTreeMap<String, String>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct WeatherInfo {
+    pub name: String,
+    pub description: String,
+}
+
+/// The rig as stored: `Rig` with a serde form that compares exactly.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RigInfo(pub Rig);
+
+impl PartialEq for RigInfo {
+    fn eq(&self, other: &Self) -> bool {
+        serde_json::to_string(self).ok() == serde_json::to_string(other).ok()
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SequenceInfo {
+    pub name: String,
+    pub weather: String,
+    pub route: String,
+    pub split: String,
+    pub num_frames: usize,
+}
+
+/// Paths inside a benchmark folder.
+#[derive(Clone, Debug)]
+pub struct Layout {
+    pub root: PathBuf,
+}
+
+impl Layout {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Layout { root: root.into() }
+    }
+    pub fn manifest(&self) -> PathBuf {
+        self.root.join("benchmark.json")
+    }
+    pub fn scene_config(&self) -> PathBuf {
+        self.root.join("scene.toml")
+    }
+    pub fn meshes_dir(&self) -> PathBuf {
+        self.root.join("scene").join("meshes")
+    }
+    pub fn textures_dir(&self) -> PathBuf {
+        self.root.join("scene").join("textures")
+    }
+    pub fn sequence_dir(&self, seq: &str) -> PathBuf {
+        self.root.join("sequences").join(seq)
+    }
+    pub fn poses(&self, seq: &str) -> PathBuf {
+        self.sequence_dir(seq).join("poses.txt")
+    }
+    pub fn rgb_dir(&self, seq: &str, cam: &str) -> PathBuf {
+        self.sequence_dir(seq).join(cam).join("rgb")
+    }
+    pub fn depth_dir(&self, seq: &str, cam: &str) -> PathBuf {
+        self.sequence_dir(seq).join(cam).join("depth")
+    }
+    pub fn rgb(&self, seq: &str, cam: &str, frame: usize) -> PathBuf {
+        self.rgb_dir(seq, cam).join(frame_file(frame))
+    }
+    pub fn depth(&self, seq: &str, cam: &str, frame: usize) -> PathBuf {
+        self.depth_dir(seq, cam).join(frame_file(frame))
+    }
+    /// The recording of the whole run, or of shard `index` of `count`.
+    pub fn recording(&self, shard: Option<(usize, usize)>) -> PathBuf {
+        match shard {
+            Some((i, n)) if n > 1 => self.root.join(format!("recording-shard-{i}-of-{n}.rrd")),
+            _ => self.root.join("recording.rrd"),
+        }
+    }
+}
+
+/// `NNNNNN.png` for frame `frame`.
+pub fn frame_file(frame: usize) -> String {
+    format!("{frame:06}.png")
+}
+
+impl Manifest {
+    /// Reads and checks `benchmark.json`.
+    pub fn read(path: &Path) -> Result<Manifest> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let m: Manifest = serde_json::from_str(&text)
+            .map_err(|e| Error::format(path, format!("not a relockit manifest: {e}")))?;
+        if m.format_version != FORMAT_VERSION {
+            return Err(Error::format(
+                path,
+                format!(
+                    "format version {} but this relockit reads version {FORMAT_VERSION}",
+                    m.format_version
+                ),
+            ));
+        }
+        if !(m.depth_scale.is_finite() && m.depth_scale > 0.0) {
+            return Err(Error::format(path, "depth_scale must be a positive number"));
+        }
+        for c in &m.rig.0.cameras {
+            if !c.intrinsics.is_valid() {
+                return Err(Error::format(path, format!("camera {}: invalid intrinsics", c.name)));
+            }
+        }
+        Ok(m)
+    }
+
+    /// Writes the manifest atomically as pretty JSON.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| Error::Other(e.to_string()))?;
+        atomic::write_bytes(path, format!("{text}\n").as_bytes())
+    }
+
+    pub fn sequence(&self, name: &str) -> Option<&SequenceInfo> {
+        self.sequences.iter().find(|s| s.name == name)
+    }
+
+    pub fn rig(&self) -> &Rig {
+        &self.rig.0
+    }
+}
+
+/// A benchmark opened for reading.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub layout: Layout,
+    pub manifest: Manifest,
+}
+
+impl Dataset {
+    /// Opens the benchmark at `root` by reading its manifest.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Dataset> {
+        let layout = Layout::new(root);
+        let manifest = Manifest::read(&layout.manifest())?;
+        Ok(Dataset { layout, manifest })
+    }
+
+    fn camera(&self, cam: &str) -> Result<&RigCamera> {
+        self.manifest
+            .rig()
+            .camera(cam)
+            .ok_or_else(|| Error::format(self.layout.manifest(), format!("no camera named {cam:?} in the rig")))
+    }
+
+    /// The ground-truth `world_from_vehicle` poses of a sequence, one per frame.
+    pub fn poses(&self, seq: &str) -> Result<Vec<StampedPose>> {
+        let info = self
+            .manifest
+            .sequence(seq)
+            .ok_or_else(|| Error::format(self.layout.manifest(), format!("no sequence named {seq:?}")))?;
+        let path = self.layout.poses(seq);
+        let poses = read_tum(&path)?;
+        if poses.len() != info.num_frames {
+            return Err(Error::format(
+                &path,
+                format!("{} poses but the manifest says {} frames", poses.len(), info.num_frames),
+            ));
+        }
+        Ok(poses)
+    }
+
+    /// The RGB image of a frame, checked against the camera's resolution.
+    pub fn rgb(&self, seq: &str, cam: &str, frame: usize) -> Result<image::RgbImage> {
+        let k = self.camera(cam)?.intrinsics;
+        read_rgb_png(&self.layout.rgb(seq, cam, frame), Some((k.width, k.height)))
+    }
+
+    /// The z-depth of a frame in metres, checked against the camera's resolution.
+    pub fn depth(&self, seq: &str, cam: &str, frame: usize) -> Result<DepthMap> {
+        let k = self.camera(cam)?.intrinsics;
+        read_depth_png(
+            &self.layout.depth(seq, cam, frame),
+            self.manifest.depth_scale,
+            Some((k.width, k.height)),
+        )
+    }
+}

@@ -1,0 +1,147 @@
+//! SE(3) helpers on `Isometry3<f64>`: construction from angles, mounting of cameras, checks, errors
+//! between poses, and a readable serde form.
+
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// A rigid transform `a_from_b`.
+pub type Pose = Isometry3<f64>;
+
+/// `Rz(yaw) * Ry(pitch) * Rx(roll)` with `translation`, angles in radians (z-up frames: yaw turns
+/// left, positive pitch about +y tips the x axis down, roll about +x).
+pub fn from_translation_ypr(translation: Vector3<f64>, yaw: f64, pitch: f64, roll: f64) -> Pose {
+    let r = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw)
+        * Rotation3::from_axis_angle(&Vector3::y_axis(), pitch)
+        * Rotation3::from_axis_angle(&Vector3::x_axis(), roll);
+    Isometry3::from_parts(Translation3::from(translation), UnitQuaternion::from_rotation_matrix(&r))
+}
+
+/// `vehicle_from_cam` of a camera mounted at `position` (vehicle frame, x forward, y left, z up),
+/// looking `yaw_deg` to the left of forward, `pitch_deg` up, and rolled `roll_deg` clockwise about its
+/// optical axis as seen from behind the camera.
+///
+/// At zero angles the camera's z axis is the vehicle's x, its x axis the vehicle's -y (right) and its
+/// y axis the vehicle's -z (down).
+pub fn camera_mount(position: Vector3<f64>, yaw_deg: f64, pitch_deg: f64, roll_deg: f64) -> Pose {
+    let cam_axes_in_vehicle = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+    let r0 = Rotation3::from_matrix_unchecked(cam_axes_in_vehicle);
+    let look = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw_deg.to_radians())
+        * Rotation3::from_axis_angle(&Vector3::y_axis(), -pitch_deg.to_radians());
+    let roll = Rotation3::from_axis_angle(&Vector3::z_axis(), roll_deg.to_radians());
+    let r = look * r0 * roll;
+    Isometry3::from_parts(Translation3::from(position), UnitQuaternion::from_rotation_matrix(&r))
+}
+
+/// Whether every number of the pose is finite.
+pub fn is_finite(pose: &Pose) -> bool {
+    pose.translation.vector.iter().all(|v| v.is_finite()) && pose.rotation.coords.iter().all(|v| v.is_finite())
+}
+
+/// The 4x4 homogeneous matrix in row-major order.
+pub fn to_row_major(pose: &Pose) -> [f64; 16] {
+    let m = pose.to_homogeneous();
+    let mut out = [0.0; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[r * 4 + c] = m[(r, c)];
+        }
+    }
+    out
+}
+
+/// Translation distance between two poses of the same frame, metres.
+pub fn translation_error(a: &Pose, b: &Pose) -> f64 {
+    (a.translation.vector - b.translation.vector).norm()
+}
+
+/// Rotation angle between two poses, degrees.
+pub fn rotation_error_deg(a: &Pose, b: &Pose) -> f64 {
+    a.rotation.angle_to(&b.rotation).to_degrees()
+}
+
+/// The serde form of a pose: `{ "translation": [x, y, z], "quaternion_xyzw": [x, y, z, w] }`.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct PoseRecord {
+    pub translation: [f64; 3],
+    pub quaternion_xyzw: [f64; 4],
+}
+
+impl From<&Pose> for PoseRecord {
+    fn from(p: &Pose) -> Self {
+        let t = p.translation.vector;
+        let q = p.rotation.coords;
+        PoseRecord {
+            translation: [t.x, t.y, t.z],
+            quaternion_xyzw: [q.x, q.y, q.z, q.w],
+        }
+    }
+}
+
+impl PoseRecord {
+    /// The pose, or `None` if a number is not finite or the quaternion is degenerate.
+    pub fn to_pose(&self) -> Option<Pose> {
+        let [x, y, z, w] = self.quaternion_xyzw;
+        let q = nalgebra::Quaternion::new(w, x, y, z);
+        let t = Vector3::from(self.translation);
+        if !(q.coords.iter().all(|v| v.is_finite()) && t.iter().all(|v| v.is_finite())) || q.norm() < 1e-9 {
+            return None;
+        }
+        Some(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_quaternion(q)))
+    }
+}
+
+/// `#[serde(with = "relockit_core::pose::serde_pose")]` for `Pose` fields.
+pub mod serde_pose {
+    use super::*;
+
+    pub fn serialize<S: serde::Serializer>(pose: &Pose, s: S) -> Result<S::Ok, S::Error> {
+        PoseRecord::from(pose).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Pose, D::Error> {
+        let rec = PoseRecord::deserialize(d)?;
+        rec.to_pose()
+            .ok_or_else(|| serde::de::Error::custom("pose has a non-finite number or a zero quaternion"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    #[test]
+    fn forward_camera_axes() {
+        let m = camera_mount(Vector3::new(1.0, 0.0, 1.5), 0.0, 0.0, 0.0);
+        // A point 10 m ahead of the vehicle lies on the camera's optical axis.
+        let p_cam = m.inverse() * Point3::new(11.0, 0.0, 1.5);
+        assert!((p_cam - Point3::new(0.0, 0.0, 10.0)).norm() < 1e-12);
+        // A point to the vehicle's left is at negative camera x; above is at negative camera y.
+        let left = m.inverse() * Point3::new(11.0, 1.0, 1.5);
+        assert!(left.x < 0.0);
+        let up = m.inverse() * Point3::new(11.0, 0.0, 2.5);
+        assert!(up.y < 0.0);
+    }
+
+    #[test]
+    fn yaw_and_pitch_turn_the_optical_axis() {
+        let left = camera_mount(Vector3::zeros(), 90.0, 0.0, 0.0);
+        let axis = left.rotation * Vector3::z();
+        assert!((axis - Vector3::y()).norm() < 1e-12, "{axis}");
+        let up = camera_mount(Vector3::zeros(), 0.0, 30.0, 0.0);
+        let axis = up.rotation * Vector3::z();
+        assert!(axis.z > 0.49 && axis.z < 0.51, "{axis}");
+    }
+
+    #[test]
+    fn record_round_trip_and_nan_rejected() {
+        let p = from_translation_ypr(Vector3::new(1.0, 2.0, 3.0), 0.3, -0.1, 0.05);
+        let back = PoseRecord::from(&p).to_pose().expect("valid");
+        assert!(translation_error(&p, &back) < 1e-12 && rotation_error_deg(&p, &back) < 1e-9);
+        let bad = PoseRecord {
+            translation: [f64::NAN, 0.0, 0.0],
+            quaternion_xyzw: [0.0, 0.0, 0.0, 1.0],
+        };
+        assert!(bad.to_pose().is_none());
+    }
+}

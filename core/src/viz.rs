@@ -1,0 +1,149 @@
+//! Rerun logging helpers shared by all stages, so that every recording uses the same entity tree
+//! and timelines and recordings of different stages line up when opened together.
+//!
+//! # Entity tree
+//! ```text
+//! world                                    ViewCoordinates RIGHT_HAND_Z_UP (static)
+//! world/scene/<group>                      Mesh3D, world frame (static)
+//! world/<seq>/trajectory                   LineStrips3D of the vehicle path (static)
+//! world/<seq>/vehicle                      Transform3D world_from_vehicle (per frame)
+//! world/<seq>/vehicle/<cam>                Transform3D vehicle_from_cam (static) + Pinhole
+//! world/<seq>/vehicle/<cam>/rgb            EncodedImage (PNG)
+//! world/<seq>/vehicle/<cam>/depth          DepthImage (16-bit, meter = depth_scale)
+//! ```
+//! # Timelines
+//! `frame` (sequence index of the frame) and `time` (seconds since the sequence start).
+
+use std::path::Path;
+
+use re_sdk::{RecordingStream, RecordingStreamBuilder};
+use re_sdk_types::archetypes::{
+    DepthImage, EncodedImage, LineStrips3D, Mesh3D, Pinhole, Transform3D, ViewCoordinates,
+};
+use re_sdk_types::datatypes::Quaternion;
+
+use crate::pose::Pose;
+use crate::ply::TriMesh;
+use crate::{Error, PinholeCamera, Result};
+
+/// The application id of every relockit recording.
+pub const APP_ID: &str = "relockit";
+/// Timeline of frame indices.
+pub const FRAME_TIMELINE: &str = "frame";
+/// Timeline of seconds since the start of a sequence.
+pub const TIME_TIMELINE: &str = "time";
+
+pub fn scene_entity(group: &str) -> String {
+    format!("world/scene/{group}")
+}
+pub fn trajectory_entity(seq: &str) -> String {
+    format!("world/{seq}/trajectory")
+}
+pub fn vehicle_entity(seq: &str) -> String {
+    format!("world/{seq}/vehicle")
+}
+pub fn camera_entity(seq: &str, cam: &str) -> String {
+    format!("world/{seq}/vehicle/{cam}")
+}
+
+fn rr_err(e: impl std::fmt::Display) -> Error {
+    Error::Other(format!("rerun: {e}"))
+}
+
+/// A recording that writes to `path` (no viewer needed); `recording_id` makes it reproducible.
+///
+/// The `log_time`/`log_tick` timelines are disabled so that only relockit's timelines appear.
+pub fn create_recording(path: &Path, recording_id: &str) -> Result<RecordingStream> {
+    crate::atomic::create_parent(path)?;
+    let rec = RecordingStreamBuilder::new(APP_ID)
+        .recording_id(recording_id)
+        .send_properties(false)
+        .save(path)
+        .map_err(|e| Error::Other(format!("{}: cannot create the recording: {e}", path.display())))?;
+    rec.set_log_time_enabled(false);
+    rec.set_log_tick_enabled(false);
+    rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(rr_err)?;
+    Ok(rec)
+}
+
+/// Sets the `frame` and `time` timelines for the next log calls.
+pub fn set_frame(rec: &RecordingStream, frame: usize, time_s: f64) {
+    rec.set_time_sequence(FRAME_TIMELINE, frame as i64);
+    rec.set_duration_secs(TIME_TIMELINE, time_s);
+}
+
+fn transform(pose: &Pose) -> Transform3D {
+    let t = pose.translation.vector;
+    let q = pose.rotation.coords;
+    Transform3D::from_translation_rotation(
+        [t.x as f32, t.y as f32, t.z as f32],
+        Quaternion::from([q.x as f32, q.y as f32, q.z as f32, q.w as f32]),
+    )
+}
+
+/// Logs `parent_from_child` at `entity` (time-varying).
+pub fn log_pose(rec: &RecordingStream, entity: &str, parent_from_child: &Pose) -> Result<()> {
+    rec.log(entity, &transform(parent_from_child)).map_err(rr_err)
+}
+
+/// Logs `parent_from_child` at `entity` once for all times.
+pub fn log_pose_static(rec: &RecordingStream, entity: &str, parent_from_child: &Pose) -> Result<()> {
+    rec.log_static(entity, &transform(parent_from_child)).map_err(rr_err)
+}
+
+/// Logs a pinhole camera (RDF, as relockit's camera frame) at `entity`.
+///
+/// Rerun puts pixel `(0, 0)` at the top-left *corner*, relockit at the top-left pixel's *centre*,
+/// hence the half-pixel shift of the principal point.
+pub fn log_pinhole_static(rec: &RecordingStream, entity: &str, cam: &PinholeCamera) -> Result<()> {
+    let pinhole = Pinhole::from_focal_length_and_resolution(
+        [cam.fx as f32, cam.fy as f32],
+        [cam.width as f32, cam.height as f32],
+    )
+    .with_principal_point([(cam.cx + 0.5) as f32, (cam.cy + 0.5) as f32])
+    .with_image_plane_distance(0.5);
+    rec.log_static(entity, &pinhole).map_err(rr_err)
+}
+
+/// Logs a triangle mesh with one colour.
+pub fn log_mesh_static(rec: &RecordingStream, entity: &str, mesh: &TriMesh, rgb: [u8; 3]) -> Result<()> {
+    let mut m = Mesh3D::new(mesh.positions.iter().copied())
+        .with_triangle_indices(mesh.triangles.iter().copied())
+        .with_albedo_factor(re_sdk_types::datatypes::Rgba32::from_rgb(rgb[0], rgb[1], rgb[2]));
+    if mesh.normals.len() == mesh.positions.len() {
+        m = m.with_vertex_normals(mesh.normals.iter().copied());
+    }
+    rec.log_static(entity, &m).map_err(rr_err)
+}
+
+/// Logs the positions of `poses` as one line strip.
+pub fn log_trajectory_static(rec: &RecordingStream, entity: &str, poses: &[Pose], rgb: [u8; 3]) -> Result<()> {
+    let strip: Vec<[f32; 3]> = poses
+        .iter()
+        .map(|p| {
+            let t = p.translation.vector;
+            [t.x as f32, t.y as f32, t.z as f32]
+        })
+        .collect();
+    let lines = LineStrips3D::new([strip])
+        .with_colors([re_sdk_types::datatypes::Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
+        .with_radii([0.05f32]);
+    rec.log_static(entity, &lines).map_err(rr_err)
+}
+
+/// Logs an encoded (PNG) image.
+pub fn log_encoded_image(rec: &RecordingStream, entity: &str, png: Vec<u8>) -> Result<()> {
+    rec.log(entity, &EncodedImage::from_file_contents(png)).map_err(rr_err)
+}
+
+/// Logs 16-bit depth values with their scale (`value = metres * scale`).
+pub fn log_depth(rec: &RecordingStream, entity: &str, values: &[u16], width: u32, height: u32, scale: f64) -> Result<()> {
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let img = DepthImage::from_gray16(bytes, [width, height]).with_meter(scale as f32);
+    rec.log(entity, &img).map_err(rr_err)
+}
+
+/// Flushes and closes the recording file.
+pub fn finish(rec: RecordingStream) -> Result<()> {
+    rec.flush_blocking().map_err(rr_err)
+}

@@ -1,0 +1,450 @@
+//! The scene file: a typed configuration with defaults in code; the TOML file only overrides.
+//!
+//! Unknown keys are rejected (naming the file, the key and its line), values are range-checked, and
+//! referenced files (weathers, extra textures) must exist. The fully resolved configuration is
+//! written beside every dataset as `scene.toml`.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::weather::Weather;
+use crate::{GenError, Result};
+
+/// A whole scene: town, render settings, rig, weathers and routes.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SceneConfig {
+    pub name: String,
+    pub seed: u64,
+    pub fps: f64,
+    pub town: TownConfig,
+    pub render: RenderConfig,
+    pub rig: RigConfig,
+    pub motion: MotionConfig,
+    pub recording: RecordingConfig,
+    /// Weather names; each is `weather/<name>.toml` next to the scene file, unless given inline
+    /// in `[weather_defs.<name>]`.
+    pub weathers: Vec<String>,
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub weather_defs: std::collections::BTreeMap<String, Weather>,
+    pub routes: Vec<RouteConfig>,
+    /// Small emissive spheres at known world points (for checking the camera model).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub markers: Vec<MarkerConfig>,
+}
+
+/// The procedural town: a grid of blocks separated by streets.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TownConfig {
+    /// Blocks along x and y.
+    pub blocks: [u32; 2],
+    /// Block size (x, y) in metres, street to street (centre lines).
+    pub block_size_m: [f64; 2],
+    pub road_width_m: f64,
+    pub sidewalk_width_m: f64,
+    /// Building height range, metres.
+    pub building_height_m: [f64; 2],
+    /// Building frontage range along the street, metres.
+    pub building_width_m: [f64; 2],
+    /// Building depth range away from the street, metres.
+    pub building_depth_m: [f64; 2],
+    /// Street lights per 100 m of street side.
+    pub lights_per_100m: f64,
+    pub trees_per_100m: f64,
+    pub parked_cars_per_100m: f64,
+    /// Small clutter (bins, bollards) per 100 m of street side.
+    pub clutter_per_100m: f64,
+    /// Number of procedural facade textures.
+    pub facade_textures: u32,
+    /// Extra facade textures (8-bit PNG), paths relative to the scene file.
+    pub extra_facade_textures: Vec<PathBuf>,
+    /// Texture resolution in pixels per metre.
+    pub texture_px_per_m: f64,
+}
+
+/// Image and render settings shared by all cameras.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderConfig {
+    pub width: u32,
+    pub height: u32,
+    pub hfov_deg: f64,
+    pub spp: u32,
+    /// Path-tracer bounce limit.
+    pub max_bounces: u32,
+    /// Depth beyond this is stored as invalid, metres (at most 255 with the default scale).
+    pub max_depth_m: f64,
+    pub depth_scale: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RigConfig {
+    pub cameras: Vec<CameraMountConfig>,
+}
+
+/// One camera of the rig, mounted on the vehicle (x forward, y left, z up).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraMountConfig {
+    pub name: String,
+    pub position_m: [f64; 3],
+    #[serde(default)]
+    pub yaw_deg: f64,
+    #[serde(default)]
+    pub pitch_deg: f64,
+    #[serde(default)]
+    pub roll_deg: f64,
+}
+
+/// How sequences of one route differ: speed, lateral offset and jitter.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionConfig {
+    /// Speed range, m/s; each sequence draws one.
+    pub speed_mps: [f64; 2],
+    /// Lateral offset range from the lane centre, metres; each sequence draws one.
+    pub lateral_offset_m: [f64; 2],
+    /// Amplitude of the slow lane wander, metres.
+    pub wander_m: f64,
+    /// Amplitude of roll and pitch jitter, degrees.
+    pub roll_pitch_jitter_deg: f64,
+    /// Radius of the rounded corners at turns, metres.
+    pub turn_radius_m: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingConfig {
+    /// Log the images of every n-th frame to the Rerun recording (0 = no images).
+    pub image_every: usize,
+}
+
+/// A route along the streets; every weather drives it once.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RouteConfig {
+    pub name: String,
+    /// `train`, `val` or `test`.
+    pub split: String,
+    /// Intersections `[i, j]` (0..=blocks) visited in order; consecutive ones share a street.
+    pub waypoints: Vec<[u32; 2]>,
+    /// Where along the waypoint path the route starts, metres.
+    #[serde(default)]
+    pub start_m: f64,
+    /// Route length, metres (0 = to the end of the waypoint path).
+    #[serde(default)]
+    pub length_m: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MarkerConfig {
+    pub position_m: [f64; 3],
+    pub radius_m: f64,
+}
+
+impl Default for SceneConfig {
+    fn default() -> Self {
+        SceneConfig {
+            name: "unnamed".into(),
+            seed: 0,
+            fps: 10.0,
+            town: TownConfig::default(),
+            render: RenderConfig::default(),
+            rig: RigConfig::default(),
+            motion: MotionConfig::default(),
+            recording: RecordingConfig::default(),
+            weathers: vec!["clear_noon".into()],
+            weather_defs: Default::default(),
+            routes: Vec::new(),
+            markers: Vec::new(),
+        }
+    }
+}
+
+impl Default for TownConfig {
+    fn default() -> Self {
+        TownConfig {
+            blocks: [3, 2],
+            block_size_m: [60.0, 50.0],
+            road_width_m: 11.0,
+            sidewalk_width_m: 2.5,
+            building_height_m: [7.0, 22.0],
+            building_width_m: [8.0, 18.0],
+            building_depth_m: [8.0, 14.0],
+            lights_per_100m: 4.0,
+            trees_per_100m: 5.0,
+            parked_cars_per_100m: 4.0,
+            clutter_per_100m: 6.0,
+            facade_textures: 8,
+            extra_facade_textures: Vec::new(),
+            texture_px_per_m: 32.0,
+        }
+    }
+}
+
+impl Default for RenderConfig {
+    fn default() -> Self {
+        RenderConfig {
+            width: 128,
+            height: 128,
+            hfov_deg: 90.0,
+            spp: 16,
+            max_bounces: 5,
+            max_depth_m: 200.0,
+            depth_scale: relockit_core::depth::DEFAULT_DEPTH_SCALE,
+        }
+    }
+}
+
+impl Default for RigConfig {
+    /// Six cameras in different directions, not only yaw: pitched, and two rolled.
+    fn default() -> Self {
+        let cam = |name: &str, p: [f64; 3], yaw: f64, pitch: f64, roll: f64| CameraMountConfig {
+            name: name.into(),
+            position_m: p,
+            yaw_deg: yaw,
+            pitch_deg: pitch,
+            roll_deg: roll,
+        };
+        RigConfig {
+            cameras: vec![
+                cam("front", [1.8, 0.0, 1.6], 0.0, -5.0, 0.0),
+                cam("front_left", [1.6, 0.5, 1.6], 50.0, 5.0, 4.0),
+                cam("front_right", [1.6, -0.5, 1.6], -50.0, 5.0, -4.0),
+                cam("left", [0.5, 0.8, 1.7], 95.0, 12.0, 0.0),
+                cam("right", [0.5, -0.8, 1.7], -95.0, 12.0, 0.0),
+                cam("rear", [-1.0, 0.0, 1.6], 180.0, -8.0, 0.0),
+            ],
+        }
+    }
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        MotionConfig {
+            speed_mps: [6.0, 10.0],
+            lateral_offset_m: [-0.7, 0.7],
+            wander_m: 0.15,
+            roll_pitch_jitter_deg: 0.6,
+            turn_radius_m: 9.0,
+        }
+    }
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        RecordingConfig { image_every: 1 }
+    }
+}
+
+/// A scene file loaded and checked, with its weathers resolved.
+#[derive(Clone, Debug)]
+pub struct LoadedScene {
+    pub path: PathBuf,
+    pub config: SceneConfig,
+    /// `(name, weather)` in the order of `config.weathers`.
+    pub weathers: Vec<(String, Weather)>,
+    /// Extra facade textures, resolved to absolute paths.
+    pub extra_textures: Vec<PathBuf>,
+}
+
+impl SceneConfig {
+    /// Parses TOML; errors name `path`.
+    pub fn from_toml(path: &Path, text: &str) -> Result<SceneConfig> {
+        toml::from_str(text).map_err(|e| GenError::Scene {
+            path: path.to_path_buf(),
+            msg: e.to_string(),
+        })
+    }
+
+    /// The resolved configuration as TOML (weathers inlined in `weather_defs`).
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| GenError::Other(format!("cannot serialise the scene: {e}")))
+    }
+
+    /// Checks ranges and consistency; `path` is named in every message.
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        let bad = |msg: String| {
+            Err(GenError::Scene {
+                path: path.to_path_buf(),
+                msg,
+            })
+        };
+        let t = &self.town;
+        let r = &self.render;
+        let m = &self.motion;
+        let range_ok = |v: [f64; 2]| v[0].is_finite() && v[1].is_finite() && v[0] <= v[1];
+        if self.name.is_empty() || !self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            return bad(format!("name {:?} must be non-empty letters, digits, '_' or '-'", self.name));
+        }
+        if !(self.fps.is_finite() && self.fps > 0.0) {
+            return bad(format!("fps = {} must be positive", self.fps));
+        }
+        if t.blocks[0] == 0 || t.blocks[1] == 0 {
+            return bad("town.blocks must be at least [1, 1]".into());
+        }
+        if !(t.road_width_m > 2.0 && t.sidewalk_width_m >= 0.0) {
+            return bad("town.road_width_m must exceed 2 and town.sidewalk_width_m be >= 0".into());
+        }
+        for (name, v) in [
+            ("town.building_height_m", t.building_height_m),
+            ("town.building_width_m", t.building_width_m),
+            ("town.building_depth_m", t.building_depth_m),
+            ("motion.speed_mps", m.speed_mps),
+            ("motion.lateral_offset_m", m.lateral_offset_m),
+        ] {
+            if !range_ok(v) {
+                return bad(format!("{name} = {v:?} must be [min, max] with min <= max"));
+            }
+        }
+        if t.building_height_m[0] <= 0.0 || t.building_width_m[0] < 2.0 || t.building_depth_m[0] < 2.0 {
+            return bad("building sizes must be positive (width and depth at least 2 m)".into());
+        }
+        for (i, size) in t.block_size_m.iter().enumerate() {
+            let inner = size - t.road_width_m - 2.0 * t.sidewalk_width_m;
+            if !(inner >= 2.0 * t.building_depth_m[1]) {
+                return bad(format!(
+                    "town.block_size_m[{i}] = {size} leaves {inner:.1} m inside the sidewalks, less than two building depths ({} m)",
+                    2.0 * t.building_depth_m[1]
+                ));
+            }
+        }
+        if t.facade_textures == 0 && t.extra_facade_textures.is_empty() {
+            return bad("town.facade_textures must be at least 1 (or give extra_facade_textures)".into());
+        }
+        if !(t.texture_px_per_m > 0.0 && t.texture_px_per_m <= 256.0) {
+            return bad(format!("town.texture_px_per_m = {} must be in (0, 256]", t.texture_px_per_m));
+        }
+        if r.width < 8 || r.height < 8 || r.width > 8192 || r.height > 8192 {
+            return bad(format!("render size {}x{} must be within 8..=8192", r.width, r.height));
+        }
+        if !(r.hfov_deg > 1.0 && r.hfov_deg < 170.0) {
+            return bad(format!("render.hfov_deg = {} must be in (1, 170)", r.hfov_deg));
+        }
+        if r.spp == 0 {
+            return bad("render.spp must be at least 1".into());
+        }
+        if !(r.depth_scale > 0.0 && r.max_depth_m > 0.0 && r.max_depth_m * r.depth_scale <= 65535.0) {
+            return bad(format!(
+                "render.max_depth_m = {} with depth_scale = {} does not fit 16-bit depth (max_depth_m * depth_scale <= 65535)",
+                r.max_depth_m, r.depth_scale
+            ));
+        }
+        if self.rig.cameras.is_empty() {
+            return bad("rig.cameras is empty: give at least one camera".into());
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for c in &self.rig.cameras {
+            if !names.insert(c.name.as_str()) {
+                return bad(format!("rig camera name {:?} is used twice", c.name));
+            }
+            if c.name.is_empty() || !c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_') {
+                return bad(format!("rig camera name {:?} must be letters, digits or '_'", c.name));
+            }
+            let nums = [c.yaw_deg, c.pitch_deg, c.roll_deg, c.position_m[0], c.position_m[1], c.position_m[2]];
+            if nums.iter().any(|v| !v.is_finite()) {
+                return bad(format!("rig camera {:?} has a non-finite number", c.name));
+            }
+        }
+        if m.speed_mps[0] <= 0.0 || m.turn_radius_m <= t.road_width_m / 2.0 {
+            return bad("motion.speed_mps must be positive and motion.turn_radius_m exceed half the road width".into());
+        }
+        if self.weathers.is_empty() {
+            return bad("weathers is empty: name at least one".into());
+        }
+        if self.routes.is_empty() {
+            return bad("routes is empty: give at least one [[routes]]".into());
+        }
+        let mut route_names = std::collections::BTreeSet::new();
+        for route in &self.routes {
+            if !route_names.insert(route.name.as_str()) {
+                return bad(format!("route name {:?} is used twice", route.name));
+            }
+            if !["train", "val", "test"].contains(&route.split.as_str()) {
+                return bad(format!("route {:?}: split {:?} must be train, val or test", route.name, route.split));
+            }
+            if route.waypoints.len() < 2 {
+                return bad(format!("route {:?}: needs at least two waypoints", route.name));
+            }
+            for w in route.waypoints.windows(2) {
+                let (a, b) = (w[0], w[1]);
+                if a == b || (a[0] != b[0] && a[1] != b[1]) {
+                    return bad(format!(
+                        "route {:?}: waypoints {a:?} and {b:?} are not on one street (share i or j, and differ)",
+                        route.name
+                    ));
+                }
+            }
+            for w in &route.waypoints {
+                if w[0] > t.blocks[0] || w[1] > t.blocks[1] {
+                    return bad(format!(
+                        "route {:?}: waypoint {w:?} is outside the town (intersections 0..={} x 0..={})",
+                        route.name, t.blocks[0], t.blocks[1]
+                    ));
+                }
+            }
+            if !(route.start_m >= 0.0 && route.length_m >= 0.0) {
+                return bad(format!("route {:?}: start_m and length_m must be >= 0", route.name));
+            }
+        }
+        for mk in &self.markers {
+            if !(mk.radius_m > 0.0) || mk.position_m.iter().any(|v| !v.is_finite()) {
+                return bad("markers need a positive radius_m and a finite position_m".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Reads, parses and checks a scene file, resolving its weathers and texture paths.
+pub fn load_scene(path: &Path) -> Result<LoadedScene> {
+    let text = std::fs::read_to_string(path).map_err(|e| GenError::Scene {
+        path: path.to_path_buf(),
+        msg: format!("cannot read the scene file: {e}"),
+    })?;
+    let mut config = SceneConfig::from_toml(path, &text)?;
+    config.validate(path)?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut weathers = Vec::new();
+    for name in &config.weathers {
+        let weather = match config.weather_defs.get(name) {
+            Some(w) => w.clone(),
+            None => crate::weather::load_weather(dir, name).map_err(|e| GenError::Scene {
+                path: path.to_path_buf(),
+                msg: e.to_string(),
+            })?,
+        };
+        weather.validate().map_err(|msg| GenError::Scene {
+            path: path.to_path_buf(),
+            msg: format!("weather {name:?}: {msg}"),
+        })?;
+        weathers.push((name.clone(), weather));
+    }
+    // The resolved config carries its weathers inline, so it reproduces the dataset on its own.
+    config.weather_defs = weathers.iter().cloned().collect();
+    let mut extra_textures = Vec::new();
+    for tex in &config.town.extra_facade_textures {
+        let p = dir.join(tex);
+        let img = image::open(&p).map_err(|e| GenError::Scene {
+            path: path.to_path_buf(),
+            msg: format!("extra facade texture {}: {e}", p.display()),
+        })?;
+        if img.width() < 4 || img.height() < 4 {
+            return Err(GenError::Scene {
+                path: path.to_path_buf(),
+                msg: format!("extra facade texture {} is smaller than 4x4", p.display()),
+            });
+        }
+        extra_textures.push(p.canonicalize().unwrap_or(p));
+    }
+    Ok(LoadedScene {
+        path: path.to_path_buf(),
+        config,
+        weathers,
+        extra_textures,
+    })
+}

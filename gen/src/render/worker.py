@@ -1,0 +1,119 @@
+# relockit Mitsuba render worker.
+#
+# Started by `relockit` (gen/src/render/worker.rs) with the Mitsuba variant as its only argument.
+# It speaks JSON lines: one request per line on stdin, one reply per line on stdout.
+#
+#   {"cmd": "load", "scene": {...}}          a Mitsuba scene dict; any "to_world" given as a list of
+#                                              16 numbers (row-major 4x4) becomes a ScalarTransform4f.
+#                                              The dict holds exactly one sensor, keyed "sensor".
+#   {"cmd": "render", "to_world": [16], "spp": n, "seed": s, "max_depth_m": d,
+#    "rgb_out": path, "depth_out": path}     moves the sensor (no reload), renders linear RGB
+#                                              (float32, H x W x 3) and z-depth (float32, H x W,
+#                                              0 = no hit) into raw little-endian files.
+#   {"cmd": "quit"}
+#
+# Every reply has "ok"; a failed request replies {"ok": false, "error": "..."} and the worker goes on.
+# The film must use the box filter: a sample then lands in its own pixel only, so the parallel
+# accumulation is order-independent and the same seed gives the same image (a wider filter splats
+# into neighbours from other threads, and float sums then depend on scheduling).
+# Depth is an exact pass: one ray through each pixel centre, z = t * <ray dir, optical axis>.
+import json
+import sys
+import time
+import traceback
+
+
+def reply(obj):
+    sys.stdout.write(json.dumps(obj) + "\n")
+    sys.stdout.flush()
+
+
+def main():
+    variant = sys.argv[1]
+    import mitsuba as mi
+    import drjit as dr
+    import numpy as np
+
+    mi.set_variant(variant)
+    reply({"ok": True, "ready": True, "mitsuba": mi.__version__, "drjit": dr.__version__, "variant": variant})
+
+    def convert(node):
+        if isinstance(node, dict):
+            out = {}
+            for key, value in node.items():
+                if key == "to_world" and isinstance(value, list):
+                    out[key] = mi.ScalarTransform4f(np.array(value, dtype=np.float64).reshape(4, 4))
+                else:
+                    out[key] = convert(value)
+            return out
+        return node
+
+    scene = None
+    params = None
+    width = height = 0
+    scalar = variant.startswith("scalar")
+
+    def depth_pass(max_depth):
+        sensor = scene.sensors()[0]
+        to_world = params["sensor.to_world"]
+        fwd = to_world @ mi.ScalarVector3f(0.0, 0.0, 1.0) if scalar else None
+        if scalar:
+            out = np.zeros((height, width), dtype=np.float32)
+            for v in range(height):
+                for u in range(width):
+                    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((u + 0.5) / width, (v + 0.5) / height), mi.Point2f(0.5, 0.5))
+                    si = scene.ray_intersect(ray)
+                    if si.is_valid():
+                        z = si.t * dr.dot(ray.d, fwd)
+                        if z < max_depth:
+                            out[v, u] = z
+            return out
+        idx = dr.arange(mi.UInt32, width * height)
+        u = mi.Float(idx % width) + 0.5
+        v = mi.Float(idx // width) + 0.5
+        ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(u / width, v / height), mi.Point2f(0.5, 0.5))
+        si = scene.ray_intersect(ray)
+        fwd = mi.Transform4f(to_world) @ mi.Vector3f(0.0, 0.0, 1.0)
+        z = si.t * dr.dot(ray.d, fwd)
+        z = dr.select(si.is_valid() & (z < max_depth), z, 0.0)
+        return np.array(z, dtype=np.float32).reshape(height, width)
+
+    for line in sys.stdin:
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            req = json.loads(line)
+            cmd = req.get("cmd")
+            if cmd == "quit":
+                reply({"ok": True})
+                return
+            if cmd == "load":
+                t0 = time.perf_counter()
+                scene = mi.load_dict(convert(req["scene"]))
+                params = mi.traverse(scene)
+                size = scene.sensors()[0].film().size()
+                width, height = int(size[0]), int(size[1])
+                reply({"ok": True, "load_s": time.perf_counter() - t0})
+            elif cmd == "render":
+                if scene is None:
+                    raise RuntimeError("render before load")
+                t0 = time.perf_counter()
+                params["sensor.to_world"] = mi.ScalarTransform4f(np.array(req["to_world"], dtype=np.float64).reshape(4, 4))
+                params.update()
+                spp = int(req["spp"])
+                seed = int(req["seed"])
+                img = mi.render(scene, seed=seed & 0x7FFFFFFF, spp=spp)
+                rgb = np.array(img, dtype=np.float32)[:, :, :3]
+                depth = depth_pass(float(req["max_depth_m"]))
+                rgb.astype("<f4").tofile(req["rgb_out"])
+                depth.astype("<f4").tofile(req["depth_out"])
+                reply({"ok": True, "render_s": time.perf_counter() - t0, "width": width, "height": height})
+            else:
+                raise RuntimeError(f"unknown command {cmd!r}")
+        except Exception as exc:  # reported to relockit, which fails the job with this message
+            reply({"ok": False, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()})
+
+
+if __name__ == "__main__":
+    main()
