@@ -11,11 +11,18 @@ use crate::{Error, Result};
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
-/// The temporary sibling that `path` is first written to.
+/// This machine's name (for temp files in folders shared between machines).
+fn host() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().chars().filter(|c| c.is_ascii_alphanumeric()).collect())
+        .unwrap_or_else(|_| "host".into())
+}
+
+/// The temporary sibling that `path` is first written to: `.NAME.tmp-HOST-PID-N`.
 fn temp_path(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    path.with_file_name(format!(".{name}.tmp-{}-{n}", std::process::id()))
+    path.with_file_name(format!(".{name}.tmp-{}-{}-{n}", host(), std::process::id()))
 }
 
 /// Creates the parent folders of `path`.
@@ -55,12 +62,33 @@ pub fn write_with(
     })
 }
 
-/// Removes stray temporary files a killed run left in `dir` (not recursive).
+/// Whether the temp file `name` (`.x.tmp-HOST-PID-N`) may belong to a live writer: written here by a
+/// process that still runs, or written on another machine (of a shared folder) in the last hour.
+fn maybe_in_use(name: &str, path: &Path) -> bool {
+    let Some(rest) = name.rsplit(".tmp-").next() else { return true };
+    let parts: Vec<&str> = rest.split('-').collect();
+    if parts.len() != 3 {
+        return true;
+    }
+    if parts[0] == host() && Path::new("/proc/self").exists() {
+        return Path::new(&format!("/proc/{}", parts[1])).exists();
+    }
+    std::fs::metadata(path)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.elapsed().ok())
+        .is_none_or(|age| age.as_secs() < 3600)
+}
+
+/// Removes stray temporary files that killed runs left anywhere under `dir`.
 pub fn remove_stray_temps(dir: &Path) {
     if let Ok(entries) = std::fs::read_dir(dir) {
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
-            if name.starts_with('.') && name.contains(".tmp-") {
+            let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
+            if is_dir {
+                remove_stray_temps(&entry.path());
+            } else if name.starts_with('.') && name.contains(".tmp-") && !maybe_in_use(&name, &entry.path()) {
                 let _ = std::fs::remove_file(entry.path());
             }
         }

@@ -145,5 +145,7 @@ pub fn log_depth(rec: &RecordingStream, entity: &str, values: &[u16], width: u32
 
 /// Flushes and closes the recording file.
 pub fn finish(rec: RecordingStream) -> Result<()> {
-    rec.flush_blocking().map_err(rr_err)
+    rec.flush_blocking().map_err(rr_err)?;
+    drop(rec);
+    Ok(())
 }

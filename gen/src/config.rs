@@ -107,6 +107,8 @@ pub struct MotionConfig {
     pub speed_mps: [f64; 2],
     /// Lateral offset range from the lane centre, metres; each sequence draws one.
     pub lateral_offset_m: [f64; 2],
+    /// Lane centre, right of the street centre line, metres.
+    pub lane_offset_m: f64,
     /// Amplitude of the slow lane wander, metres.
     pub wander_m: f64,
     /// Amplitude of roll and pitch jitter, degrees.
@@ -144,6 +146,13 @@ pub struct RouteConfig {
 pub struct MarkerConfig {
     pub position_m: [f64; 3],
     pub radius_m: f64,
+    /// Emitted radiance, linear RGB.
+    #[serde(default = "default_marker_radiance")]
+    pub radiance: [f64; 3],
+}
+
+fn default_marker_radiance() -> [f64; 3] {
+    [0.9, 0.05, 0.05]
 }
 
 impl Default for SceneConfig {
@@ -170,7 +179,7 @@ impl Default for TownConfig {
         TownConfig {
             blocks: [3, 2],
             block_size_m: [60.0, 50.0],
-            road_width_m: 11.0,
+            road_width_m: 12.0,
             sidewalk_width_m: 2.5,
             building_height_m: [7.0, 22.0],
             building_width_m: [8.0, 18.0],
@@ -228,6 +237,7 @@ impl Default for MotionConfig {
         MotionConfig {
             speed_mps: [6.0, 10.0],
             lateral_offset_m: [-0.7, 0.7],
+            lane_offset_m: 2.2,
             wander_m: 0.15,
             roll_pitch_jitter_deg: 0.6,
             turn_radius_m: 9.0,

@@ -59,7 +59,8 @@ impl BoxUv {
 
 /// An oriented box standing on `z0`: centre `(cx, cy)`, size `(sx, sy, sz)`, rotated by `yaw`
 /// about z. Side faces are written to `sides`, the top to `top` (the bottom is omitted).
-/// Side v runs from 0 at the top edge to `sz / tile` at the bottom (image rows go down).
+/// Side v is 1 at the bottom edge and decreases upwards by height / tile, so every wall starts
+/// with the bottom row of its texture at street level (image rows go down).
 pub fn push_box(
     sides: &mut TriMesh,
     top: &mut TriMesh,
@@ -86,7 +87,7 @@ pub fn push_box(
         push_quad(
             sides,
             [p(ax, ay, z0), p(bx, by, z0), p(bx, by, z1), p(ax, ay, z1)],
-            [[u0, size[2] / tv], [u1, size[2] / tv], [u1, 0.0], [u0, 0.0]],
+            [[u0, 1.0], [u1, 1.0], [u1, 1.0 - size[2] / tv], [u0, 1.0 - size[2] / tv]],
         );
         u0 = u1;
     }

@@ -10,6 +10,7 @@
 #    "rgb_out": path, "depth_out": path}     moves the sensor (no reload), renders linear RGB
 #                                              (float32, H x W x 3) and z-depth (float32, H x W,
 #                                              0 = no hit) into raw little-endian files.
+#   {"cmd": "stats"}                          peak resident memory of the worker (KiB)
 #   {"cmd": "quit"}
 #
 # Every reply has "ok"; a failed request replies {"ok": false, "error": "..."} and the worker goes on.
@@ -18,14 +19,21 @@
 # into neighbours from other threads, and float sums then depend on scheduling).
 # Depth is an exact pass: one ray through each pixel centre, z = t * <ray dir, optical axis>.
 import json
+import os
 import sys
 import time
 import traceback
 
+# The protocol owns the original stdout; anything else written to stdout (Mitsuba's own log,
+# prints from native code) goes to stderr, which relockit keeps in the worker log.
+_proto = os.fdopen(os.dup(1), "w", buffering=1)
+os.dup2(2, 1)
+sys.stdout = sys.stderr
+
 
 def reply(obj):
-    sys.stdout.write(json.dumps(obj) + "\n")
-    sys.stdout.flush()
+    _proto.write(json.dumps(obj) + "\n")
+    _proto.flush()
 
 
 def main():
@@ -88,7 +96,11 @@ def main():
             if cmd == "quit":
                 reply({"ok": True})
                 return
-            if cmd == "load":
+            if cmd == "stats":
+                import resource
+
+                reply({"ok": True, "max_rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss})
+            elif cmd == "load":
                 t0 = time.perf_counter()
                 scene = mi.load_dict(convert(req["scene"]))
                 params = mi.traverse(scene)

@@ -1,0 +1,539 @@
+//! `generate-benchmark`: plan, write the static parts of the dataset, render what is missing
+//! through the Mitsuba worker, post-process and write images atomically, then the recording.
+//!
+//! Resumable: an image counts as done when its RGB and depth files exist (they are written
+//! atomically, so a killed run leaves none half-written); a re-run renders only the rest. Same scene
+//! file + seed + Mitsuba variant = byte-identical files (the recording and `logs/` aside).
+//! Sharding: `--shard i/N` renders the i-th contiguous slice of all (sequence, frame) items; shards
+//! write the same static files and manifest, so shards written into one folder form one dataset.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use relockit_core::dataset::{
+    FORMAT_VERSION, Layout, Manifest, RendererInfo, RigInfo, SceneInfo, ToolInfo, WeatherInfo,
+};
+use relockit_core::depth::{DepthMap, write_depth_png};
+use relockit_core::image_io::write_rgb_png;
+use relockit_core::pose_io::{StampedPose, write_tum};
+use relockit_core::{TOOL_VERSION, atomic, ply};
+
+use crate::config::{LoadedScene, load_scene};
+use crate::plan::{Plan, build_plan};
+use crate::render::pyenv;
+use crate::render::scene::{mitsuba_to_world, scene_dict, texture_file};
+use crate::render::worker::{RenderRequest, Worker};
+use crate::textures::{SurfaceKind, weather_changes, weather_variant};
+use crate::{GenError, Result, stable_hash};
+
+/// A slice `index` of `count` of the work.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (i, n) = s.split_once('/').ok_or_else(|| format!("shard {s:?} must look like I/N, e.g. 0/4"))?;
+        let index = i.trim().parse().map_err(|_| format!("shard index {i:?} is not a number"))?;
+        let count: usize = n.trim().parse().map_err(|_| format!("shard count {n:?} is not a number"))?;
+        if count == 0 || index >= count {
+            return Err(format!("shard {s:?}: need 0 <= I < N"));
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+/// Options of one run.
+#[derive(Clone, Debug)]
+pub struct GenerateOptions {
+    pub shard: Shard,
+    /// Stop after rendering this many images (for tests of interrupted runs and for timing).
+    pub max_images: Option<usize>,
+    /// Show a progress bar (when stderr is a terminal; plain lines otherwise).
+    pub progress: bool,
+}
+
+impl Default for GenerateOptions {
+    fn default() -> Self {
+        GenerateOptions {
+            shard: Shard { index: 0, count: 1 },
+            max_images: None,
+            progress: true,
+        }
+    }
+}
+
+/// What a run did and how fast.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Summary {
+    pub out: PathBuf,
+    pub recording: Option<PathBuf>,
+    pub variant: String,
+    pub variant_reason: String,
+    pub images_in_shard: usize,
+    pub images_rendered: usize,
+    pub images_skipped: usize,
+    /// Wall time of the render loop (scene loads excluded), seconds.
+    pub render_loop_s: f64,
+    /// Mitsuba's own time for the same images (RGB + depth pass), seconds.
+    pub mitsuba_s: f64,
+    pub scene_load_s: f64,
+    pub total_s: f64,
+    pub peak_rss_mib: f64,
+    pub worker_peak_rss_mib: f64,
+}
+
+impl Summary {
+    /// Images per minute of the render loop.
+    pub fn images_per_minute(&self) -> f64 {
+        if self.render_loop_s > 0.0 { self.images_rendered as f64 * 60.0 / self.render_loop_s } else { 0.0 }
+    }
+    /// relockit's time beyond Mitsuba's, relative to Mitsuba's.
+    pub fn overhead(&self) -> f64 {
+        if self.mitsuba_s > 0.0 { (self.render_loop_s - self.mitsuba_s) / self.mitsuba_s } else { 0.0 }
+    }
+}
+
+/// One image: sequence index, frame, camera index.
+#[derive(Clone, Copy, Debug)]
+struct Job {
+    seq: usize,
+    frame: usize,
+    cam: usize,
+}
+
+/// Peak resident memory of this process, MiB (Linux; 0 elsewhere).
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kib| kib / 1024.0)
+}
+
+/// Generates (or resumes) the benchmark of the scene file `scene_path` into `out`.
+pub fn generate(scene_path: &Path, out: &Path, opts: &GenerateOptions, say: &dyn Fn(&str)) -> Result<Summary> {
+    let t_start = Instant::now();
+    let scene = load_scene(scene_path)?;
+    let extra: Vec<image::RgbImage> = scene
+        .extra_textures
+        .iter()
+        .map(|p| image::open(p).map(|i| i.to_rgb8()).map_err(|e| GenError::Other(format!("{}: {e}", p.display()))))
+        .collect::<Result<_>>()?;
+    let plan = build_plan(&scene, &extra)?;
+    let layout = Layout::new(out);
+    atomic::remove_stray_temps(out);
+    let setup = pyenv::setup(say)?;
+    say(&format!("Mitsuba variant {} ({})", setup.variant, setup.reason));
+    let logs = out.join("logs");
+    let mut worker = Worker::start(&setup, &logs.join("worker.log"))?;
+    let manifest = build_manifest(&scene, &plan, &worker.info);
+    check_existing(&layout, &manifest)?;
+    write_static(&layout, &scene, &plan, &manifest)?;
+
+    // The shard's items and the images still missing.
+    let items: Vec<(usize, usize)> = plan
+        .sequences
+        .iter()
+        .enumerate()
+        .flat_map(|(si, s)| (0..s.info.num_frames).map(move |f| (si, f)))
+        .collect();
+    let (lo, hi) = (
+        items.len() * opts.shard.index / opts.shard.count,
+        items.len() * (opts.shard.index + 1) / opts.shard.count,
+    );
+    let shard_items = &items[lo..hi];
+    let n_cams = plan.rig.cameras.len();
+    let mut jobs: Vec<Job> = Vec::new();
+    let mut skipped = 0;
+    for &(seq, frame) in shard_items {
+        for cam in 0..n_cams {
+            let (s, c) = (&plan.sequences[seq].info.name, &plan.rig.cameras[cam].name);
+            if layout.rgb(s, c, frame).is_file() && layout.depth(s, c, frame).is_file() {
+                skipped += 1;
+            } else {
+                jobs.push(Job { seq, frame, cam });
+            }
+        }
+    }
+    // One scene load per weather: group the jobs by weather (stable, so still deterministic).
+    let weather_index: BTreeMap<&str, usize> =
+        scene.weathers.iter().enumerate().map(|(i, (n, _))| (n.as_str(), i)).collect();
+    jobs.sort_by_key(|j| weather_index[plan.sequences[j.seq].info.weather.as_str()]);
+    let stopped_early = opts.max_images.is_some_and(|m| m < jobs.len());
+    if let Some(m) = opts.max_images {
+        jobs.truncate(m);
+    }
+    let images_in_shard = shard_items.len() * n_cams;
+    say(&format!(
+        "{} images in this shard: {} to render, {} already done",
+        images_in_shard,
+        jobs.len(),
+        skipped
+    ));
+
+    let tmp_dir = out.join(".tmp");
+    std::fs::create_dir_all(&tmp_dir).map_err(|e| relockit_core::Error::io(&tmp_dir, e))?;
+    let progress = Progress::new(jobs.len(), opts.progress);
+    let mut renderer = Renderer {
+        worker: &mut worker,
+        plan: &plan,
+        scene: &scene,
+        layout: &layout,
+        tmp_dir: &tmp_dir,
+        mitsuba_s: 0.0,
+        load_s: 0.0,
+        loop_s: 0.0,
+    };
+    renderer.render_all(&jobs, &progress)?;
+    progress.finish();
+    let (loop_s, mitsuba_s, load_s) = (renderer.loop_s, renderer.mitsuba_s, renderer.load_s);
+    let worker_peak = worker_peak_rss(&mut worker);
+    drop(worker);
+    let _ = std::fs::remove_dir_all(&tmp_dir);
+
+    let recording_path = layout.recording(Some((opts.shard.index, opts.shard.count)));
+    let recording = if !stopped_early {
+        say("writing the Rerun recording");
+        let rec_id = format!("{}-{}-shard-{}-of-{}", scene.config.name, scene.config.seed, opts.shard.index, opts.shard.count);
+        crate::recording::write_recording(
+            &layout,
+            &plan,
+            manifest.depth_scale,
+            manifest.fps,
+            shard_items,
+            scene.config.recording.image_every,
+            &rec_id,
+            &recording_path,
+        )?;
+        Some(recording_path)
+    } else {
+        None
+    };
+    let summary = Summary {
+        out: out.to_path_buf(),
+        recording,
+        variant: setup.variant.clone(),
+        variant_reason: setup.reason.clone(),
+        images_in_shard,
+        images_rendered: jobs.len(),
+        images_skipped: skipped,
+        render_loop_s: loop_s,
+        mitsuba_s,
+        scene_load_s: load_s,
+        total_s: t_start.elapsed().as_secs_f64(),
+        peak_rss_mib: peak_rss_mib(),
+        worker_peak_rss_mib: worker_peak,
+    };
+    let timing = logs.join(format!("timing-shard-{}-of-{}.json", opts.shard.index, opts.shard.count));
+    let text = serde_json::to_string_pretty(&summary).map_err(|e| GenError::Other(e.to_string()))?;
+    atomic::write_bytes(&timing, text.as_bytes())?;
+    Ok(summary)
+}
+
+fn worker_peak_rss(worker: &mut Worker) -> f64 {
+    worker.stats().ok().and_then(|v| v.get("max_rss_kib").and_then(serde_json::Value::as_f64)).map_or(0.0, |k| k / 1024.0)
+}
+
+/// The manifest of the whole dataset (the same for every shard).
+fn build_manifest(scene: &LoadedScene, plan: &Plan, info: &crate::render::worker::WorkerInfo) -> Manifest {
+    let cfg = &scene.config;
+    let mut splits: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for s in &plan.sequences {
+        splits.entry(s.info.split.clone()).or_default().push(s.info.name.clone());
+    }
+    Manifest {
+        format_version: FORMAT_VERSION,
+        tool: ToolInfo {
+            name: "relockit".into(),
+            version: TOOL_VERSION.into(),
+        },
+        renderer: RendererInfo {
+            name: "mitsuba".into(),
+            version: info.mitsuba.clone(),
+            drjit_version: info.drjit.clone(),
+            variant: info.variant.clone(),
+        },
+        scene: SceneInfo {
+            name: cfg.name.clone(),
+            seed: cfg.seed,
+            config: "scene.toml".into(),
+            meshes: plan.town.groups.keys().map(|g| (g.clone(), format!("scene/meshes/{g}.ply"))).collect(),
+        },
+        depth_scale: cfg.render.depth_scale,
+        max_depth_m: cfg.render.max_depth_m,
+        fps: cfg.fps,
+        weathers: scene
+            .weathers
+            .iter()
+            .map(|(n, w)| WeatherInfo {
+                name: n.clone(),
+                description: w.description.clone(),
+            })
+            .collect(),
+        rig: RigInfo(plan.rig.clone()),
+        sequences: plan.sequences.iter().map(|s| s.info.clone()).collect(),
+        splits,
+    }
+}
+
+/// Refuses to write into a folder that holds a different dataset.
+fn check_existing(layout: &Layout, manifest: &Manifest) -> Result<()> {
+    let path = layout.manifest();
+    if !path.exists() {
+        return Ok(());
+    }
+    let old = Manifest::read(&path)?;
+    if old.renderer.variant != manifest.renderer.variant || old.renderer.version != manifest.renderer.version {
+        return Err(GenError::Other(format!(
+            "{} was rendered with Mitsuba {} ({}), this run uses {} ({}); mixing them would give inconsistent images: \
+             use another --out, or set RELOCKIT_MITSUBA_VARIANT={}",
+            path.display(),
+            old.renderer.version,
+            old.renderer.variant,
+            manifest.renderer.version,
+            manifest.renderer.variant,
+            old.renderer.variant
+        )));
+    }
+    if &old != manifest {
+        return Err(GenError::Other(format!(
+            "{} holds a different dataset (scene {:?} seed {}); use another --out or remove that folder",
+            path.display(),
+            old.scene.name,
+            old.scene.seed
+        )));
+    }
+    Ok(())
+}
+
+/// Scene config, meshes, textures (with weather variants), poses and the manifest.
+fn write_static(layout: &Layout, scene: &LoadedScene, plan: &Plan, manifest: &Manifest) -> Result<()> {
+    let mut resolved = scene.config.clone();
+    resolved.town.extra_facade_textures = (0..scene.extra_textures.len())
+        .map(|k| PathBuf::from(format!("scene/textures/facade_extra_{k}.png")))
+        .collect();
+    atomic::write_bytes(&layout.scene_config(), resolved.to_toml()?.as_bytes())?;
+    for (name, group) in &plan.town.groups {
+        ply::write_ply_mesh(&layout.meshes_dir().join(format!("{name}.ply")), &group.mesh)?;
+    }
+    let ground: BTreeSet<&str> = plan
+        .town
+        .groups
+        .values()
+        .filter(|g| g.material.kind == SurfaceKind::Ground)
+        .filter_map(|g| g.material.texture.as_deref())
+        .collect();
+    for (name, img) in &plan.town.textures {
+        relockit_core::image_io::write_rgb_png(&layout.textures_dir().join(format!("{name}.png")), img)?;
+        if !ground.contains(name.as_str()) {
+            continue;
+        }
+        for (wname, weather) in &scene.weathers {
+            if weather_changes(SurfaceKind::Ground, weather) {
+                let seed = stable_hash(&[&scene.config.seed.to_le_bytes(), name.as_bytes(), wname.as_bytes()]);
+                let variant = weather_variant(img, weather, seed);
+                write_rgb_png(&layout.textures_dir().join(texture_file(name, wname, true)), &variant)?;
+            }
+        }
+    }
+    for seq in &plan.sequences {
+        let stamped: Vec<StampedPose> = seq
+            .poses
+            .iter()
+            .enumerate()
+            .map(|(k, p)| StampedPose {
+                timestamp: k as f64 / scene.config.fps,
+                pose: *p,
+            })
+            .collect();
+        write_tum(&layout.poses(&seq.info.name), &stamped)?;
+    }
+    manifest.write(&layout.manifest())?;
+    Ok(())
+}
+
+struct Renderer<'a> {
+    worker: &'a mut Worker,
+    plan: &'a Plan,
+    scene: &'a LoadedScene,
+    layout: &'a Layout,
+    tmp_dir: &'a Path,
+    mitsuba_s: f64,
+    load_s: f64,
+    loop_s: f64,
+}
+
+impl Renderer<'_> {
+    fn what(&self, job: &Job) -> String {
+        format!(
+            "rendering {} camera {} frame {}",
+            self.plan.sequences[job.seq].info.name, self.plan.rig.cameras[job.cam].name, job.frame
+        )
+    }
+
+    fn seed(&self, job: &Job, salt: &str) -> u64 {
+        let seq = &self.plan.sequences[job.seq].info.name;
+        let cam = &self.plan.rig.cameras[job.cam].name;
+        stable_hash(&[
+            &self.scene.config.seed.to_le_bytes(),
+            seq.as_bytes(),
+            cam.as_bytes(),
+            &job.frame.to_le_bytes(),
+            salt.as_bytes(),
+        ])
+    }
+
+    /// Renders `jobs` keeping two requests in flight, so relockit's post-processing and PNG
+    /// writing overlap with Mitsuba's rendering of the next image.
+    fn render_all(&mut self, jobs: &[Job], progress: &Progress) -> Result<()> {
+        let mut loaded: Option<String> = None;
+        let mut inflight: VecDeque<(Job, RenderRequest)> = VecDeque::new();
+        let mut t_loop = Instant::now();
+        for (k, job) in jobs.iter().enumerate() {
+            let seq = &self.plan.sequences[job.seq];
+            if loaded.as_deref() != Some(seq.info.weather.as_str()) {
+                while let Some((j, r)) = inflight.pop_front() {
+                    self.finish_job(&j, &r)?;
+                    progress.inc();
+                }
+                self.loop_s += t_loop.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let dict = scene_dict(
+                    &self.plan.town,
+                    &std::path::absolute(self.layout.meshes_dir()).map_err(|e| relockit_core::Error::io(self.layout.meshes_dir(), e))?,
+                    &std::path::absolute(self.layout.textures_dir()).map_err(|e| relockit_core::Error::io(self.layout.textures_dir(), e))?,
+                    &seq.info.weather,
+                    &seq.weather,
+                    &self.scene.config.render,
+                );
+                self.worker.load(&dict, &format!("loading the scene for weather {}", seq.info.weather))?;
+                self.load_s += t.elapsed().as_secs_f64();
+                t_loop = Instant::now();
+                loaded = Some(seq.info.weather.clone());
+            }
+            let cam = &self.plan.rig.cameras[job.cam];
+            let world_from_cam = seq.poses[job.frame] * cam.vehicle_from_cam;
+            let req = RenderRequest {
+                to_world: mitsuba_to_world(&world_from_cam),
+                spp: self.scene.config.render.spp,
+                seed: (self.seed(job, "mitsuba") & 0x7fff_ffff) as u32,
+                max_depth_m: self.scene.config.render.max_depth_m,
+                rgb_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.rgb.f32"))).unwrap_or_default(),
+                depth_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.depth.f32"))).unwrap_or_default(),
+            };
+            self.worker.send_render(&req, &self.what(job))?;
+            inflight.push_back((*job, req));
+            if inflight.len() >= 2 {
+                if let Some((j, r)) = inflight.pop_front() {
+                    self.finish_job(&j, &r)?;
+                    progress.inc();
+                }
+            }
+        }
+        while let Some((j, r)) = inflight.pop_front() {
+            self.finish_job(&j, &r)?;
+            progress.inc();
+        }
+        self.loop_s += t_loop.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Waits for the render of `job`, post-processes it and writes RGB then depth atomically.
+    fn finish_job(&mut self, job: &Job, req: &RenderRequest) -> Result<()> {
+        self.mitsuba_s += self.worker.recv_render(&self.what(job))?;
+        let seq = &self.plan.sequences[job.seq];
+        let cam = &self.plan.rig.cameras[job.cam];
+        let k = cam.intrinsics;
+        let n = (k.width * k.height) as usize;
+        let rgb = read_f32(&req.rgb_out, 3 * n)?;
+        let depth = read_f32(&req.depth_out, n)?;
+        let _ = std::fs::remove_file(&req.rgb_out);
+        let _ = std::fs::remove_file(&req.depth_out);
+        let img = crate::postprocess::finish_image(&rgb, &depth, &k, &seq.weather, self.seed(job, "post"));
+        write_rgb_png(&self.layout.rgb(&seq.info.name, &cam.name, job.frame), &img)?;
+        let depth = DepthMap {
+            width: k.width,
+            height: k.height,
+            data: depth,
+        };
+        write_depth_png(
+            &self.layout.depth(&seq.info.name, &cam.name, job.frame),
+            &depth,
+            self.scene.config.render.depth_scale,
+        )?;
+        Ok(())
+    }
+}
+
+/// Reads `n` little-endian f32 values the worker wrote.
+fn read_f32(path: &Path, n: usize) -> Result<Vec<f32>> {
+    let bytes = std::fs::read(path).map_err(|e| relockit_core::Error::io(path, e))?;
+    if bytes.len() != 4 * n {
+        return Err(GenError::Worker(format!(
+            "{}: the worker wrote {} bytes, expected {}",
+            path.display(),
+            bytes.len(),
+            4 * n
+        )));
+    }
+    Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// A progress bar with ETA on a terminal; a line per 10 % otherwise.
+struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    total: usize,
+    done: std::cell::Cell<usize>,
+    start: Instant,
+}
+
+impl Progress {
+    fn new(total: usize, show: bool) -> Progress {
+        use std::io::IsTerminal;
+        let bar = (show && std::io::stderr().is_terminal() && total > 0).then(|| {
+            let b = indicatif::ProgressBar::new(total as u64);
+            if let Ok(style) = indicatif::ProgressStyle::with_template(
+                "{spinner} rendering [{bar:40}] {pos}/{len} images  {per_sec}  elapsed {elapsed}  ETA {eta}",
+            ) {
+                b.set_style(style.progress_chars("=> "));
+            }
+            b
+        });
+        Progress {
+            bar,
+            total,
+            done: std::cell::Cell::new(0),
+            start: Instant::now(),
+        }
+    }
+
+    fn inc(&self) {
+        let d = self.done.get() + 1;
+        self.done.set(d);
+        match &self.bar {
+            Some(b) => b.inc(1),
+            None => {
+                let step = (self.total / 10).max(1);
+                if d % step == 0 || d == self.total {
+                    let el = self.start.elapsed().as_secs_f64();
+                    let eta = el / d as f64 * (self.total - d) as f64;
+                    eprintln!("rendered {d}/{} images ({el:.0} s elapsed, ETA {eta:.0} s)", self.total);
+                }
+            }
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish();
+        }
+    }
+}

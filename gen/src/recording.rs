@@ -1,0 +1,85 @@
+//! The Rerun recording of a generated benchmark: scene meshes, trajectories, the rig's cameras as
+//! pinholes on the vehicle, and the images and depth over time (entity tree in `relockit_core::viz`).
+//! Written from the files on disk, so a resumed run records exactly what the dataset holds.
+
+use std::path::Path;
+
+use image::ImageFormat;
+use relockit_core::dataset::Layout;
+use relockit_core::viz;
+
+use crate::plan::Plan;
+use crate::{GenError, Result};
+
+fn colour_of(group: &crate::town::MeshGroup, plan: &Plan) -> [u8; 3] {
+    let m = &group.material;
+    let rgb = match &m.texture {
+        Some(t) => plan.town.textures.get(t).map(mean_colour).unwrap_or([0.5; 3]),
+        None => m.rgb,
+    };
+    rgb.map(|v| (crate::postprocess::linear_to_srgb(v).clamp(0.0, 1.0) * 255.0) as u8)
+}
+
+/// Mean linear colour of an sRGB texture (approximated by squaring).
+fn mean_colour(img: &image::RgbImage) -> [f64; 3] {
+    let mut s = [0.0; 3];
+    for p in img.pixels() {
+        for c in 0..3 {
+            s[c] += (f64::from(p.0[c]) / 255.0).powi(2);
+        }
+    }
+    let n = (img.width() * img.height()).max(1) as f64;
+    s.map(|v| v / n)
+}
+
+/// Writes the recording of `frames` (`(sequence index, frame)`) to `path`.
+pub fn write_recording(
+    layout: &Layout,
+    plan: &Plan,
+    depth_scale: f64,
+    fps: f64,
+    frames: &[(usize, usize)],
+    image_every: usize,
+    recording_id: &str,
+    path: &Path,
+) -> Result<()> {
+    // Written beside the target and renamed when complete: a killed run leaves no broken recording.
+    let tmp = path.with_extension("rrd.partial");
+    let rec = viz::create_recording(&tmp, recording_id)?;
+    for (name, group) in &plan.town.groups {
+        viz::log_mesh_static(&rec, &viz::scene_entity(name), &group.mesh, colour_of(group, plan))?;
+    }
+    for seq in &plan.sequences {
+        let name = &seq.info.name;
+        viz::log_trajectory_static(&rec, &viz::trajectory_entity(name), &seq.poses, [230, 120, 20])?;
+        for cam in &plan.rig.cameras {
+            let e = viz::camera_entity(name, &cam.name);
+            viz::log_pose_static(&rec, &e, &cam.vehicle_from_cam)?;
+            viz::log_pinhole_static(&rec, &e, &cam.intrinsics)?;
+        }
+    }
+    for &(si, frame) in frames {
+        let seq = &plan.sequences[si];
+        let name = &seq.info.name;
+        viz::set_frame(&rec, frame, frame as f64 / fps);
+        viz::log_pose(&rec, &viz::vehicle_entity(name), &seq.poses[frame])?;
+        if image_every == 0 || frame % image_every != 0 {
+            continue;
+        }
+        for cam in &plan.rig.cameras {
+            let e = viz::camera_entity(name, &cam.name);
+            let rgb_path = layout.rgb(name, &cam.name, frame);
+            let png = std::fs::read(&rgb_path).map_err(|e| relockit_core::Error::io(&rgb_path, e))?;
+            viz::log_encoded_image(&rec, &format!("{e}/rgb"), png)?;
+            let depth_path = layout.depth(name, &cam.name, frame);
+            let bytes = std::fs::read(&depth_path).map_err(|e| relockit_core::Error::io(&depth_path, e))?;
+            let img = image::load_from_memory_with_format(&bytes, ImageFormat::Png)
+                .map_err(|err| GenError::Other(format!("{}: {err}", depth_path.display())))?;
+            let depth = img.into_luma16();
+            viz::log_depth(&rec, &format!("{e}/depth"), depth.as_raw(), depth.width(), depth.height(), depth_scale)?;
+        }
+    }
+    viz::finish(rec)?;
+    std::fs::rename(&tmp, path).map_err(|e| relockit_core::Error::io(path, e))?;
+    Ok(())
+}

@@ -1,0 +1,182 @@
+//! The Python environment of the Mitsuba worker: created by relockit on first use (a venv with
+//! pinned versions in a cache folder, reused afterwards), and the choice of Mitsuba variant.
+//!
+//! - `RELOCKIT_PYTHON`: use this interpreter as it is (it must import mitsuba and numpy).
+//! - `RELOCKIT_CACHE_DIR` (else `$XDG_CACHE_HOME/relockit`, else `~/.cache/relockit`): where the venv lives.
+//! - `RELOCKIT_MITSUBA_VARIANT`: force a variant (`llvm_ad_rgb` or `scalar_rgb`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use crate::{GenError, Result};
+
+/// Pinned versions of what the worker imports.
+pub const MITSUBA_VERSION: &str = "3.9.1";
+pub const DRJIT_VERSION: &str = "1.5.0";
+const NUMPY_SPEC: &str = "numpy>=1.26,<3";
+
+/// The interpreter and variant the worker runs with, and why that variant.
+#[derive(Clone, Debug)]
+pub struct PythonSetup {
+    pub python: PathBuf,
+    pub variant: String,
+    pub reason: String,
+    /// Extra environment for the worker (e.g. `DRJIT_LIBLLVM_PATH`).
+    pub env: Vec<(String, String)>,
+}
+
+/// The relockit cache folder.
+pub fn cache_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("RELOCKIT_CACHE_DIR") {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("relockit");
+    }
+    let home = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(std::env::temp_dir);
+    home.join(".cache").join("relockit")
+}
+
+/// Finds (or creates) the worker's interpreter and picks the variant.
+pub fn setup(progress: &dyn Fn(&str)) -> Result<PythonSetup> {
+    let python = match std::env::var_os("RELOCKIT_PYTHON") {
+        Some(p) => PathBuf::from(p),
+        None => ensure_venv(&cache_dir(), progress)?,
+    };
+    let (variant, reason, env) = pick_variant();
+    Ok(PythonSetup { python, variant, reason, env })
+}
+
+fn run(cmd: &mut Command, what: &str) -> Result<()> {
+    let out = cmd
+        .output()
+        .map_err(|e| GenError::Worker(format!("{what}: cannot start {:?}: {e}", cmd.get_program())))?;
+    if !out.status.success() {
+        let tail: String = String::from_utf8_lossy(&out.stderr).lines().rev().take(15).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n");
+        return Err(GenError::Worker(format!("{what} failed ({}):\n{tail}", out.status)));
+    }
+    Ok(())
+}
+
+/// Creates `<cache>/mitsuba-<ver>-drjit-<ver>` with pip once; later calls reuse it. A lock file
+/// keeps concurrent relockit processes from building it twice; a `.complete` marker is written only
+/// after pip succeeded, so an interrupted setup is redone.
+fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
+    let dir = cache.join(format!("mitsuba-{MITSUBA_VERSION}-drjit-{DRJIT_VERSION}"));
+    let python = dir.join("bin").join("python");
+    let marker = dir.join(".complete");
+    if marker.is_file() && python.is_file() {
+        return Ok(python);
+    }
+    std::fs::create_dir_all(cache).map_err(|e| GenError::Worker(format!("{}: {e}", cache.display())))?;
+    let lock_path = cache.join("setup.lock");
+    let lock = std::fs::File::create(&lock_path).map_err(|e| GenError::Worker(format!("{}: {e}", lock_path.display())))?;
+    lock.lock().map_err(|e| GenError::Worker(format!("{}: cannot lock: {e}", lock_path.display())))?;
+    if marker.is_file() && python.is_file() {
+        return Ok(python);
+    }
+    progress(&format!(
+        "setting up the Mitsuba {MITSUBA_VERSION} environment in {} (first use only, needs the PyPI registry)",
+        dir.display()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    let base = std::env::var("RELOCKIT_BASE_PYTHON").unwrap_or_else(|_| "python3".into());
+    run(
+        Command::new(&base).args(["-m", "venv"]).arg(&dir),
+        &format!("creating a venv with {base} (install python3 and python3-venv, or set RELOCKIT_PYTHON)"),
+    )?;
+    run(
+        Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args([
+            format!("mitsuba=={MITSUBA_VERSION}"),
+            format!("drjit=={DRJIT_VERSION}"),
+            NUMPY_SPEC.to_string(),
+        ]),
+        "pip install mitsuba",
+    )?;
+    std::fs::write(&marker, b"ok\n").map_err(|e| GenError::Worker(format!("{}: {e}", marker.display())))?;
+    Ok(python)
+}
+
+/// Major version from a `libLLVM` file name: `libLLVM-19.so`, `libLLVM.so.19.1`, `libLLVM-19.1.7.so`.
+fn llvm_major(name: &str) -> Option<u32> {
+    let rest = name.strip_prefix("libLLVM")?;
+    let digits = |s: &str| s.chars().take_while(char::is_ascii_digit).collect::<String>().parse().ok();
+    if let Some(r) = rest.strip_prefix('-') {
+        return digits(r);
+    }
+    rest.strip_prefix(".so.").and_then(digits)
+}
+
+/// The newest libLLVM on this machine, with its major version.
+pub fn find_libllvm() -> Option<(u32, PathBuf)> {
+    let mut dirs: Vec<PathBuf> = ["/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib", "/opt/homebrew/opt/llvm/lib"]
+        .iter()
+        .map(PathBuf::from)
+        .collect();
+    if let Ok(rd) = std::fs::read_dir("/usr/lib") {
+        dirs.extend(rd.flatten().map(|e| e.path()).filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("llvm-"))).map(|p| p.join("lib")));
+    }
+    let mut best: Option<(u32, PathBuf)> = None;
+    for dir in dirs {
+        let Ok(rd) = std::fs::read_dir(&dir) else { continue };
+        let mut entries: Vec<_> = rd.flatten().map(|e| e.path()).collect();
+        entries.sort();
+        for p in entries {
+            let Some(major) = p.file_name().and_then(|n| llvm_major(&n.to_string_lossy())) else { continue };
+            if best.as_ref().is_none_or(|(b, _)| major > *b) {
+                best = Some((major, p));
+            }
+        }
+    }
+    best
+}
+
+/// `llvm_ad_rgb` with libLLVM >= 19 (older ones abort inside Dr.Jit), else `scalar_rgb`.
+fn pick_variant() -> (String, String, Vec<(String, String)>) {
+    if let Ok(v) = std::env::var("RELOCKIT_MITSUBA_VARIANT") {
+        let mut env = Vec::new();
+        if v.starts_with("llvm") {
+            if let Some((_, p)) = find_libllvm() {
+                env.push(("DRJIT_LIBLLVM_PATH".into(), p.display().to_string()));
+            }
+        }
+        return (v, "set by RELOCKIT_MITSUBA_VARIANT".into(), env);
+    }
+    if let Ok(p) = std::env::var("DRJIT_LIBLLVM_PATH") {
+        return ("llvm_ad_rgb".into(), format!("DRJIT_LIBLLVM_PATH={p}"), Vec::new());
+    }
+    match find_libllvm() {
+        Some((major, path)) if major >= 19 => (
+            "llvm_ad_rgb".into(),
+            format!("found libLLVM {major} at {}", path.display()),
+            vec![("DRJIT_LIBLLVM_PATH".into(), path.display().to_string())],
+        ),
+        Some((major, path)) => (
+            "scalar_rgb".into(),
+            format!(
+                "libLLVM {major} ({}) is too old for Dr.Jit (19 or newer needed); install libllvm19 for much faster rendering",
+                path.display()
+            ),
+            Vec::new(),
+        ),
+        None => (
+            "scalar_rgb".into(),
+            "no libLLVM found; install libllvm19 (Debian/Ubuntu) for much faster rendering".into(),
+            Vec::new(),
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::llvm_major;
+
+    #[test]
+    fn llvm_names() {
+        assert_eq!(llvm_major("libLLVM-19.so"), Some(19));
+        assert_eq!(llvm_major("libLLVM.so.19.1"), Some(19));
+        assert_eq!(llvm_major("libLLVM-14.0.6.so.1"), Some(14));
+        assert_eq!(llvm_major("libLLVM.so"), None);
+        assert_eq!(llvm_major("libLLVMSupport.a"), None);
+    }
+}

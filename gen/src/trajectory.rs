@@ -1,0 +1,184 @@
+//! Vehicle trajectories: a route along the streets with rounded corners, driven in the right lane
+//! with a per-sequence speed and lateral offset, small lane wander, and roll/pitch jitter (real
+//! drives are never perfectly level, and lidar odometry stalls on motion that is).
+
+use nalgebra::{Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use relockit_core::pose::{Pose, from_translation_ypr};
+
+use crate::config::{MotionConfig, RouteConfig};
+use crate::town::Town;
+use crate::{GenError, Result};
+
+/// A piece of the route's centre line.
+#[derive(Clone, Debug)]
+enum Piece {
+    Line { a: Vector2<f64>, dir: Vector2<f64>, len: f64 },
+    /// Arc around `center` with radius `r`, from angle `start` turning by `sweep` (signed).
+    Arc { center: Vector2<f64>, r: f64, start: f64, sweep: f64 },
+}
+
+impl Piece {
+    fn len(&self) -> f64 {
+        match self {
+            Piece::Line { len, .. } => *len,
+            Piece::Arc { r, sweep, .. } => r * sweep.abs(),
+        }
+    }
+
+    /// Position and heading (radians) at distance `s` into the piece.
+    fn eval(&self, s: f64) -> (Vector2<f64>, f64) {
+        match self {
+            Piece::Line { a, dir, .. } => (a + dir * s, dir.y.atan2(dir.x)),
+            Piece::Arc { center, r, start, sweep } => {
+                let ang = start + sweep.signum() * s / r;
+                let p = center + Vector2::new(ang.cos(), ang.sin()) * *r;
+                (p, ang + sweep.signum() * std::f64::consts::FRAC_PI_2)
+            }
+        }
+    }
+}
+
+/// The centre line of a route: straight streets joined by circular arcs.
+#[derive(Clone, Debug)]
+pub struct RoutePath {
+    pieces: Vec<Piece>,
+    start: f64,
+    length: f64,
+}
+
+impl RoutePath {
+    /// Builds the path through the route's intersections; corners are rounded with `radius`.
+    pub fn new(route: &RouteConfig, town: &Town, radius: f64) -> Result<RoutePath> {
+        let pts: Vec<Vector2<f64>> = route.waypoints.iter().map(|w| Vector2::from(town.intersection(*w))).collect();
+        let mut pieces = Vec::new();
+        let mut cursor = pts[0];
+        for k in 1..pts.len() {
+            let dir_in = (pts[k] - pts[k - 1]).normalize();
+            let end = if k + 1 < pts.len() {
+                let dir_out = (pts[k + 1] - pts[k]).normalize();
+                let cross = dir_in.perp(&dir_out);
+                if dir_in.dot(&dir_out) < -0.5 {
+                    return Err(GenError::Other(format!(
+                        "route {:?} turns back on itself at waypoint {:?}",
+                        route.name, route.waypoints[k]
+                    )));
+                }
+                if cross.abs() < 1e-9 {
+                    None
+                } else {
+                    Some((dir_out, cross.signum()))
+                }
+            } else {
+                None
+            };
+            match end {
+                None => {
+                    let len = (pts[k] - cursor).norm();
+                    pieces.push(Piece::Line { a: cursor, dir: dir_in, len });
+                    cursor = pts[k];
+                }
+                Some((dir_out, turn)) => {
+                    let t_in = pts[k] - dir_in * radius;
+                    let len = (t_in - cursor).norm();
+                    if (t_in - cursor).dot(&dir_in) < 0.0 {
+                        return Err(GenError::Other(format!(
+                            "route {:?}: the street before waypoint {:?} is shorter than the turn radius",
+                            route.name, route.waypoints[k]
+                        )));
+                    }
+                    pieces.push(Piece::Line { a: cursor, dir: dir_in, len });
+                    // Left turn (turn > 0): the centre is to the left of the incoming direction.
+                    let left = Vector2::new(-dir_in.y, dir_in.x);
+                    let center = t_in + left * turn * radius;
+                    let start = (t_in - center).y.atan2((t_in - center).x);
+                    pieces.push(Piece::Arc { center, r: radius, start, sweep: turn * std::f64::consts::FRAC_PI_2 });
+                    cursor = pts[k] + dir_out * radius;
+                }
+            }
+        }
+        let total: f64 = pieces.iter().map(Piece::len).sum();
+        let length = if route.length_m > 0.0 { route.length_m } else { total - route.start_m };
+        if route.start_m + length > total + 1e-9 || length <= 0.0 {
+            return Err(GenError::Other(format!(
+                "route {:?}: start_m + length_m = {:.1} m exceeds the waypoint path ({total:.1} m)",
+                route.name,
+                route.start_m + length
+            )));
+        }
+        Ok(RoutePath { pieces, start: route.start_m, length })
+    }
+
+    /// Route length in metres.
+    pub fn length(&self) -> f64 {
+        self.length
+    }
+
+    /// Centre-line position and heading at route distance `s` (0..=length).
+    pub fn eval(&self, s: f64) -> (Vector2<f64>, f64) {
+        let mut s = (s + self.start).max(0.0);
+        for p in &self.pieces {
+            if s <= p.len() {
+                return p.eval(s);
+            }
+            s -= p.len();
+        }
+        let last = &self.pieces[self.pieces.len() - 1];
+        last.eval(last.len())
+    }
+}
+
+/// How one sequence drives a route.
+#[derive(Clone, Debug)]
+pub struct Drive {
+    pub speed: f64,
+    pub lateral: f64,
+    wander_phase: f64,
+    jitter: [(f64, f64, f64); 4],
+}
+
+impl Drive {
+    /// Draws a drive from `motion`'s ranges with `seed`.
+    pub fn sample(motion: &MotionConfig, seed: u64) -> Drive {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut range = |r: [f64; 2]| if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] };
+        let speed = range(motion.speed_mps);
+        let lateral = range(motion.lateral_offset_m);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51de);
+        let wander_phase = rng.random_range(0.0..std::f64::consts::TAU);
+        let jitter = [(); 4].map(|_| {
+            (rng.random_range(0.25..1.6), rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.6..1.0))
+        });
+        Drive { speed, lateral, wander_phase, jitter }
+    }
+}
+
+/// `world_from_vehicle` for every frame of a drive along `path` at `fps`.
+///
+/// The vehicle keeps to the right lane (`lane_offset` right of the centre line) plus the drive's
+/// lateral offset and a slow wander; roll and pitch are sums of two sinusoids each.
+pub fn drive_poses(path: &RoutePath, drive: &Drive, motion: &MotionConfig, lane_offset: f64, fps: f64) -> Vec<Pose> {
+    let step = drive.speed / fps;
+    let n = (path.length() / step).floor() as usize + 1;
+    let amp = motion.roll_pitch_jitter_deg.to_radians();
+    let wave = |t: f64, a: (f64, f64, f64), b: (f64, f64, f64)| {
+        let tau = std::f64::consts::TAU;
+        amp * (0.6 * a.2 * (tau * a.0 * t + a.1).sin() + 0.4 * b.2 * (tau * b.0 * t + b.1).sin())
+    };
+    (0..n)
+        .map(|k| {
+            let t = k as f64 / fps;
+            let s = (k as f64 * step).min(path.length());
+            let (c, heading) = path.eval(s);
+            let wander = motion.wander_m * (s / 23.0 + drive.wander_phase).sin();
+            let offset = lane_offset + drive.lateral + wander;
+            let right = Vector2::new(heading.sin(), -heading.cos());
+            let p = c + right * offset;
+            let roll = wave(t, drive.jitter[0], drive.jitter[1]);
+            let pitch = wave(t, drive.jitter[2], drive.jitter[3]);
+            let z = 0.01 * (t * 3.1 + drive.wander_phase).sin();
+            from_translation_ypr(Vector3::new(p.x, p.y, z), heading, pitch, roll)
+        })
+        .collect()
+}

@@ -1,0 +1,161 @@
+//! Helpers of the end-to-end tests: tiny scene files, running the real CLI (with the real Mitsuba
+//! worker), and comparing output trees.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The repository root.
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A command running the `relockit` binary built for the tests.
+pub fn relockit() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_relockit"));
+    c.current_dir(repo());
+    c
+}
+
+/// Writes `scene.toml` with `body` into `dir`, next to a copy of the repository's weather presets.
+pub fn write_scene(dir: &Path, body: &str) -> PathBuf {
+    let wdir = dir.join("weather");
+    std::fs::create_dir_all(&wdir).expect("mkdir weather");
+    for entry in std::fs::read_dir(repo().join("scenes/weather")).expect("scenes/weather") {
+        let entry = entry.expect("entry");
+        std::fs::copy(entry.path(), wdir.join(entry.file_name())).expect("copy weather");
+    }
+    let path = dir.join("scene.toml");
+    std::fs::write(&path, body).expect("write scene");
+    path
+}
+
+/// A tiny town with one short route: a few images per weather and camera.
+pub fn tiny_scene(extra_top: &str, width: u32, height: u32, spp: u32, length_m: f64) -> String {
+    format!(
+        r#"name = "tiny"
+seed = 3
+{extra_top}
+
+[town]
+blocks = [2, 1]
+block_size_m = [44.0, 44.0]
+building_depth_m = [6.0, 10.0]
+facade_textures = 2
+texture_px_per_m = 12.0
+
+[render]
+width = {width}
+height = {height}
+hfov_deg = 80.0
+spp = {spp}
+
+[[rig.cameras]]
+name = "front"
+position_m = [1.5, 0.0, 1.6]
+pitch_deg = -5.0
+
+[[rig.cameras]]
+name = "left_up"
+position_m = [0.5, 0.6, 1.7]
+yaw_deg = 70.0
+pitch_deg = 15.0
+roll_deg = 10.0
+
+[[routes]]
+name = "r"
+split = "test"
+waypoints = [[1, 0], [1, 1]]
+start_m = 12.0
+length_m = {length_m}
+"#
+    )
+}
+
+/// Runs `relockit generate-benchmark SCENE --out OUT ARGS...` and returns its output.
+pub fn generate(scene: &Path, out: &Path, args: &[&str]) -> Output {
+    relockit()
+        .arg("generate-benchmark")
+        .arg(scene)
+        .arg("--out")
+        .arg(out)
+        .arg("--no-progress")
+        .args(args)
+        .output()
+        .expect("run relockit")
+}
+
+/// Panics with the command's output unless it succeeded.
+pub fn assert_ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "relockit failed ({}):\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Every file under `root` (relative path -> bytes), except `logs/` and Rerun recordings, which
+/// hold timings and are not part of the byte-identical dataset.
+pub fn dataset_files(root: &Path) -> BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
+        for entry in std::fs::read_dir(dir).expect("read_dir") {
+            let entry = entry.expect("entry");
+            let p = entry.path();
+            let rel = p.strip_prefix(root).expect("prefix").to_string_lossy().into_owned();
+            if p.is_dir() {
+                if rel != "logs" {
+                    walk(root, &p, out);
+                }
+            } else if !rel.ends_with(".rrd") {
+                out.insert(rel, std::fs::read(&p).expect("read"));
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(root, root, &mut out);
+    out
+}
+
+/// Asserts two dataset trees hold the same files with the same bytes.
+pub fn assert_same_tree(a: &Path, b: &Path) {
+    let (fa, fb) = (dataset_files(a), dataset_files(b));
+    let ka: Vec<_> = fa.keys().collect();
+    let kb: Vec<_> = fb.keys().collect();
+    assert_eq!(ka, kb, "different file lists in {} and {}", a.display(), b.display());
+    for (k, v) in &fa {
+        assert!(v == &fb[k], "{k} differs between {} and {}", a.display(), b.display());
+    }
+}
+
+/// The rerun CLI: `RELOCKIT_RERUN`, else `rerun` on the PATH.
+pub fn rerun_cli() -> PathBuf {
+    std::env::var_os("RELOCKIT_RERUN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("rerun"))
+}
+
+/// Runs `rerun rrd verify FILE` with its config folders in a temporary place.
+pub fn rrd_verify(file: &Path) {
+    let home = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(rerun_cli())
+        .args(["rrd", "verify"])
+        .arg(file)
+        .env("XDG_CONFIG_HOME", home.path().join("config"))
+        .env("XDG_DATA_HOME", home.path().join("data"))
+        .env("XDG_CACHE_HOME", home.path().join("cache"))
+        .output()
+        .unwrap_or_else(|e| {
+            panic!(
+                "cannot run the rerun CLI ({}): {e}; run scripts/test.sh, which installs rerun-sdk==0.36.3, or set RELOCKIT_RERUN",
+                rerun_cli().display()
+            )
+        });
+    assert!(
+        out.status.success(),
+        "rerun rrd verify {} failed:\n{}\n{}",
+        file.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
