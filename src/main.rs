@@ -7,7 +7,11 @@ use clap::{Parser, Subcommand};
 use relockit_gen::pipeline::{GenerateOptions, Shard, generate};
 
 #[derive(Parser, Debug)]
-#[command(name = "relockit", version, about = "Multi-weather relocalization research toolkit")]
+#[command(
+    name = "relockit",
+    version,
+    about = "Multi-weather relocalization research toolkit"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -93,7 +97,9 @@ fn run(cli: &Cli) -> Result<()> {
                     "look at it in the Rerun viewer:  rerun {}   (viewer: pip install rerun-sdk==0.36.3)",
                     r.display()
                 ),
-                None => println!("stopped early (--max-images): run the same command again to finish"),
+                None => {
+                    println!("stopped early (--max-images): run the same command again to finish")
+                }
             }
             Ok(())
         }

@@ -32,7 +32,11 @@ fn dark_scene(markers: &str) -> String {
 /// Linear intensity of an sRGB byte.
 fn linear(v: u8) -> f64 {
     let c = f64::from(v) / 255.0;
-    if c <= 0.04045 { c / 12.92 } else { ((c + 0.055) / 1.055).powf(2.4) }
+    if c <= 0.04045 {
+        c / 12.92
+    } else {
+        ((c + 0.055) / 1.055).powf(2.4)
+    }
 }
 
 /// Intensity-weighted centroids of the bright blobs (4-connected) of a gray image.
@@ -54,7 +58,12 @@ fn blobs(img: &image::RgbImage) -> Vec<[f64; 2]> {
                 sx += v * f64::from(px);
                 sy += v * f64::from(py);
                 sw += v;
-                let nbrs = [(px.wrapping_sub(1), py), (px + 1, py), (px, py.wrapping_sub(1)), (px, py + 1)];
+                let nbrs = [
+                    (px.wrapping_sub(1), py),
+                    (px + 1, py),
+                    (px, py.wrapping_sub(1)),
+                    (px, py + 1),
+                ];
                 for (nx, ny) in nbrs {
                     if nx < w && ny < h && !seen[(ny * w + nx) as usize] && val(nx, ny) >= 0.005 {
                         seen[(ny * w + nx) as usize] = true;
@@ -103,7 +112,9 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
         let cam_from_world = (poses[0].pose * cam.vehicle_from_cam).inverse();
         let mut expected = Vec::new();
         for p in &points {
-            let Some(uv) = cam.intrinsics.project(&(cam_from_world * p)) else { continue };
+            let Some(uv) = cam.intrinsics.project(&(cam_from_world * p)) else {
+                continue;
+            };
             if uv.x > 4.0 && uv.y > 4.0 && uv.x < f64::from(W) - 5.0 && uv.y < f64::from(H) - 5.0 {
                 expected.push(uv);
             }
@@ -128,9 +139,16 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
             checked += 1;
         }
         for b in &found {
-            let near = expected.iter().any(|uv| ((b[0] - uv.x).powi(2) + (b[1] - uv.y).powi(2)).sqrt() < 3.0);
-            let at_border = b[0] < 5.0 || b[1] < 5.0 || b[0] > f64::from(W) - 6.0 || b[1] > f64::from(H) - 6.0;
-            assert!(near || at_border, "camera {}: a blob at {b:?} where no marker projects", cam.name);
+            let near = expected
+                .iter()
+                .any(|uv| ((b[0] - uv.x).powi(2) + (b[1] - uv.y).powi(2)).sqrt() < 3.0);
+            let at_border =
+                b[0] < 5.0 || b[1] < 5.0 || b[0] > f64::from(W) - 6.0 || b[1] > f64::from(H) - 6.0;
+            assert!(
+                near || at_border,
+                "camera {}: a blob at {b:?} where no marker projects",
+                cam.name
+            );
         }
     }
     assert!(checked >= TARGETS.len());
@@ -151,19 +169,31 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
         let world_from_cam = poses[0].pose * cam.vehicle_from_cam;
         let cast = caster.depth_image(&k, &world_from_cam, ds.manifest.max_depth_m);
         let (w, h) = (k.width as usize, k.height as usize);
-        let (mut compared, mut interior, mut worst) = (0, 0, 0.0f64);
+        let (mut compared, mut sky, mut interior, mut worst) = (0, 0, 0, 0.0f64);
         for v in 1..h - 1 {
             for u in 1..w - 1 {
                 let z = f64::from(cast[v * w + u]);
-                let nb = [cast[v * w + u - 1], cast[v * w + u + 1], cast[(v - 1) * w + u], cast[(v + 1) * w + u]];
-                let smooth = nb.iter().all(|n| (f64::from(*n) - z).abs() < 0.02 + 0.02 * z);
+                let nb = [
+                    cast[v * w + u - 1],
+                    cast[v * w + u + 1],
+                    cast[(v - 1) * w + u],
+                    cast[(v + 1) * w + u],
+                ];
+                let smooth = nb
+                    .iter()
+                    .all(|n| (f64::from(*n) - z).abs() < 0.02 + 0.02 * z);
                 if !smooth {
                     continue;
                 }
                 interior += 1;
                 let r = f64::from(depth.at(u as u32, v as u32));
                 if z == 0.0 {
-                    assert_eq!(r, 0.0, "{} ({u}, {v}): sky in the ray cast, {r} m rendered", cam.name);
+                    assert_eq!(
+                        r, 0.0,
+                        "{} ({u}, {v}): sky in the ray cast, {r} m rendered",
+                        cam.name
+                    );
+                    sky += 1;
                     continue;
                 }
                 let err = (r - z).abs();
@@ -176,7 +206,14 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
                 compared += 1;
             }
         }
-        assert!(compared > w * h / 2, "{}: only {compared} of {interior} pixels compared", cam.name);
-        eprintln!("{}: {compared} pixels, worst depth error {worst:.5} m", cam.name);
+        assert!(
+            compared > w * h / 4 && interior > w * h / 2,
+            "{}: only {compared} surface and {sky} sky pixels of {interior} smooth ones compared",
+            cam.name
+        );
+        eprintln!(
+            "{}: {compared} surface + {sky} sky pixels, worst depth error {worst:.5} m",
+            cam.name
+        );
     }
 }

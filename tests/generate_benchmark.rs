@@ -8,25 +8,40 @@ use std::time::{Duration, Instant};
 
 use relockit_core::dataset::Dataset;
 
-fn scene() -> String {
-    common::tiny_scene("weathers = [\"clear_noon\", \"soft_rain_noon\"]", 48, 40, 4, 4.0)
+fn scene_body() -> String {
+    common::tiny_scene(
+        "weathers = [\"clear_noon\", \"soft_rain_noon\"]",
+        48,
+        40,
+        4,
+        4.0,
+    )
 }
 
 #[test]
 fn runs_are_reproducible_resumable_and_shardable() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let scene = common::write_scene(dir.path(), &scene());
+    let scene = common::write_scene(dir.path(), &scene_body());
     let a = dir.path().join("a");
     let b = dir.path().join("b");
     let out = common::generate(&scene, &a, &[]);
     common::assert_ok(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("rerun ") && stdout.contains("recording.rrd"), "{stdout}");
+    assert!(
+        stdout.contains("rerun ") && stdout.contains("recording.rrd"),
+        "{stdout}"
+    );
     common::assert_ok(&common::generate(&scene, &b, &[]));
     common::assert_same_tree(&a, &b);
 
     let ds = Dataset::open(&a).expect("dataset");
-    let n_images: usize = ds.manifest.sequences.iter().map(|s| s.num_frames).sum::<usize>() * 2;
+    let n_images: usize = ds
+        .manifest
+        .sequences
+        .iter()
+        .map(|s| s.num_frames)
+        .sum::<usize>()
+        * 2;
     assert!(n_images >= 16, "{n_images} images");
     assert_eq!(ds.manifest.sequences.len(), 2);
     for s in &ds.manifest.sequences {
@@ -47,16 +62,17 @@ fn runs_are_reproducible_resumable_and_shardable() {
         .spawn()
         .expect("spawn");
     let start = Instant::now();
-    let rgb_count = |root: &std::path::Path| {
-        walk_count(&root.join("sequences"), "rgb")
-    };
+    let rgb_count = |root: &std::path::Path| walk_count(&root.join("sequences"), "rgb");
     while rgb_count(&c) < n_images / 3 && start.elapsed() < Duration::from_secs(300) {
         std::thread::sleep(Duration::from_millis(20));
     }
     child.kill().expect("kill");
     child.wait().expect("wait");
     let done_before = rgb_count(&c);
-    assert!(done_before < n_images, "the run finished before it could be killed ({done_before} images)");
+    assert!(
+        done_before < n_images,
+        "the run finished before it could be killed ({done_before} images)"
+    );
     let out = common::generate(&scene, &c, &[]);
     common::assert_ok(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -72,24 +88,36 @@ fn runs_are_reproducible_resumable_and_shardable() {
     common::rrd_verify(&d.join("recording-shard-1-of-2.rrd"));
 
     // A folder holding another dataset is refused, and nothing in it is touched.
-    let other = common::write_scene(&dir.path().join("other"), &scene().replace("seed = 3", "seed = 4"));
+    let other = common::write_scene(
+        &dir.path().join("other"),
+        &scene_body().replace("seed = 3", "seed = 4"),
+    );
     let before = common::dataset_files(&a);
     let out = common::generate(&other, &a, &[]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("holds a different dataset"), "{err}");
-    assert!(before == common::dataset_files(&a), "a refused run changed files");
+    assert!(
+        before == common::dataset_files(&a),
+        "a refused run changed files"
+    );
 }
 
 fn walk_count(dir: &std::path::Path, leaf: &str) -> usize {
-    let Ok(rd) = std::fs::read_dir(dir) else { return 0 };
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return 0;
+    };
     let mut n = 0;
     for e in rd.flatten() {
         let p = e.path();
         if p.is_dir() {
             if p.file_name().is_some_and(|f| f == leaf) {
                 n += std::fs::read_dir(&p)
-                    .map(|r| r.flatten().filter(|f| f.path().extension().is_some_and(|x| x == "png")).count())
+                    .map(|r| {
+                        r.flatten()
+                            .filter(|f| f.path().extension().is_some_and(|x| x == "png"))
+                            .count()
+                    })
                     .unwrap_or(0);
             } else {
                 n += walk_count(&p, leaf);
@@ -100,7 +128,10 @@ fn walk_count(dir: &std::path::Path, leaf: &str) -> usize {
 }
 
 fn mean_and_std(img: &image::RgbImage) -> (f64, f64) {
-    let v: Vec<f64> = img.pixels().map(|p| p.0.iter().map(|c| f64::from(*c)).sum::<f64>() / 3.0).collect();
+    let v: Vec<f64> = img
+        .pixels()
+        .map(|p| p.0.iter().map(|c| f64::from(*c)).sum::<f64>() / 3.0)
+        .collect();
     let m = v.iter().sum::<f64>() / v.len() as f64;
     let s = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
     (m, s)
@@ -108,7 +139,15 @@ fn mean_and_std(img: &image::RgbImage) -> (f64, f64) {
 
 #[test]
 fn every_weather_preset_renders() {
-    let names = ["clear_noon", "wet_noon", "soft_rain_noon", "wet_cloudy_sunset", "fog", "snow", "night"];
+    let names = [
+        "clear_noon",
+        "wet_noon",
+        "soft_rain_noon",
+        "wet_cloudy_sunset",
+        "fog",
+        "snow",
+        "night",
+    ];
     let list = names.map(|n| format!("\"{n}\"")).join(", ");
     let body = common::tiny_scene(&format!("weathers = [{list}]"), 40, 32, 4, 0.5);
     let dir = tempfile::tempdir().expect("tempdir");
@@ -118,15 +157,29 @@ fn every_weather_preset_renders() {
     let ds = Dataset::open(&out).expect("dataset");
     assert_eq!(ds.manifest.weathers.len(), names.len());
     let stats = |w: &str| {
-        let seq = ds.manifest.sequences.iter().find(|s| s.weather == w).expect("sequence");
+        let seq = ds
+            .manifest
+            .sequences
+            .iter()
+            .find(|s| s.weather == w)
+            .expect("sequence");
         mean_and_std(&ds.rgb(&seq.name, "front", 0).expect("rgb"))
     };
     let clear = stats("clear_noon");
     let night = stats("night");
     let fog = stats("fog");
-    assert!(clear.1 > 5.0, "clear noon image has no structure: {clear:?}");
-    assert!(night.0 < 0.5 * clear.0, "night {night:?} not darker than noon {clear:?}");
-    assert!(fog.1 < clear.1, "fog {fog:?} has more contrast than clear {clear:?}");
+    assert!(
+        clear.1 > 5.0,
+        "clear noon image has no structure: {clear:?}"
+    );
+    assert!(
+        night.0 < 0.5 * clear.0,
+        "night {night:?} not darker than noon {clear:?}"
+    );
+    assert!(
+        fog.1 < clear.1,
+        "fog {fog:?} has more contrast than clear {clear:?}"
+    );
     for w in names {
         let (m, s) = stats(w);
         assert!(s > 0.5 && m > 1.0, "{w}: flat image (mean {m}, std {s})");

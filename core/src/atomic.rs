@@ -14,13 +14,21 @@ static COUNTER: AtomicU64 = AtomicU64::new(0);
 /// This machine's name (for temp files in folders shared between machines).
 fn host() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|h| h.trim().chars().filter(|c| c.is_ascii_alphanumeric()).collect())
+        .map(|h| {
+            h.trim()
+                .chars()
+                .filter(|c| c.is_ascii_alphanumeric())
+                .collect()
+        })
         .unwrap_or_else(|_| "host".into())
 }
 
 /// The temporary sibling that `path` is first written to: `.NAME.tmp-HOST-PID-N`.
 fn temp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     path.with_file_name(format!(".{name}.tmp-{}-{}-{n}", host(), std::process::id()))
 }
@@ -65,7 +73,9 @@ pub fn write_with(
 /// Whether the temp file `name` (`.x.tmp-HOST-PID-N`) may belong to a live writer: written here by a
 /// process that still runs, or written on another machine (of a shared folder) in the last hour.
 fn maybe_in_use(name: &str, path: &Path) -> bool {
-    let Some(rest) = name.rsplit(".tmp-").next() else { return true };
+    let Some(rest) = name.rsplit(".tmp-").next() else {
+        return true;
+    };
     let parts: Vec<&str> = rest.split('-').collect();
     if parts.len() != 3 {
         return true;
@@ -88,7 +98,10 @@ pub fn remove_stray_temps(dir: &Path) {
             let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
             if is_dir {
                 remove_stray_temps(&entry.path());
-            } else if name.starts_with('.') && name.contains(".tmp-") && !maybe_in_use(&name, &entry.path()) {
+            } else if name.starts_with('.')
+                && name.contains(".tmp-")
+                && !maybe_in_use(&name, &entry.path())
+            {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
@@ -111,7 +124,11 @@ mod tests {
         .expect_err("must fail");
         assert!(err.to_string().contains("a.txt"), "{err}");
         assert_eq!(std::fs::read(&path).expect("read"), b"old");
-        let names: Vec<_> = std::fs::read_dir(dir.path()).expect("ls").flatten().map(|e| e.file_name()).collect();
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .expect("ls")
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
         assert_eq!(names.len(), 1, "{names:?}");
     }
 }

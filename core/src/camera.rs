@@ -60,7 +60,10 @@ impl PinholeCamera {
 
     /// Whether `uv` lies inside the image (pixel areas included: `[-0.5, W - 0.5)`).
     pub fn contains(&self, uv: &Point2<f64>) -> bool {
-        uv.x >= -0.5 && uv.y >= -0.5 && uv.x < self.width as f64 - 0.5 && uv.y < self.height as f64 - 0.5
+        uv.x >= -0.5
+            && uv.y >= -0.5
+            && uv.x < self.width as f64 - 0.5
+            && uv.y < self.height as f64 - 0.5
     }
 
     /// Intrinsics of pyramid level `level` (level 0 = this camera; each level halves the size).

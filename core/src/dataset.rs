@@ -167,7 +167,10 @@ impl Manifest {
         }
         for c in &m.rig.0.cameras {
             if !c.intrinsics.is_valid() {
-                return Err(Error::format(path, format!("camera {}: invalid intrinsics", c.name)));
+                return Err(Error::format(
+                    path,
+                    format!("camera {}: invalid intrinsics", c.name),
+                ));
             }
         }
         Ok(m)
@@ -204,24 +207,29 @@ impl Dataset {
     }
 
     fn camera(&self, cam: &str) -> Result<&RigCamera> {
-        self.manifest
-            .rig()
-            .camera(cam)
-            .ok_or_else(|| Error::format(self.layout.manifest(), format!("no camera named {cam:?} in the rig")))
+        self.manifest.rig().camera(cam).ok_or_else(|| {
+            Error::format(
+                self.layout.manifest(),
+                format!("no camera named {cam:?} in the rig"),
+            )
+        })
     }
 
     /// The ground-truth `world_from_vehicle` poses of a sequence, one per frame.
     pub fn poses(&self, seq: &str) -> Result<Vec<StampedPose>> {
-        let info = self
-            .manifest
-            .sequence(seq)
-            .ok_or_else(|| Error::format(self.layout.manifest(), format!("no sequence named {seq:?}")))?;
+        let info = self.manifest.sequence(seq).ok_or_else(|| {
+            Error::format(self.layout.manifest(), format!("no sequence named {seq:?}"))
+        })?;
         let path = self.layout.poses(seq);
         let poses = read_tum(&path)?;
         if poses.len() != info.num_frames {
             return Err(Error::format(
                 &path,
-                format!("{} poses but the manifest says {} frames", poses.len(), info.num_frames),
+                format!(
+                    "{} poses but the manifest says {} frames",
+                    poses.len(),
+                    info.num_frames
+                ),
             ));
         }
         Ok(poses)

@@ -43,8 +43,13 @@ pub fn quantize(depth_m: &[f32], scale: f64) -> Vec<u16> {
 
 /// Encodes quantised depth as a 16-bit grayscale PNG.
 pub fn encode_depth_png(values: &[u16], width: u32, height: u32) -> Result<Vec<u8>> {
-    let img: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(width, height, values.to_vec())
-        .ok_or_else(|| Error::Other(format!("depth buffer of {} values is not {width}x{height}", values.len())))?;
+    let img: ImageBuffer<Luma<u16>, Vec<u16>> =
+        ImageBuffer::from_raw(width, height, values.to_vec()).ok_or_else(|| {
+            Error::Other(format!(
+                "depth buffer of {} values is not {width}x{height}",
+                values.len()
+            ))
+        })?;
     let mut bytes = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut bytes), ImageFormat::Png)
         .map_err(|e| Error::Other(format!("PNG encoding failed: {e}")))?;
@@ -65,13 +70,24 @@ pub fn read_depth_png(path: &Path, scale: f64, expected: Option<(u32, u32)>) -> 
     let image::DynamicImage::ImageLuma16(img) = img else {
         return Err(Error::format(
             path,
-            format!("expected a 16-bit grayscale depth PNG, found {:?}", img.color()),
+            format!(
+                "expected a 16-bit grayscale depth PNG, found {:?}",
+                img.color()
+            ),
         ));
     };
     check_size(path, img.dimensions(), expected)?;
     let (width, height) = img.dimensions();
-    let data = img.into_raw().into_iter().map(|v| (f64::from(v) / scale) as f32).collect();
-    Ok(DepthMap { width, height, data })
+    let data = img
+        .into_raw()
+        .into_iter()
+        .map(|v| (f64::from(v) / scale) as f32)
+        .collect();
+    Ok(DepthMap {
+        width,
+        height,
+        data,
+    })
 }
 
 #[cfg(test)]
@@ -101,12 +117,23 @@ mod tests {
     fn wrong_size_and_corrupt_files_are_named() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("d.png");
-        let depth = DepthMap { width: 2, height: 2, data: vec![1.0; 4] };
+        let depth = DepthMap {
+            width: 2,
+            height: 2,
+            data: vec![1.0; 4],
+        };
         write_depth_png(&path, &depth, 256.0).expect("write");
-        let e = read_depth_png(&path, 256.0, Some((4, 4))).expect_err("size").to_string();
+        let e = read_depth_png(&path, 256.0, Some((4, 4)))
+            .expect_err("size")
+            .to_string();
         assert!(e.contains("d.png") && e.contains("expected 4x4"), "{e}");
         std::fs::write(&path, b"\x89PNG garbage").expect("write");
-        let e = read_depth_png(&path, 256.0, None).expect_err("corrupt").to_string();
-        assert!(e.contains("d.png") && e.contains("not a readable PNG"), "{e}");
+        let e = read_depth_png(&path, 256.0, None)
+            .expect_err("corrupt")
+            .to_string();
+        assert!(
+            e.contains("d.png") && e.contains("not a readable PNG"),
+            "{e}"
+        );
     }
 }

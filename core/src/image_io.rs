@@ -25,7 +25,10 @@ pub fn read_rgb_png(path: &Path, expected: Option<(u32, u32)>) -> Result<RgbImag
     let img = image::load_from_memory_with_format(&bytes, ImageFormat::Png)
         .map_err(|e| Error::format(path, format!("not a readable PNG: {e}")))?;
     if !matches!(img, image::DynamicImage::ImageRgb8(_)) {
-        return Err(Error::format(path, format!("expected an 8-bit RGB PNG, found {:?}", img.color())));
+        return Err(Error::format(
+            path,
+            format!("expected an 8-bit RGB PNG, found {:?}", img.color()),
+        ));
     }
     let img = img.to_rgb8();
     check_size(path, img.dimensions(), expected)?;

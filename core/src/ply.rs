@@ -22,7 +22,12 @@ impl TriMesh {
         self.positions.extend_from_slice(&other.positions);
         self.normals.extend_from_slice(&other.normals);
         self.uvs.extend_from_slice(&other.uvs);
-        self.triangles.extend(other.triangles.iter().map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+        self.triangles.extend(
+            other
+                .triangles
+                .iter()
+                .map(|t| [t[0] + base, t[1] + base, t[2] + base]),
+        );
     }
 }
 
@@ -32,7 +37,10 @@ pub fn write_ply_mesh(path: &Path, mesh: &TriMesh) -> Result<()> {
     let has_n = mesh.normals.len() == n && n > 0;
     let has_uv = mesh.uvs.len() == n && n > 0;
     if (!mesh.normals.is_empty() && !has_n) || (!mesh.uvs.is_empty() && !has_uv) {
-        return Err(Error::format(path, "normals/uvs must be empty or one per vertex"));
+        return Err(Error::format(
+            path,
+            "normals/uvs must be empty or one per vertex",
+        ));
     }
     atomic::write_with(path, |w| {
         let mut header = format!(
@@ -94,7 +102,11 @@ pub fn read_ply_mesh(path: &Path) -> Result<TriMesh> {
         let f: Vec<&str> = line.split_whitespace().collect();
         match f.as_slice() {
             ["format", "binary_little_endian", _] => {}
-            ["format", other, ..] => return Err(bad(&format!("format {other} (binary_little_endian expected)"))),
+            ["format", other, ..] => {
+                return Err(bad(&format!(
+                    "format {other} (binary_little_endian expected)"
+                )));
+            }
             ["element", "vertex", n] => {
                 n_vert = Some(n.parse::<usize>().map_err(|_| bad("vertex count"))?);
                 in_vertex = true;
@@ -104,7 +116,9 @@ pub fn read_ply_mesh(path: &Path) -> Result<TriMesh> {
                 in_vertex = false;
             }
             ["property", "float", name] if in_vertex => props.push((*name).to_string()),
-            ["property", ty, _] if in_vertex => return Err(bad(&format!("vertex property type {ty}"))),
+            ["property", ty, _] if in_vertex => {
+                return Err(bad(&format!("vertex property type {ty}")));
+            }
             ["property", "list", "uchar", "int" | "uint", _] => {}
             _ => {}
         }
@@ -122,15 +136,21 @@ pub fn read_ply_mesh(path: &Path) -> Result<TriMesh> {
     let stride = props.len() * 4;
     let mut data = &bytes[end + "end_header\n".len()..];
     if data.len() < n_vert * stride {
-        return Err(bad(&format!("truncated: {n_vert} vertices announced, file too short")));
+        return Err(bad(&format!(
+            "truncated: {n_vert} vertices announced, file too short"
+        )));
     }
-    let f32_at = |rec: &[u8], i: usize| f32::from_le_bytes([rec[4 * i], rec[4 * i + 1], rec[4 * i + 2], rec[4 * i + 3]]);
+    let f32_at = |rec: &[u8], i: usize| {
+        f32::from_le_bytes([rec[4 * i], rec[4 * i + 1], rec[4 * i + 2], rec[4 * i + 3]])
+    };
     let mut mesh = TriMesh::default();
     for k in 0..n_vert {
         let rec = &data[k * stride..(k + 1) * stride];
-        mesh.positions.push([f32_at(rec, ix), f32_at(rec, iy), f32_at(rec, iz)]);
+        mesh.positions
+            .push([f32_at(rec, ix), f32_at(rec, iy), f32_at(rec, iz)]);
         if let (Some(a), Some(b), Some(c)) = normal {
-            mesh.normals.push([f32_at(rec, a), f32_at(rec, b), f32_at(rec, c)]);
+            mesh.normals
+                .push([f32_at(rec, a), f32_at(rec, b), f32_at(rec, c)]);
         }
         if let (Some(a), Some(b)) = uv {
             mesh.uvs.push([f32_at(rec, a), f32_at(rec, b)]);

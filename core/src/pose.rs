@@ -13,7 +13,10 @@ pub fn from_translation_ypr(translation: Vector3<f64>, yaw: f64, pitch: f64, rol
     let r = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw)
         * Rotation3::from_axis_angle(&Vector3::y_axis(), pitch)
         * Rotation3::from_axis_angle(&Vector3::x_axis(), roll);
-    Isometry3::from_parts(Translation3::from(translation), UnitQuaternion::from_rotation_matrix(&r))
+    Isometry3::from_parts(
+        Translation3::from(translation),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
 }
 
 /// `vehicle_from_cam` of a camera mounted at `position` (vehicle frame, x forward, y left, z up),
@@ -29,12 +32,16 @@ pub fn camera_mount(position: Vector3<f64>, yaw_deg: f64, pitch_deg: f64, roll_d
         * Rotation3::from_axis_angle(&Vector3::y_axis(), -pitch_deg.to_radians());
     let roll = Rotation3::from_axis_angle(&Vector3::z_axis(), roll_deg.to_radians());
     let r = look * r0 * roll;
-    Isometry3::from_parts(Translation3::from(position), UnitQuaternion::from_rotation_matrix(&r))
+    Isometry3::from_parts(
+        Translation3::from(position),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
 }
 
 /// Whether every number of the pose is finite.
 pub fn is_finite(pose: &Pose) -> bool {
-    pose.translation.vector.iter().all(|v| v.is_finite()) && pose.rotation.coords.iter().all(|v| v.is_finite())
+    pose.translation.vector.iter().all(|v| v.is_finite())
+        && pose.rotation.coords.iter().all(|v| v.is_finite())
 }
 
 /// The 4x4 homogeneous matrix in row-major order.
@@ -83,10 +90,15 @@ impl PoseRecord {
         let [x, y, z, w] = self.quaternion_xyzw;
         let q = nalgebra::Quaternion::new(w, x, y, z);
         let t = Vector3::from(self.translation);
-        if !(q.coords.iter().all(|v| v.is_finite()) && t.iter().all(|v| v.is_finite())) || q.norm() < 1e-9 {
+        if !(q.coords.iter().all(|v| v.is_finite()) && t.iter().all(|v| v.is_finite()))
+            || q.norm() < 1e-9
+        {
             return None;
         }
-        Some(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_quaternion(q)))
+        Some(Isometry3::from_parts(
+            Translation3::from(t),
+            UnitQuaternion::from_quaternion(q),
+        ))
     }
 }
 
@@ -100,8 +112,9 @@ pub mod serde_pose {
 
     pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Pose, D::Error> {
         let rec = PoseRecord::deserialize(d)?;
-        rec.to_pose()
-            .ok_or_else(|| serde::de::Error::custom("pose has a non-finite number or a zero quaternion"))
+        rec.to_pose().ok_or_else(|| {
+            serde::de::Error::custom("pose has a non-finite number or a zero quaternion")
+        })
     }
 }
 

@@ -37,7 +37,8 @@ pub fn write_tum(path: &Path, poses: &[StampedPose]) -> Result<()> {
 }
 
 fn parse_numbers(path: &Path, lineno: usize, line: &str, n: usize) -> Result<Vec<f64>> {
-    let nums: std::result::Result<Vec<f64>, _> = line.split_whitespace().map(str::parse::<f64>).collect();
+    let nums: std::result::Result<Vec<f64>, _> =
+        line.split_whitespace().map(str::parse::<f64>).collect();
     let nums = nums.map_err(|e| Error::format(path, format!("line {lineno}: {e}: {line:?}")))?;
     if nums.len() != n {
         return Err(Error::format(
@@ -46,7 +47,10 @@ fn parse_numbers(path: &Path, lineno: usize, line: &str, n: usize) -> Result<Vec
         ));
     }
     if nums.iter().any(|v| !v.is_finite()) {
-        return Err(Error::format(path, format!("line {lineno}: a number is not finite: {line:?}")));
+        return Err(Error::format(
+            path,
+            format!("line {lineno}: a number is not finite: {line:?}"),
+        ));
     }
     Ok(nums)
 }
@@ -70,7 +74,10 @@ pub fn read_tum(path: &Path) -> Result<Vec<StampedPose>> {
         let v = parse_numbers(path, lineno, line, 8)?;
         let q = Quaternion::new(v[7], v[4], v[5], v[6]);
         if q.norm() < 1e-9 {
-            return Err(Error::format(path, format!("line {lineno}: zero quaternion")));
+            return Err(Error::format(
+                path,
+                format!("line {lineno}: zero quaternion"),
+            ));
         }
         out.push(StampedPose {
             timestamp: v[0],
@@ -110,7 +117,10 @@ pub fn read_kitti(path: &Path) -> Result<Vec<Pose>> {
             UnitQuaternion::from_rotation_matrix(&rot),
         );
         if !is_finite(&pose) {
-            return Err(Error::format(path, format!("line {lineno}: degenerate rotation")));
+            return Err(Error::format(
+                path,
+                format!("line {lineno}: degenerate rotation"),
+            ));
         }
         out.push(pose);
     }
@@ -126,7 +136,12 @@ mod tests {
         (0..5)
             .map(|i| StampedPose {
                 timestamp: i as f64 * 0.1,
-                pose: from_translation_ypr(Vector3::new(i as f64, 0.5, 0.1), 0.2 * i as f64, 0.01, -0.02),
+                pose: from_translation_ypr(
+                    Vector3::new(i as f64, 0.5, 0.1),
+                    0.2 * i as f64,
+                    0.01,
+                    -0.02,
+                ),
             })
             .collect()
     }
@@ -164,6 +179,11 @@ mod tests {
         let e = read_tum(&p).expect_err("short").to_string();
         assert!(e.contains("expected 8 numbers"), "{e}");
         std::fs::write(&p, "0 0 0 0 0 0 0 0\n").expect("write");
-        assert!(read_tum(&p).expect_err("zero q").to_string().contains("zero quaternion"));
+        assert!(
+            read_tum(&p)
+                .expect_err("zero q")
+                .to_string()
+                .contains("zero quaternion")
+        );
     }
 }

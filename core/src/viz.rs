@@ -22,8 +22,8 @@ use re_sdk_types::archetypes::{
 };
 use re_sdk_types::datatypes::Quaternion;
 
-use crate::pose::Pose;
 use crate::ply::TriMesh;
+use crate::pose::Pose;
 use crate::{Error, PinholeCamera, Result};
 
 /// The application id of every relockit recording.
@@ -59,10 +59,16 @@ pub fn create_recording(path: &Path, recording_id: &str) -> Result<RecordingStre
         .recording_id(recording_id)
         .send_properties(false)
         .save(path)
-        .map_err(|e| Error::Other(format!("{}: cannot create the recording: {e}", path.display())))?;
+        .map_err(|e| {
+            Error::Other(format!(
+                "{}: cannot create the recording: {e}",
+                path.display()
+            ))
+        })?;
     rec.set_log_time_enabled(false);
     rec.set_log_tick_enabled(false);
-    rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(rr_err)?;
+    rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP())
+        .map_err(rr_err)?;
     Ok(rec)
 }
 
@@ -83,12 +89,18 @@ fn transform(pose: &Pose) -> Transform3D {
 
 /// Logs `parent_from_child` at `entity` (time-varying).
 pub fn log_pose(rec: &RecordingStream, entity: &str, parent_from_child: &Pose) -> Result<()> {
-    rec.log(entity, &transform(parent_from_child)).map_err(rr_err)
+    rec.log(entity, &transform(parent_from_child))
+        .map_err(rr_err)
 }
 
 /// Logs `parent_from_child` at `entity` once for all times.
-pub fn log_pose_static(rec: &RecordingStream, entity: &str, parent_from_child: &Pose) -> Result<()> {
-    rec.log_static(entity, &transform(parent_from_child)).map_err(rr_err)
+pub fn log_pose_static(
+    rec: &RecordingStream,
+    entity: &str,
+    parent_from_child: &Pose,
+) -> Result<()> {
+    rec.log_static(entity, &transform(parent_from_child))
+        .map_err(rr_err)
 }
 
 /// Logs a pinhole camera (RDF, as relockit's camera frame) at `entity`.
@@ -106,10 +118,17 @@ pub fn log_pinhole_static(rec: &RecordingStream, entity: &str, cam: &PinholeCame
 }
 
 /// Logs a triangle mesh with one colour.
-pub fn log_mesh_static(rec: &RecordingStream, entity: &str, mesh: &TriMesh, rgb: [u8; 3]) -> Result<()> {
+pub fn log_mesh_static(
+    rec: &RecordingStream,
+    entity: &str,
+    mesh: &TriMesh,
+    rgb: [u8; 3],
+) -> Result<()> {
     let mut m = Mesh3D::new(mesh.positions.iter().copied())
         .with_triangle_indices(mesh.triangles.iter().copied())
-        .with_albedo_factor(re_sdk_types::datatypes::Rgba32::from_rgb(rgb[0], rgb[1], rgb[2]));
+        .with_albedo_factor(re_sdk_types::datatypes::Rgba32::from_rgb(
+            rgb[0], rgb[1], rgb[2],
+        ));
     if mesh.normals.len() == mesh.positions.len() {
         m = m.with_vertex_normals(mesh.normals.iter().copied());
     }
@@ -117,7 +136,12 @@ pub fn log_mesh_static(rec: &RecordingStream, entity: &str, mesh: &TriMesh, rgb:
 }
 
 /// Logs the positions of `poses` as one line strip.
-pub fn log_trajectory_static(rec: &RecordingStream, entity: &str, poses: &[Pose], rgb: [u8; 3]) -> Result<()> {
+pub fn log_trajectory_static(
+    rec: &RecordingStream,
+    entity: &str,
+    poses: &[Pose],
+    rgb: [u8; 3],
+) -> Result<()> {
     let strip: Vec<[f32; 3]> = poses
         .iter()
         .map(|p| {
@@ -126,18 +150,28 @@ pub fn log_trajectory_static(rec: &RecordingStream, entity: &str, poses: &[Pose]
         })
         .collect();
     let lines = LineStrips3D::new([strip])
-        .with_colors([re_sdk_types::datatypes::Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
+        .with_colors([re_sdk_types::datatypes::Rgba32::from_rgb(
+            rgb[0], rgb[1], rgb[2],
+        )])
         .with_radii([0.05f32]);
     rec.log_static(entity, &lines).map_err(rr_err)
 }
 
 /// Logs an encoded (PNG) image.
 pub fn log_encoded_image(rec: &RecordingStream, entity: &str, png: Vec<u8>) -> Result<()> {
-    rec.log(entity, &EncodedImage::from_file_contents(png)).map_err(rr_err)
+    rec.log(entity, &EncodedImage::from_file_contents(png))
+        .map_err(rr_err)
 }
 
 /// Logs 16-bit depth values with their scale (`value = metres * scale`).
-pub fn log_depth(rec: &RecordingStream, entity: &str, values: &[u16], width: u32, height: u32, scale: f64) -> Result<()> {
+pub fn log_depth(
+    rec: &RecordingStream,
+    entity: &str,
+    values: &[u16],
+    width: u32,
+    height: u32,
+    scale: f64,
+) -> Result<()> {
     let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
     let img = DepthImage::from_gray16(bytes, [width, height]).with_meter(scale as f32);
     rec.log(entity, &img).map_err(rr_err)

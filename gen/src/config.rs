@@ -273,7 +273,8 @@ impl SceneConfig {
 
     /// The resolved configuration as TOML (weathers inlined in `weather_defs`).
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string(self).map_err(|e| GenError::Other(format!("cannot serialise the scene: {e}")))
+        toml::to_string(self)
+            .map_err(|e| GenError::Other(format!("cannot serialise the scene: {e}")))
     }
 
     /// Checks ranges and consistency; `path` is named in every message.
@@ -288,8 +289,16 @@ impl SceneConfig {
         let r = &self.render;
         let m = &self.motion;
         let range_ok = |v: [f64; 2]| v[0].is_finite() && v[1].is_finite() && v[0] <= v[1];
-        if self.name.is_empty() || !self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
-            return bad(format!("name {:?} must be non-empty letters, digits, '_' or '-'", self.name));
+        if self.name.is_empty()
+            || !self
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
+            return bad(format!(
+                "name {:?} must be non-empty letters, digits, '_' or '-'",
+                self.name
+            ));
         }
         if !(self.fps.is_finite() && self.fps > 0.0) {
             return bad(format!("fps = {} must be positive", self.fps));
@@ -311,7 +320,10 @@ impl SceneConfig {
                 return bad(format!("{name} = {v:?} must be [min, max] with min <= max"));
             }
         }
-        if t.building_height_m[0] <= 0.0 || t.building_width_m[0] < 2.0 || t.building_depth_m[0] < 2.0 {
+        if t.building_height_m[0] <= 0.0
+            || t.building_width_m[0] < 2.0
+            || t.building_depth_m[0] < 2.0
+        {
             return bad("building sizes must be positive (width and depth at least 2 m)".into());
         }
         for (i, size) in t.block_size_m.iter().enumerate() {
@@ -324,21 +336,33 @@ impl SceneConfig {
             }
         }
         if t.facade_textures == 0 && t.extra_facade_textures.is_empty() {
-            return bad("town.facade_textures must be at least 1 (or give extra_facade_textures)".into());
+            return bad(
+                "town.facade_textures must be at least 1 (or give extra_facade_textures)".into(),
+            );
         }
         if !(t.texture_px_per_m > 0.0 && t.texture_px_per_m <= 256.0) {
-            return bad(format!("town.texture_px_per_m = {} must be in (0, 256]", t.texture_px_per_m));
+            return bad(format!(
+                "town.texture_px_per_m = {} must be in (0, 256]",
+                t.texture_px_per_m
+            ));
         }
         if r.width < 8 || r.height < 8 || r.width > 8192 || r.height > 8192 {
-            return bad(format!("render size {}x{} must be within 8..=8192", r.width, r.height));
+            return bad(format!(
+                "render size {}x{} must be within 8..=8192",
+                r.width, r.height
+            ));
         }
         if !(r.hfov_deg > 1.0 && r.hfov_deg < 170.0) {
-            return bad(format!("render.hfov_deg = {} must be in (1, 170)", r.hfov_deg));
+            return bad(format!(
+                "render.hfov_deg = {} must be in (1, 170)",
+                r.hfov_deg
+            ));
         }
         if r.spp == 0 {
             return bad("render.spp must be at least 1".into());
         }
-        if !(r.depth_scale > 0.0 && r.max_depth_m > 0.0 && r.max_depth_m * r.depth_scale <= 65535.0) {
+        if !(r.depth_scale > 0.0 && r.max_depth_m > 0.0 && r.max_depth_m * r.depth_scale <= 65535.0)
+        {
             return bad(format!(
                 "render.max_depth_m = {} with depth_scale = {} does not fit 16-bit depth (max_depth_m * depth_scale <= 65535)",
                 r.max_depth_m, r.depth_scale
@@ -352,10 +376,25 @@ impl SceneConfig {
             if !names.insert(c.name.as_str()) {
                 return bad(format!("rig camera name {:?} is used twice", c.name));
             }
-            if c.name.is_empty() || !c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_') {
-                return bad(format!("rig camera name {:?} must be letters, digits or '_'", c.name));
+            if c.name.is_empty()
+                || !c
+                    .name
+                    .chars()
+                    .all(|ch| ch.is_ascii_alphanumeric() || ch == '_')
+            {
+                return bad(format!(
+                    "rig camera name {:?} must be letters, digits or '_'",
+                    c.name
+                ));
             }
-            let nums = [c.yaw_deg, c.pitch_deg, c.roll_deg, c.position_m[0], c.position_m[1], c.position_m[2]];
+            let nums = [
+                c.yaw_deg,
+                c.pitch_deg,
+                c.roll_deg,
+                c.position_m[0],
+                c.position_m[1],
+                c.position_m[2],
+            ];
             if nums.iter().any(|v| !v.is_finite()) {
                 return bad(format!("rig camera {:?} has a non-finite number", c.name));
             }
@@ -375,10 +414,16 @@ impl SceneConfig {
                 return bad(format!("route name {:?} is used twice", route.name));
             }
             if !["train", "val", "test"].contains(&route.split.as_str()) {
-                return bad(format!("route {:?}: split {:?} must be train, val or test", route.name, route.split));
+                return bad(format!(
+                    "route {:?}: split {:?} must be train, val or test",
+                    route.name, route.split
+                ));
             }
             if route.waypoints.len() < 2 {
-                return bad(format!("route {:?}: needs at least two waypoints", route.name));
+                return bad(format!(
+                    "route {:?}: needs at least two waypoints",
+                    route.name
+                ));
             }
             for w in route.waypoints.windows(2) {
                 let (a, b) = (w[0], w[1]);
@@ -398,7 +443,10 @@ impl SceneConfig {
                 }
             }
             if !(route.start_m >= 0.0 && route.length_m >= 0.0) {
-                return bad(format!("route {:?}: start_m and length_m must be >= 0", route.name));
+                return bad(format!(
+                    "route {:?}: start_m and length_m must be >= 0",
+                    route.name
+                ));
             }
         }
         for mk in &self.markers {

@@ -13,7 +13,11 @@ fn f3(v: Vector3<f64>) -> [f32; 3] {
 /// Appends a planar quad `a b c d` (counter-clockwise seen from the front) with per-corner uvs.
 pub fn push_quad(mesh: &mut TriMesh, corners: [Vector3<f64>; 4], uvs: [[f64; 2]; 4]) {
     let n = (corners[1] - corners[0]).cross(&(corners[3] - corners[0]));
-    let n = if n.norm() > 0.0 { n.normalize() } else { Vector3::z() };
+    let n = if n.norm() > 0.0 {
+        n.normalize()
+    } else {
+        Vector3::z()
+    };
     let base = mesh.positions.len() as u32;
     for (c, uv) in corners.iter().zip(uvs) {
         mesh.positions.push(f3(*c));
@@ -25,7 +29,13 @@ pub fn push_quad(mesh: &mut TriMesh, corners: [Vector3<f64>; 4], uvs: [[f64; 2];
 }
 
 /// A horizontal rectangle at height `z`, facing up; uv = world xy / `tile_m`.
-pub fn push_ground_rect(mesh: &mut TriMesh, min: [f64; 2], max: [f64; 2], z: f64, tile_m: [f64; 2]) {
+pub fn push_ground_rect(
+    mesh: &mut TriMesh,
+    min: [f64; 2],
+    max: [f64; 2],
+    z: f64,
+    tile_m: [f64; 2],
+) {
     let c = [
         Vector3::new(min[0], min[1], z),
         Vector3::new(max[0], min[1], z),
@@ -73,7 +83,9 @@ pub fn push_box(
     let r = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw);
     let (hx, hy) = (size[0] / 2.0, size[1] / 2.0);
     let z1 = z0 + size[2];
-    let p = |x: f64, y: f64, z: f64| r * Vector3::new(x, y, 0.0) + Vector3::new(center[0], center[1], z);
+    let p = |x: f64, y: f64, z: f64| {
+        r * Vector3::new(x, y, 0.0) + Vector3::new(center[0], center[1], z)
+    };
     // Footprint corners counter-clockwise seen from above.
     let foot = [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)];
     let mut u0 = uv.u_offset;
@@ -87,7 +99,12 @@ pub fn push_box(
         push_quad(
             sides,
             [p(ax, ay, z0), p(bx, by, z0), p(bx, by, z1), p(ax, ay, z1)],
-            [[u0, 1.0], [u1, 1.0], [u1, 1.0 - size[2] / tv], [u0, 1.0 - size[2] / tv]],
+            [
+                [u0, 1.0],
+                [u1, 1.0],
+                [u1, 1.0 - size[2] / tv],
+                [u0, 1.0 - size[2] / tv],
+            ],
         );
         u0 = u1;
     }
@@ -158,7 +175,11 @@ pub fn push_icosphere(mesh: &mut TriMesh, center: [f64; 3], radius: [f64; 3], su
     }
     let base = mesh.positions.len() as u32;
     for v in &verts {
-        let p = Vector3::new(center[0] + radius[0] * v.x, center[1] + radius[1] * v.y, center[2] + radius[2] * v.z);
+        let p = Vector3::new(
+            center[0] + radius[0] * v.x,
+            center[1] + radius[1] * v.y,
+            center[2] + radius[2] * v.z,
+        );
         let n = Vector3::new(v.x / radius[0], v.y / radius[1], v.z / radius[2]).normalize();
         mesh.positions.push(f3(p));
         mesh.normals.push(f3(n));
@@ -167,7 +188,8 @@ pub fn push_icosphere(mesh: &mut TriMesh, center: [f64; 3], radius: [f64; 3], su
         mesh.uvs.push([(u * 4.0) as f32, (w * 2.0) as f32]);
     }
     for [a, b, c] in faces {
-        mesh.triangles.push([base + a as u32, base + b as u32, base + c as u32]);
+        mesh.triangles
+            .push([base + a as u32, base + b as u32, base + c as u32]);
     }
 }
 
@@ -178,7 +200,15 @@ mod tests {
     #[test]
     fn box_normals_point_outwards() {
         let (mut sides, mut top) = (TriMesh::default(), TriMesh::default());
-        push_box(&mut sides, &mut top, [10.0, 5.0], 0.0, [4.0, 2.0, 3.0], 0.3, BoxUv::uniform(1.0));
+        push_box(
+            &mut sides,
+            &mut top,
+            [10.0, 5.0],
+            0.0,
+            [4.0, 2.0, 3.0],
+            0.3,
+            BoxUv::uniform(1.0),
+        );
         assert_eq!(sides.triangles.len(), 8);
         for (p, n) in sides.positions.iter().zip(&sides.normals) {
             let out = Vector3::new(p[0] as f64 - 10.0, p[1] as f64 - 5.0, 0.0);

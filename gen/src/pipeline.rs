@@ -37,9 +37,17 @@ pub struct Shard {
 impl std::str::FromStr for Shard {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        let (i, n) = s.split_once('/').ok_or_else(|| format!("shard {s:?} must look like I/N, e.g. 0/4"))?;
-        let index = i.trim().parse().map_err(|_| format!("shard index {i:?} is not a number"))?;
-        let count: usize = n.trim().parse().map_err(|_| format!("shard count {n:?} is not a number"))?;
+        let (i, n) = s
+            .split_once('/')
+            .ok_or_else(|| format!("shard {s:?} must look like I/N, e.g. 0/4"))?;
+        let index = i
+            .trim()
+            .parse()
+            .map_err(|_| format!("shard index {i:?} is not a number"))?;
+        let count: usize = n
+            .trim()
+            .parse()
+            .map_err(|_| format!("shard count {n:?} is not a number"))?;
         if count == 0 || index >= count {
             return Err(format!("shard {s:?}: need 0 <= I < N"));
         }
@@ -90,11 +98,19 @@ pub struct Summary {
 impl Summary {
     /// Images per minute of the render loop.
     pub fn images_per_minute(&self) -> f64 {
-        if self.render_loop_s > 0.0 { self.images_rendered as f64 * 60.0 / self.render_loop_s } else { 0.0 }
+        if self.render_loop_s > 0.0 {
+            self.images_rendered as f64 * 60.0 / self.render_loop_s
+        } else {
+            0.0
+        }
     }
     /// relockit's time beyond Mitsuba's, relative to Mitsuba's.
     pub fn overhead(&self) -> f64 {
-        if self.mitsuba_s > 0.0 { (self.render_loop_s - self.mitsuba_s) / self.mitsuba_s } else { 0.0 }
+        if self.mitsuba_s > 0.0 {
+            (self.render_loop_s - self.mitsuba_s) / self.mitsuba_s
+        } else {
+            0.0
+        }
     }
 }
 
@@ -119,19 +135,31 @@ pub fn peak_rss_mib() -> f64 {
 }
 
 /// Generates (or resumes) the benchmark of the scene file `scene_path` into `out`.
-pub fn generate(scene_path: &Path, out: &Path, opts: &GenerateOptions, say: &dyn Fn(&str)) -> Result<Summary> {
+pub fn generate(
+    scene_path: &Path,
+    out: &Path,
+    opts: &GenerateOptions,
+    say: &dyn Fn(&str),
+) -> Result<Summary> {
     let t_start = Instant::now();
     let scene = load_scene(scene_path)?;
     let extra: Vec<image::RgbImage> = scene
         .extra_textures
         .iter()
-        .map(|p| image::open(p).map(|i| i.to_rgb8()).map_err(|e| GenError::Other(format!("{}: {e}", p.display()))))
+        .map(|p| {
+            image::open(p)
+                .map(|i| i.to_rgb8())
+                .map_err(|e| GenError::Other(format!("{}: {e}", p.display())))
+        })
         .collect::<Result<_>>()?;
     let plan = build_plan(&scene, &extra)?;
     let layout = Layout::new(out);
     atomic::remove_stray_temps(out);
     let setup = pyenv::setup(say)?;
-    say(&format!("Mitsuba variant {} ({})", setup.variant, setup.reason));
+    say(&format!(
+        "Mitsuba variant {} ({})",
+        setup.variant, setup.reason
+    ));
     let logs = out.join("logs");
     let mut worker = Worker::start(&setup, &logs.join("worker.log"))?;
     let manifest = build_manifest(&scene, &plan, &worker.info);
@@ -164,8 +192,12 @@ pub fn generate(scene_path: &Path, out: &Path, opts: &GenerateOptions, say: &dyn
         }
     }
     // One scene load per weather: group the jobs by weather (stable, so still deterministic).
-    let weather_index: BTreeMap<&str, usize> =
-        scene.weathers.iter().enumerate().map(|(i, (n, _))| (n.as_str(), i)).collect();
+    let weather_index: BTreeMap<&str, usize> = scene
+        .weathers
+        .iter()
+        .enumerate()
+        .map(|(i, (n, _))| (n.as_str(), i))
+        .collect();
     jobs.sort_by_key(|j| weather_index[plan.sequences[j.seq].info.weather.as_str()]);
     let stopped_early = opts.max_images.is_some_and(|m| m < jobs.len());
     if let Some(m) = opts.max_images {
@@ -202,7 +234,10 @@ pub fn generate(scene_path: &Path, out: &Path, opts: &GenerateOptions, say: &dyn
     let recording_path = layout.recording(Some((opts.shard.index, opts.shard.count)));
     let recording = if !stopped_early {
         say("writing the Rerun recording");
-        let rec_id = format!("{}-{}-shard-{}-of-{}", scene.config.name, scene.config.seed, opts.shard.index, opts.shard.count);
+        let rec_id = format!(
+            "{}-{}-shard-{}-of-{}",
+            scene.config.name, scene.config.seed, opts.shard.index, opts.shard.count
+        );
         crate::recording::write_recording(
             &layout,
             &plan,
@@ -232,22 +267,37 @@ pub fn generate(scene_path: &Path, out: &Path, opts: &GenerateOptions, say: &dyn
         peak_rss_mib: peak_rss_mib(),
         worker_peak_rss_mib: worker_peak,
     };
-    let timing = logs.join(format!("timing-shard-{}-of-{}.json", opts.shard.index, opts.shard.count));
-    let text = serde_json::to_string_pretty(&summary).map_err(|e| GenError::Other(e.to_string()))?;
+    let timing = logs.join(format!(
+        "timing-shard-{}-of-{}.json",
+        opts.shard.index, opts.shard.count
+    ));
+    let text =
+        serde_json::to_string_pretty(&summary).map_err(|e| GenError::Other(e.to_string()))?;
     atomic::write_bytes(&timing, text.as_bytes())?;
     Ok(summary)
 }
 
 fn worker_peak_rss(worker: &mut Worker) -> f64 {
-    worker.stats().ok().and_then(|v| v.get("max_rss_kib").and_then(serde_json::Value::as_f64)).map_or(0.0, |k| k / 1024.0)
+    worker
+        .stats()
+        .ok()
+        .and_then(|v| v.get("max_rss_kib").and_then(serde_json::Value::as_f64))
+        .map_or(0.0, |k| k / 1024.0)
 }
 
 /// The manifest of the whole dataset (the same for every shard).
-fn build_manifest(scene: &LoadedScene, plan: &Plan, info: &crate::render::worker::WorkerInfo) -> Manifest {
+fn build_manifest(
+    scene: &LoadedScene,
+    plan: &Plan,
+    info: &crate::render::worker::WorkerInfo,
+) -> Manifest {
     let cfg = &scene.config;
     let mut splits: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for s in &plan.sequences {
-        splits.entry(s.info.split.clone()).or_default().push(s.info.name.clone());
+        splits
+            .entry(s.info.split.clone())
+            .or_default()
+            .push(s.info.name.clone());
     }
     Manifest {
         format_version: FORMAT_VERSION,
@@ -265,7 +315,12 @@ fn build_manifest(scene: &LoadedScene, plan: &Plan, info: &crate::render::worker
             name: cfg.name.clone(),
             seed: cfg.seed,
             config: "scene.toml".into(),
-            meshes: plan.town.groups.keys().map(|g| (g.clone(), format!("scene/meshes/{g}.ply"))).collect(),
+            meshes: plan
+                .town
+                .groups
+                .keys()
+                .map(|g| (g.clone(), format!("scene/meshes/{g}.ply")))
+                .collect(),
         },
         depth_scale: cfg.render.depth_scale,
         max_depth_m: cfg.render.max_depth_m,
@@ -291,7 +346,9 @@ fn check_existing(layout: &Layout, manifest: &Manifest) -> Result<()> {
         return Ok(());
     }
     let old = Manifest::read(&path)?;
-    if old.renderer.variant != manifest.renderer.variant || old.renderer.version != manifest.renderer.version {
+    if old.renderer.variant != manifest.renderer.variant
+        || old.renderer.version != manifest.renderer.version
+    {
         return Err(GenError::Other(format!(
             "{} was rendered with Mitsuba {} ({}), this run uses {} ({}); mixing them would give inconsistent images: \
              use another --out, or set RELOCKIT_MITSUBA_VARIANT={}",
@@ -303,7 +360,13 @@ fn check_existing(layout: &Layout, manifest: &Manifest) -> Result<()> {
             old.renderer.variant
         )));
     }
-    if &old != manifest {
+    // Compare as written: parsing renormalises quaternions, so the structs may differ in the last bit.
+    let text = std::fs::read_to_string(&path).map_err(|e| relockit_core::Error::io(&path, e))?;
+    let new_text = format!(
+        "{}\n",
+        serde_json::to_string_pretty(manifest).map_err(|e| GenError::Other(e.to_string()))?
+    );
+    if text != new_text {
         return Err(GenError::Other(format!(
             "{} holds a different dataset (scene {:?} seed {}); use another --out or remove that folder",
             path.display(),
@@ -315,14 +378,22 @@ fn check_existing(layout: &Layout, manifest: &Manifest) -> Result<()> {
 }
 
 /// Scene config, meshes, textures (with weather variants), poses and the manifest.
-fn write_static(layout: &Layout, scene: &LoadedScene, plan: &Plan, manifest: &Manifest) -> Result<()> {
+fn write_static(
+    layout: &Layout,
+    scene: &LoadedScene,
+    plan: &Plan,
+    manifest: &Manifest,
+) -> Result<()> {
     let mut resolved = scene.config.clone();
     resolved.town.extra_facade_textures = (0..scene.extra_textures.len())
         .map(|k| PathBuf::from(format!("scene/textures/facade_extra_{k}.png")))
         .collect();
     atomic::write_bytes(&layout.scene_config(), resolved.to_toml()?.as_bytes())?;
     for (name, group) in &plan.town.groups {
-        ply::write_ply_mesh(&layout.meshes_dir().join(format!("{name}.ply")), &group.mesh)?;
+        ply::write_ply_mesh(
+            &layout.meshes_dir().join(format!("{name}.ply")),
+            &group.mesh,
+        )?;
     }
     let ground: BTreeSet<&str> = plan
         .town
@@ -332,15 +403,25 @@ fn write_static(layout: &Layout, scene: &LoadedScene, plan: &Plan, manifest: &Ma
         .filter_map(|g| g.material.texture.as_deref())
         .collect();
     for (name, img) in &plan.town.textures {
-        relockit_core::image_io::write_rgb_png(&layout.textures_dir().join(format!("{name}.png")), img)?;
+        relockit_core::image_io::write_rgb_png(
+            &layout.textures_dir().join(format!("{name}.png")),
+            img,
+        )?;
         if !ground.contains(name.as_str()) {
             continue;
         }
         for (wname, weather) in &scene.weathers {
             if weather_changes(SurfaceKind::Ground, weather) {
-                let seed = stable_hash(&[&scene.config.seed.to_le_bytes(), name.as_bytes(), wname.as_bytes()]);
+                let seed = stable_hash(&[
+                    &scene.config.seed.to_le_bytes(),
+                    name.as_bytes(),
+                    wname.as_bytes(),
+                ]);
                 let variant = weather_variant(img, weather, seed);
-                write_rgb_png(&layout.textures_dir().join(texture_file(name, wname, true)), &variant)?;
+                write_rgb_png(
+                    &layout.textures_dir().join(texture_file(name, wname, true)),
+                    &variant,
+                )?;
             }
         }
     }
@@ -408,13 +489,18 @@ impl Renderer<'_> {
                 let t = Instant::now();
                 let dict = scene_dict(
                     &self.plan.town,
-                    &std::path::absolute(self.layout.meshes_dir()).map_err(|e| relockit_core::Error::io(self.layout.meshes_dir(), e))?,
-                    &std::path::absolute(self.layout.textures_dir()).map_err(|e| relockit_core::Error::io(self.layout.textures_dir(), e))?,
+                    &std::path::absolute(self.layout.meshes_dir())
+                        .map_err(|e| relockit_core::Error::io(self.layout.meshes_dir(), e))?,
+                    &std::path::absolute(self.layout.textures_dir())
+                        .map_err(|e| relockit_core::Error::io(self.layout.textures_dir(), e))?,
                     &seq.info.weather,
                     &seq.weather,
                     &self.scene.config.render,
                 );
-                self.worker.load(&dict, &format!("loading the scene for weather {}", seq.info.weather))?;
+                self.worker.load(
+                    &dict,
+                    &format!("loading the scene for weather {}", seq.info.weather),
+                )?;
                 self.load_s += t.elapsed().as_secs_f64();
                 t_loop = Instant::now();
                 loaded = Some(seq.info.weather.clone());
@@ -426,8 +512,10 @@ impl Renderer<'_> {
                 spp: self.scene.config.render.spp,
                 seed: (self.seed(job, "mitsuba") & 0x7fff_ffff) as u32,
                 max_depth_m: self.scene.config.render.max_depth_m,
-                rgb_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.rgb.f32"))).unwrap_or_default(),
-                depth_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.depth.f32"))).unwrap_or_default(),
+                rgb_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.rgb.f32")))
+                    .unwrap_or_default(),
+                depth_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.depth.f32")))
+                    .unwrap_or_default(),
             };
             self.worker.send_render(&req, &self.what(job))?;
             inflight.push_back((*job, req));
@@ -457,7 +545,13 @@ impl Renderer<'_> {
         let depth = read_f32(&req.depth_out, n)?;
         let _ = std::fs::remove_file(&req.rgb_out);
         let _ = std::fs::remove_file(&req.depth_out);
-        let img = crate::postprocess::finish_image(&rgb, &depth, &k, &seq.weather, self.seed(job, "post"));
+        let img = crate::postprocess::finish_image(
+            &rgb,
+            &depth,
+            &k,
+            &seq.weather,
+            self.seed(job, "post"),
+        );
         write_rgb_png(&self.layout.rgb(&seq.info.name, &cam.name, job.frame), &img)?;
         let depth = DepthMap {
             width: k.width,
@@ -484,7 +578,10 @@ fn read_f32(path: &Path, n: usize) -> Result<Vec<f32>> {
             4 * n
         )));
     }
-    Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect())
 }
 
 /// A progress bar with ETA on a terminal; a line per 10 % otherwise.
@@ -525,7 +622,10 @@ impl Progress {
                 if d % step == 0 || d == self.total {
                     let el = self.start.elapsed().as_secs_f64();
                     let eta = el / d as f64 * (self.total - d) as f64;
-                    eprintln!("rendered {d}/{} images ({el:.0} s elapsed, ETA {eta:.0} s)", self.total);
+                    eprintln!(
+                        "rendered {d}/{} images ({el:.0} s elapsed, ETA {eta:.0} s)",
+                        self.total
+                    );
                 }
             }
         }

@@ -42,7 +42,12 @@ pub fn build_rig(scene: &LoadedScene) -> Rig {
             .map(|c| RigCamera {
                 name: c.name.clone(),
                 intrinsics,
-                vehicle_from_cam: camera_mount(Vector3::from(c.position_m), c.yaw_deg, c.pitch_deg, c.roll_deg),
+                vehicle_from_cam: camera_mount(
+                    Vector3::from(c.position_m),
+                    c.yaw_deg,
+                    c.pitch_deg,
+                    c.roll_deg,
+                ),
             })
             .collect(),
     }
@@ -56,17 +61,30 @@ pub fn sequence_name(route: &str, weather: &str) -> String {
 /// Builds the town, the rig and all sequences.
 pub fn build_plan(scene: &LoadedScene, extra_facades: &[image::RgbImage]) -> Result<Plan> {
     let cfg = &scene.config;
-    let markers: Vec<([f64; 3], f64, [f64; 3])> =
-        cfg.markers.iter().map(|m| (m.position_m, m.radius_m, m.radiance)).collect();
+    let markers: Vec<([f64; 3], f64, [f64; 3])> = cfg
+        .markers
+        .iter()
+        .map(|m| (m.position_m, m.radius_m, m.radiance))
+        .collect();
     let town = build_town(&cfg.town, cfg.seed, extra_facades, &markers);
     let rig = build_rig(scene);
     let mut sequences = Vec::new();
     for route in &cfg.routes {
         let path = RoutePath::new(route, &town, cfg.motion.turn_radius_m)?;
         for (weather_name, weather) in &scene.weathers {
-            let seed = stable_hash(&[&cfg.seed.to_le_bytes(), route.name.as_bytes(), weather_name.as_bytes()]);
+            let seed = stable_hash(&[
+                &cfg.seed.to_le_bytes(),
+                route.name.as_bytes(),
+                weather_name.as_bytes(),
+            ]);
             let drive = Drive::sample(&cfg.motion, seed);
-            let poses = drive_poses(&path, &drive, &cfg.motion, cfg.motion.lane_offset_m, cfg.fps);
+            let poses = drive_poses(
+                &path,
+                &drive,
+                &cfg.motion,
+                cfg.motion.lane_offset_m,
+                cfg.fps,
+            );
             sequences.push(SequencePlan {
                 info: SequenceInfo {
                     name: sequence_name(&route.name, weather_name),
@@ -80,5 +98,9 @@ pub fn build_plan(scene: &LoadedScene, extra_facades: &[image::RgbImage]) -> Res
             });
         }
     }
-    Ok(Plan { town, rig, sequences })
+    Ok(Plan {
+        town,
+        rig,
+        sequences,
+    })
 }

@@ -12,7 +12,11 @@ use crate::weather::Weather;
 /// The sRGB transfer function of one linear value in `[0, 1]`.
 pub fn linear_to_srgb(v: f64) -> f64 {
     let v = v.clamp(0.0, 1.0);
-    if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 }
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
 }
 
 /// Applies the weather's atmosphere and precipitation to linear `rgb` (`H*W*3`) with z-depth
@@ -20,10 +24,22 @@ pub fn linear_to_srgb(v: f64) -> f64 {
 ///
 /// Fog (Koschmieder): `L = L0 * exp(-sigma * d) + fog * (1 - exp(-sigma * d))`, `d` the ray length
 /// to the surface; sky pixels take the fog colour. Rain: thin bright streaks; snow: soft flakes.
-pub fn finish_image(rgb: &[f32], depth: &[f32], cam: &PinholeCamera, weather: &Weather, seed: u64) -> RgbImage {
+pub fn finish_image(
+    rgb: &[f32],
+    depth: &[f32],
+    cam: &PinholeCamera,
+    weather: &Weather,
+    seed: u64,
+) -> RgbImage {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut lin: Vec<[f64; 3]> = (0..w * h)
-        .map(|i| [f64::from(rgb[3 * i]), f64::from(rgb[3 * i + 1]), f64::from(rgb[3 * i + 2])])
+        .map(|i| {
+            [
+                f64::from(rgb[3 * i]),
+                f64::from(rgb[3 * i + 1]),
+                f64::from(rgb[3 * i + 2]),
+            ]
+        })
         .collect();
     if weather.fog_density > 0.0 {
         for (i, px) in lin.iter_mut().enumerate() {
@@ -45,7 +61,10 @@ pub fn finish_image(rgb: &[f32], depth: &[f32], cam: &PinholeCamera, weather: &W
         let n = (weather.rain * 500.0 * (w * h) as f64 / 65536.0).round() as usize;
         let slant: f64 = rng.random_range(0.1..0.25);
         for _ in 0..n {
-            let (x0, y0) = (rng.random_range(0.0..w as f64), rng.random_range(-10.0..h as f64));
+            let (x0, y0) = (
+                rng.random_range(0.0..w as f64),
+                rng.random_range(-10.0..h as f64),
+            );
             let len = rng.random_range(6.0..18.0) * scale;
             let alpha = rng.random_range(0.08..0.22);
             let steps = len.ceil() as usize;
@@ -63,11 +82,20 @@ pub fn finish_image(rgb: &[f32], depth: &[f32], cam: &PinholeCamera, weather: &W
     if weather.snowfall > 0.0 {
         let n = (weather.snowfall * 300.0 * (w * h) as f64 / 65536.0).round() as usize;
         for _ in 0..n {
-            let (cx, cy) = (rng.random_range(0.0..w as f64), rng.random_range(0.0..h as f64));
+            let (cx, cy) = (
+                rng.random_range(0.0..w as f64),
+                rng.random_range(0.0..h as f64),
+            );
             let r = rng.random_range(0.6..2.0) * scale;
             let alpha = rng.random_range(0.4..0.85);
-            let (x0, x1) = ((cx - r).floor().max(0.0) as usize, ((cx + r).ceil() as usize).min(w - 1));
-            let (y0, y1) = ((cy - r).floor().max(0.0) as usize, ((cy + r).ceil() as usize).min(h - 1));
+            let (x0, x1) = (
+                (cx - r).floor().max(0.0) as usize,
+                ((cx + r).ceil() as usize).min(w - 1),
+            );
+            let (y0, y1) = (
+                (cy - r).floor().max(0.0) as usize,
+                ((cy + r).ceil() as usize).min(h - 1),
+            );
             for y in y0..=y1 {
                 for x in x0..=x1 {
                     let d = ((x as f64 - cx).powi(2) + (y as f64 - cy).powi(2)).sqrt();
@@ -102,12 +130,24 @@ mod tests {
             ..Weather::default()
         };
         // Sky pixel: pure fog colour; a surface at 100 m: practically fog colour too.
-        let img = finish_image(&[0.0, 0.0, 0.0, 1.0, 1.0, 1.0], &[0.0, 100.0], &cam, &fog, 1);
+        let img = finish_image(
+            &[0.0, 0.0, 0.0, 1.0, 1.0, 1.0],
+            &[0.0, 100.0],
+            &cam,
+            &fog,
+            1,
+        );
         let grey = (linear_to_srgb(0.5) * 255.0).round() as u8;
         assert_eq!(img.get_pixel(0, 0).0, [grey; 3]);
         assert_eq!(img.get_pixel(1, 0).0, [grey; 3]);
         let clear = Weather::default();
-        let img = finish_image(&[0.0, 0.0, 0.0, 1.0, 1.0, 1.0], &[0.0, 100.0], &cam, &clear, 1);
+        let img = finish_image(
+            &[0.0, 0.0, 0.0, 1.0, 1.0, 1.0],
+            &[0.0, 100.0],
+            &cam,
+            &clear,
+            1,
+        );
         assert_eq!(img.get_pixel(1, 0).0, [255; 3]);
     }
 }

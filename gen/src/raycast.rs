@@ -27,7 +27,11 @@ impl Raycaster {
                 triangles: m.triangles.clone(),
             });
         }
-        let vertices = all.positions.iter().map(|p| Vec3::new(p[0], p[1], p[2])).collect();
+        let vertices = all
+            .positions
+            .iter()
+            .map(|p| Vec3::new(p[0], p[1], p[2]))
+            .collect();
         let mesh = ParryMesh::new(vertices, all.triangles)
             .map_err(|e| GenError::Other(format!("cannot build the ray-casting mesh: {e:?}")))?;
         Ok(Raycaster { mesh })
@@ -40,11 +44,18 @@ impl Raycaster {
             Vec3::new(origin.x as f32, origin.y as f32, origin.z as f32),
             Vec3::new(d.x as f32, d.y as f32, d.z as f32),
         );
-        self.mesh.cast_local_ray(&ray, max_dist as f32, true).map(f64::from)
+        self.mesh
+            .cast_local_ray(&ray, max_dist as f32, true)
+            .map(f64::from)
     }
 
     /// z-depth (0 = no hit within `max_depth`) through every pixel centre of `cam` at `world_from_cam`.
-    pub fn depth_image(&self, cam: &PinholeCamera, world_from_cam: &Isometry3<f64>, max_depth: f64) -> Vec<f32> {
+    pub fn depth_image(
+        &self,
+        cam: &PinholeCamera,
+        world_from_cam: &Isometry3<f64>,
+        max_depth: f64,
+    ) -> Vec<f32> {
         let origin = world_from_cam.translation.vector;
         let mut out = Vec::with_capacity((cam.width * cam.height) as usize);
         for v in 0..cam.height {

@@ -14,7 +14,12 @@ use crate::{GenError, Result};
 fn colour_of(group: &crate::town::MeshGroup, plan: &Plan) -> [u8; 3] {
     let m = &group.material;
     let rgb = match &m.texture {
-        Some(t) => plan.town.textures.get(t).map(mean_colour).unwrap_or([0.5; 3]),
+        Some(t) => plan
+            .town
+            .textures
+            .get(t)
+            .map(mean_colour)
+            .unwrap_or([0.5; 3]),
         None => m.rgb,
     };
     rgb.map(|v| (crate::postprocess::linear_to_srgb(v).clamp(0.0, 1.0) * 255.0) as u8)
@@ -47,11 +52,21 @@ pub fn write_recording(
     let tmp = path.with_extension("rrd.partial");
     let rec = viz::create_recording(&tmp, recording_id)?;
     for (name, group) in &plan.town.groups {
-        viz::log_mesh_static(&rec, &viz::scene_entity(name), &group.mesh, colour_of(group, plan))?;
+        viz::log_mesh_static(
+            &rec,
+            &viz::scene_entity(name),
+            &group.mesh,
+            colour_of(group, plan),
+        )?;
     }
     for seq in &plan.sequences {
         let name = &seq.info.name;
-        viz::log_trajectory_static(&rec, &viz::trajectory_entity(name), &seq.poses, [230, 120, 20])?;
+        viz::log_trajectory_static(
+            &rec,
+            &viz::trajectory_entity(name),
+            &seq.poses,
+            [230, 120, 20],
+        )?;
         for cam in &plan.rig.cameras {
             let e = viz::camera_entity(name, &cam.name);
             viz::log_pose_static(&rec, &e, &cam.vehicle_from_cam)?;
@@ -69,14 +84,23 @@ pub fn write_recording(
         for cam in &plan.rig.cameras {
             let e = viz::camera_entity(name, &cam.name);
             let rgb_path = layout.rgb(name, &cam.name, frame);
-            let png = std::fs::read(&rgb_path).map_err(|e| relockit_core::Error::io(&rgb_path, e))?;
+            let png =
+                std::fs::read(&rgb_path).map_err(|e| relockit_core::Error::io(&rgb_path, e))?;
             viz::log_encoded_image(&rec, &format!("{e}/rgb"), png)?;
             let depth_path = layout.depth(name, &cam.name, frame);
-            let bytes = std::fs::read(&depth_path).map_err(|e| relockit_core::Error::io(&depth_path, e))?;
+            let bytes =
+                std::fs::read(&depth_path).map_err(|e| relockit_core::Error::io(&depth_path, e))?;
             let img = image::load_from_memory_with_format(&bytes, ImageFormat::Png)
                 .map_err(|err| GenError::Other(format!("{}: {err}", depth_path.display())))?;
             let depth = img.into_luma16();
-            viz::log_depth(&rec, &format!("{e}/depth"), depth.as_raw(), depth.width(), depth.height(), depth_scale)?;
+            viz::log_depth(
+                &rec,
+                &format!("{e}/depth"),
+                depth.as_raw(),
+                depth.width(),
+                depth.height(),
+                depth_scale,
+            )?;
         }
     }
     viz::finish(rec)?;

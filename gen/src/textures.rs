@@ -56,7 +56,14 @@ fn shade(c: [f64; 3], k: f64) -> [f64; 3] {
     c.map(|v| v * k)
 }
 
-fn fill_rect(img: &mut RgbImage, x0: i64, y0: i64, x1: i64, y1: i64, f: impl Fn(u32, u32) -> Rgb<u8>) {
+fn fill_rect(
+    img: &mut RgbImage,
+    x0: i64,
+    y0: i64,
+    x1: i64,
+    y1: i64,
+    f: impl Fn(u32, u32) -> Rgb<u8>,
+) {
     let (w, h) = (img.width() as i64, img.height() as i64);
     for y in y0.max(0)..y1.min(h) {
         for x in x0.max(0)..x1.min(w) {
@@ -81,7 +88,10 @@ fn noisy(w: u32, h: u32, base: [f64; 3], amp: f64, period: f64, seed: u64) -> Rg
 /// A street segment: u across the road (one tile = full width), v along it (`ROAD_TILE_ALONG_M`).
 /// Solid edge lines, a dashed centre line (3 m dash, 9 m gap), worn asphalt.
 pub fn road(road_width_m: f64, px_per_m: f64, seed: u64) -> RgbImage {
-    let (w, h) = (size(road_width_m, px_per_m), size(ROAD_TILE_ALONG_M, px_per_m));
+    let (w, h) = (
+        size(road_width_m, px_per_m),
+        size(ROAD_TILE_ALONG_M, px_per_m),
+    );
     let mut img = noisy(w, h, [0.23, 0.23, 0.24], 0.45, 6.0 * px_per_m / 10.0, seed);
     let m = |v: f64| (v * px_per_m).round() as i64;
     let line_w = m(0.15).max(1);
@@ -91,14 +101,31 @@ pub fn road(road_width_m: f64, px_per_m: f64, seed: u64) -> RgbImage {
     };
     let edge = m(0.5);
     fill_rect(&mut img, edge, 0, edge + line_w, h as i64, white);
-    fill_rect(&mut img, w as i64 - edge - line_w, 0, w as i64 - edge, h as i64, white);
+    fill_rect(
+        &mut img,
+        w as i64 - edge - line_w,
+        0,
+        w as i64 - edge,
+        h as i64,
+        white,
+    );
     let c = w as i64 / 2;
-    fill_rect(&mut img, c - line_w / 2 - 1, 0, c + line_w / 2 + 1, m(3.0), white);
+    fill_rect(
+        &mut img,
+        c - line_w / 2 - 1,
+        0,
+        c + line_w / 2 + 1,
+        m(3.0),
+        white,
+    );
     // Patches and cracks.
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for _ in 0..4 {
         let (x, y) = (rng.random_range(0..w) as i64, rng.random_range(0..h) as i64);
-        let (pw, ph) = (rng.random_range(m(0.5)..m(2.0)), rng.random_range(m(0.5)..m(3.0)));
+        let (pw, ph) = (
+            rng.random_range(m(0.5)..m(2.0)),
+            rng.random_range(m(0.5)..m(3.0)),
+        );
         let k = rng.random_range(0.7..0.9);
         fill_rect(&mut img, x, y, x + pw, y + ph, |xx, yy| {
             let n = value_noise(xx as f64, yy as f64, 2.0, seed + 9);
@@ -140,7 +167,11 @@ pub fn pavers(px_per_m: f64, seed: u64) -> RgbImage {
         let id = ((xo / cell) * 31 + row * 17) as f64;
         let tone = 0.52 + 0.08 * (value_noise(id, id * 0.7, 1.0, seed) - 0.5);
         let n = value_noise(x as f64, y as f64, 2.0, seed + 1) - 0.5;
-        if joint { px([0.3, 0.3, 0.3]) } else { px(shade([tone, tone * 0.98, tone * 0.95], 1.0 + 0.2 * n)) }
+        if joint {
+            px([0.3, 0.3, 0.3])
+        } else {
+            px(shade([tone, tone * 0.98, tone * 0.95], 1.0 + 0.2 * n))
+        }
     })
 }
 
@@ -158,7 +189,9 @@ pub fn roof(px_per_m: f64, seed: u64) -> RgbImage {
     let mut img = noisy(s, s, [0.36, 0.33, 0.31], 0.35, 10.0, seed);
     let step = (s / 4).max(2);
     for y in (0..s).step_by(step as usize) {
-        fill_rect(&mut img, 0, y as i64, s as i64, y as i64 + 1, |_, _| px([0.22, 0.2, 0.19]));
+        fill_rect(&mut img, 0, y as i64, s as i64, y as i64 + 1, |_, _| {
+            px([0.22, 0.2, 0.19])
+        });
     }
     img
 }
@@ -183,7 +216,10 @@ pub fn leaves(seed: u64) -> RgbImage {
 /// brick with punched windows, plaster with shutters, or glass curtain wall; the ground floor
 /// carries shop signs.
 pub fn facade(style_index: u32, px_per_m: f64, seed: u64) -> RgbImage {
-    let (w, h) = (size(FACADE_TILE_M[0], px_per_m), size(FACADE_TILE_M[1], px_per_m));
+    let (w, h) = (
+        size(FACADE_TILE_M[0], px_per_m),
+        size(FACADE_TILE_M[1], px_per_m),
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let style = style_index % 3;
     let m = |v: f64| (v * px_per_m).round() as i64;
@@ -207,7 +243,11 @@ pub fn facade(style_index: u32, px_per_m: f64, seed: u64) -> RgbImage {
                 let mortar = y as i64 % bh == 0 || xo % bw == 0;
                 let id = (xo / bw * 13 + row * 7) as f64;
                 let k = 0.85 + 0.3 * value_noise(id, id * 1.3, 1.0, seed + 2);
-                if mortar { px([0.7, 0.68, 0.64]) } else { px(shade(wall, k)) }
+                if mortar {
+                    px([0.7, 0.68, 0.64])
+                } else {
+                    px(shade(wall, k))
+                }
             })
         }
         1 => noisy(w, h, wall, 0.25, 20.0, seed + 3),
@@ -221,12 +261,18 @@ pub fn facade(style_index: u32, px_per_m: f64, seed: u64) -> RgbImage {
         let y0 = f * floor_h;
         let ground = f == floors - 1;
         // Floor band.
-        fill_rect(&mut img, 0, y0, w as i64, y0 + m(0.2).max(1), |_, _| px(shade(wall, 0.7)));
+        fill_rect(&mut img, 0, y0, w as i64, y0 + m(0.2).max(1), |_, _| {
+            px(shade(wall, 0.7))
+        });
         for b in 0..bays {
             let x0 = b * bay_w;
             if ground {
                 // Shop window with a sign above: blocky glyphs on a coloured board.
-                let board = [rng.random_range(0.1..0.9), rng.random_range(0.1..0.9), rng.random_range(0.1..0.9)];
+                let board = [
+                    rng.random_range(0.1..0.9),
+                    rng.random_range(0.1..0.9),
+                    rng.random_range(0.1..0.9),
+                ];
                 let (sx0, sx1) = (x0 + m(0.3), x0 + bay_w - m(0.3));
                 let (sy0, sy1) = (y0 + m(0.3), y0 + m(0.9));
                 fill_rect(&mut img, sx0, sy0, sx1, sy1, |_, _| px(board));
@@ -236,39 +282,88 @@ pub fn facade(style_index: u32, px_per_m: f64, seed: u64) -> RgbImage {
                     let bits: u16 = rng.random();
                     for cell in 0..9 {
                         if bits >> cell & 1 == 1 {
-                            let (cx, cy) = (gx + (cell % 3) * glyph / 3, sy0 + m(0.15) + (cell / 3) * glyph / 3);
-                            fill_rect(&mut img, cx, cy, cx + glyph / 3, cy + glyph / 3, |_, _| px(shade(board, 0.25)));
+                            let (cx, cy) = (
+                                gx + (cell % 3) * glyph / 3,
+                                sy0 + m(0.15) + (cell / 3) * glyph / 3,
+                            );
+                            fill_rect(&mut img, cx, cy, cx + glyph / 3, cy + glyph / 3, |_, _| {
+                                px(shade(board, 0.25))
+                            });
                         }
                     }
                     gx += glyph + glyph / 3;
                 }
                 let tint = rng.random_range(0.12..0.3);
-                fill_rect(&mut img, sx0, y0 + m(1.1), sx1, y0 + floor_h - m(0.05), |x, y| {
-                    let refl = value_noise(x as f64, y as f64, 12.0, seed + 11);
-                    px([tint + 0.15 * refl, tint + 0.17 * refl, tint + 0.2 * refl])
-                });
+                fill_rect(
+                    &mut img,
+                    sx0,
+                    y0 + m(1.1),
+                    sx1,
+                    y0 + floor_h - m(0.05),
+                    |x, y| {
+                        let refl = value_noise(x as f64, y as f64, 12.0, seed + 11);
+                        px([tint + 0.15 * refl, tint + 0.17 * refl, tint + 0.2 * refl])
+                    },
+                );
                 continue;
             }
-            let (ww, wh) = if style == 2 { (bay_w - m(0.3), floor_h - m(0.5)) } else { (m(1.4), m(1.7)) };
+            let (ww, wh) = if style == 2 {
+                (bay_w - m(0.3), floor_h - m(0.5))
+            } else {
+                (m(1.4), m(1.7))
+            };
             let wx = x0 + (bay_w - ww) / 2;
             let wy = y0 + (floor_h - wh) / 2 + m(0.2);
             let lit = rng.random_bool(0.3);
             let blind = rng.random_range(0.0..0.7);
-            let glass = if lit { [0.55, 0.5, 0.35] } else { [0.12, 0.15, 0.2] };
-            fill_rect(&mut img, wx - m(0.1), wy - m(0.1), wx + ww + m(0.1), wy + wh + m(0.15), |_, _| px(shade(wall, 0.55)));
+            let glass = if lit {
+                [0.55, 0.5, 0.35]
+            } else {
+                [0.12, 0.15, 0.2]
+            };
+            fill_rect(
+                &mut img,
+                wx - m(0.1),
+                wy - m(0.1),
+                wx + ww + m(0.1),
+                wy + wh + m(0.15),
+                |_, _| px(shade(wall, 0.55)),
+            );
             fill_rect(&mut img, wx, wy, wx + ww, wy + wh, |x, y| {
                 let refl = value_noise(x as f64, y as f64, 10.0, seed + 13);
                 let in_blind = (y as i64 - wy) < (blind * wh as f64) as i64;
                 if in_blind {
                     let slat = (y as i64 - wy) % 3 == 0;
-                    px(if slat { [0.5, 0.48, 0.44] } else { [0.7, 0.68, 0.62] })
+                    px(if slat {
+                        [0.5, 0.48, 0.44]
+                    } else {
+                        [0.7, 0.68, 0.62]
+                    })
                 } else {
-                    px([glass[0] + 0.2 * refl, glass[1] + 0.2 * refl, glass[2] + 0.22 * refl])
+                    px([
+                        glass[0] + 0.2 * refl,
+                        glass[1] + 0.2 * refl,
+                        glass[2] + 0.22 * refl,
+                    ])
                 }
             });
             // Mullion cross.
-            fill_rect(&mut img, wx + ww / 2, wy, wx + ww / 2 + 1, wy + wh, |_, _| px([0.8, 0.8, 0.78]));
-            fill_rect(&mut img, wx, wy + wh / 3, wx + ww, wy + wh / 3 + 1, |_, _| px([0.8, 0.8, 0.78]));
+            fill_rect(
+                &mut img,
+                wx + ww / 2,
+                wy,
+                wx + ww / 2 + 1,
+                wy + wh,
+                |_, _| px([0.8, 0.8, 0.78]),
+            );
+            fill_rect(
+                &mut img,
+                wx,
+                wy + wh / 3,
+                wx + ww,
+                wy + wh / 3 + 1,
+                |_, _| px([0.8, 0.8, 0.78]),
+            );
         }
     }
     img

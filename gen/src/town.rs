@@ -59,7 +59,10 @@ pub struct Town {
 impl Town {
     /// World position of intersection `(i, j)`.
     pub fn intersection(&self, ij: [u32; 2]) -> [f64; 2] {
-        [ij[0] as f64 * self.block_size[0], ij[1] as f64 * self.block_size[1]]
+        [
+            ij[0] as f64 * self.block_size[0],
+            ij[1] as f64 * self.block_size[1],
+        ]
     }
 
     fn group(&mut self, name: &str, material: Material) -> &mut TriMesh {
@@ -105,7 +108,12 @@ const CAR_COLOURS: [[f64; 3]; 6] = [
 
 /// Builds the town from its configuration; `extra_facades` are user textures appended to the
 /// procedural ones.
-pub fn build_town(cfg: &TownConfig, seed: u64, extra_facades: &[RgbImage], markers: &[([f64; 3], f64, [f64; 3])]) -> Town {
+pub fn build_town(
+    cfg: &TownConfig,
+    seed: u64,
+    extra_facades: &[RgbImage],
+    markers: &[([f64; 3], f64, [f64; 3])],
+) -> Town {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a0e_5eed);
     let ppm = cfg.texture_px_per_m;
     let rw = cfg.road_width_m;
@@ -133,7 +141,11 @@ pub fn build_town(cfg: &TownConfig, seed: u64, extra_facades: &[RgbImage], marke
     let mut facades = Vec::new();
     for k in 0..cfg.facade_textures {
         let name = format!("facade_{k}");
-        texture(&mut town, &name, tex::facade(k, ppm, seed + 100 + u64::from(k)));
+        texture(
+            &mut town,
+            &name,
+            tex::facade(k, ppm, seed + 100 + u64::from(k)),
+        );
         facades.push(name);
     }
     for (k, img) in extra_facades.iter().enumerate() {
@@ -189,15 +201,27 @@ pub fn build_town(cfg: &TownConfig, seed: u64, extra_facades: &[RgbImage], marke
                 0.0,
                 BoxUv::uniform(tex::PAVER_TILE_M),
             );
-            town.group("curb", colour([0.55, 0.55, 0.53], Finish::Matte)).append(&curb);
-            town.group("sidewalk", textured("pavers", SurfaceKind::Ground)).append(&top);
-            buildings(&mut town, &mut rng, cfg, &facades, [x0 + sw, y0 + sw], [x1 - sw, y1 - sw]);
+            town.group("curb", colour([0.55, 0.55, 0.53], Finish::Matte))
+                .append(&curb);
+            town.group("sidewalk", textured("pavers", SurfaceKind::Ground))
+                .append(&top);
+            buildings(
+                &mut town,
+                &mut rng,
+                cfg,
+                &facades,
+                [x0 + sw, y0 + sw],
+                [x1 - sw, y1 - sw],
+            );
             furniture(&mut town, &mut rng, cfg, [x0, y0], [x1, y1]);
         }
     }
     parked_cars(&mut town, &mut rng, cfg);
     for (k, (p, r, radiance)) in markers.iter().enumerate() {
-        let m = town.group(&format!("marker_{k}"), colour([0.0; 3], Finish::Emitter(*radiance)));
+        let m = town.group(
+            &format!("marker_{k}"),
+            colour([0.0; 3], Finish::Emitter(*radiance)),
+        );
         push_icosphere(m, *p, [*r; 3], 2);
     }
     town
@@ -218,7 +242,12 @@ fn street(town: &mut Town, a: [f64; 2], b: [f64; 2], rw: f64, crosswalk_len: f64
     let road_mat = textured("road", SurfaceKind::Ground);
     push_quad(
         town.group("road", road_mat),
-        [corner(0.0, -h, 0.0), corner(len, -h, 0.0), corner(len, h, 0.0), corner(0.0, h, 0.0)],
+        [
+            corner(0.0, -h, 0.0),
+            corner(len, -h, 0.0),
+            corner(len, h, 0.0),
+            corner(0.0, h, 0.0),
+        ],
         [[0.0, v(0.0)], [0.0, v(len)], [1.0, v(len)], [1.0, v(0.0)]],
     );
     let cw = tex::CROSSWALK_TILE_M;
@@ -226,14 +255,31 @@ fn street(town: &mut Town, a: [f64; 2], b: [f64; 2], rw: f64, crosswalk_len: f64
         let z = 0.01;
         push_quad(
             town.group("crosswalk", textured("crosswalk", SurfaceKind::Ground)),
-            [corner(s, -h, z), corner(s + crosswalk_len, -h, z), corner(s + crosswalk_len, h, z), corner(s, h, z)],
-            [[0.0, 0.0], [0.0, crosswalk_len / cw], [rw / cw, crosswalk_len / cw], [rw / cw, 0.0]],
+            [
+                corner(s, -h, z),
+                corner(s + crosswalk_len, -h, z),
+                corner(s + crosswalk_len, h, z),
+                corner(s, h, z),
+            ],
+            [
+                [0.0, 0.0],
+                [0.0, crosswalk_len / cw],
+                [rw / cw, crosswalk_len / cw],
+                [rw / cw, 0.0],
+            ],
         );
     }
 }
 
 /// Buildings along the four sides of the block interior `[lo, hi]`, fronts on the sidewalk line.
-fn buildings(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, facades: &[String], lo: [f64; 2], hi: [f64; 2]) {
+fn buildings(
+    town: &mut Town,
+    rng: &mut ChaCha8Rng,
+    cfg: &TownConfig,
+    facades: &[String],
+    lo: [f64; 2],
+    hi: [f64; 2],
+) {
     let d_max = cfg.building_depth_m[1];
     // (start, end, fixed coordinate, along x?, facing sign)
     let sides = [
@@ -250,7 +296,11 @@ fn buildings(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, facades: &
             if end - s - w < w_min {
                 w = end - s;
             }
-            let gap = if rng.random_bool(0.25) { rng.random_range(0.8..2.5f64).min(w - w_min) } else { 0.0 };
+            let gap = if rng.random_bool(0.25) {
+                rng.random_range(0.8..2.5f64).min(w - w_min)
+            } else {
+                0.0
+            };
             let depth = rng.random_range(cfg.building_depth_m[0]..=d_max);
             let floors_min = (cfg.building_height_m[0] / 3.0).ceil().max(1.0) as u32;
             let floors_max = ((cfg.building_height_m[1] / 3.0).floor() as u32).max(floors_min);
@@ -278,8 +328,10 @@ fn buildings(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, facades: &
                     u_offset: rng.random_range(0..4) as f64 * 0.25,
                 },
             );
-            town.group(&facade, textured(&facade, SurfaceKind::Other)).append(&walls);
-            town.group("roof", textured("roof", SurfaceKind::Ground)).append(&roof);
+            town.group(&facade, textured(&facade, SurfaceKind::Other))
+                .append(&walls);
+            town.group("roof", textured("roof", SurfaceKind::Ground))
+                .append(&roof);
             s += w;
         }
     }
@@ -297,12 +349,26 @@ fn furniture(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, lo: [f64; 
         ([hi[0], lo[1]], [0.0, 1.0], [-1.0, 0.0], hi[1] - lo[1]),
     ];
     for (origin, dir, inward, len) in sides {
-        let at = |s: f64, off: f64| [origin[0] + dir[0] * s + inward[0] * off, origin[1] + dir[1] * s + inward[1] * off];
-        let free = |p: [f64; 2], placed: &[[f64; 2]]| placed.iter().all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) > 2.0);
+        let at = |s: f64, off: f64| {
+            [
+                origin[0] + dir[0] * s + inward[0] * off,
+                origin[1] + dir[1] * s + inward[1] * off,
+            ]
+        };
+        let free = |p: [f64; 2], placed: &[[f64; 2]]| {
+            placed
+                .iter()
+                .all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) > 2.0)
+        };
         let yaw = dir[1].atan2(dir[0]);
         let count = |per_100: f64, rng: &mut ChaCha8Rng| {
             let mean = per_100 * len / 100.0;
-            (mean.floor() + if rng.random_bool(mean.fract().clamp(0.0, 1.0)) { 1.0 } else { 0.0 }) as usize
+            (mean.floor()
+                + if rng.random_bool(mean.fract().clamp(0.0, 1.0)) {
+                    1.0
+                } else {
+                    0.0
+                }) as usize
         };
         for _ in 0..count(cfg.lights_per_100m, rng) {
             let p = at(rng.random_range(2.0..len - 2.0), 0.45);
@@ -311,18 +377,46 @@ fn furniture(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, lo: [f64; 
             }
             placed.push(p);
             let (mut sides_m, mut top) = (TriMesh::default(), TriMesh::default());
-            push_box(&mut sides_m, &mut top, p, z0, [0.18, 0.18, 6.2], yaw, BoxUv::uniform(1.0));
+            push_box(
+                &mut sides_m,
+                &mut top,
+                p,
+                z0,
+                [0.18, 0.18, 6.2],
+                yaw,
+                BoxUv::uniform(1.0),
+            );
             // Arm over the road and the lamp head.
             let arm = at_xy(p, inward, -0.8);
-            push_box(&mut sides_m, &mut top, arm, z0 + 6.0, [0.12, 1.6, 0.12], yaw, BoxUv::uniform(1.0));
+            push_box(
+                &mut sides_m,
+                &mut top,
+                arm,
+                z0 + 6.0,
+                [0.12, 1.6, 0.12],
+                yaw,
+                BoxUv::uniform(1.0),
+            );
             let head = at_xy(p, inward, -1.5);
             let mut lamp_sides = TriMesh::default();
             let mut lamp_top = TriMesh::default();
-            push_box(&mut lamp_sides, &mut lamp_top, head, z0 + 5.85, [0.6, 0.35, 0.15], yaw, BoxUv::uniform(1.0));
-            town.group("pole", colour([0.3, 0.31, 0.33], Finish::Glossy(0.3))).append(&sides_m);
-            town.group("pole", colour([0.3, 0.31, 0.33], Finish::Glossy(0.3))).append(&top);
-            town.group("lamp", colour([0.9, 0.88, 0.8], Finish::Matte)).append(&lamp_sides);
-            town.group("lamp", colour([0.9, 0.88, 0.8], Finish::Matte)).append(&lamp_top);
+            push_box(
+                &mut lamp_sides,
+                &mut lamp_top,
+                head,
+                z0 + 5.85,
+                [0.6, 0.35, 0.15],
+                yaw,
+                BoxUv::uniform(1.0),
+            );
+            town.group("pole", colour([0.3, 0.31, 0.33], Finish::Glossy(0.3)))
+                .append(&sides_m);
+            town.group("pole", colour([0.3, 0.31, 0.33], Finish::Glossy(0.3)))
+                .append(&top);
+            town.group("lamp", colour([0.9, 0.88, 0.8], Finish::Matte))
+                .append(&lamp_sides);
+            town.group("lamp", colour([0.9, 0.88, 0.8], Finish::Matte))
+                .append(&lamp_top);
             town.lamps.push([head[0], head[1], z0 + 5.6]);
         }
         for _ in 0..count(cfg.trees_per_100m, rng) {
@@ -333,11 +427,25 @@ fn furniture(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, lo: [f64; 
             placed.push(p);
             let (mut bark, mut _top) = (TriMesh::default(), TriMesh::default());
             let trunk_h = rng.random_range(2.2..3.2);
-            push_box(&mut bark, &mut _top, p, z0, [0.3, 0.3, trunk_h], yaw, BoxUv::uniform(tex::BARK_TILE_M));
-            town.group("trunk", textured("bark", SurfaceKind::Other)).append(&bark);
+            push_box(
+                &mut bark,
+                &mut _top,
+                p,
+                z0,
+                [0.3, 0.3, trunk_h],
+                yaw,
+                BoxUv::uniform(tex::BARK_TILE_M),
+            );
+            town.group("trunk", textured("bark", SurfaceKind::Other))
+                .append(&bark);
             let r = rng.random_range(1.3..2.0);
             let crown = town.group("crown", textured("leaves", SurfaceKind::Other));
-            push_icosphere(crown, [p[0], p[1], z0 + trunk_h + r * 0.8], [r, r, r * 1.2], 1);
+            push_icosphere(
+                crown,
+                [p[0], p[1], z0 + trunk_h + r * 0.8],
+                [r, r, r * 1.2],
+                1,
+            );
         }
         for _ in 0..count(cfg.clutter_per_100m, rng) {
             let p = at(rng.random_range(1.0..len - 1.0), rng.random_range(0.4..1.6));
@@ -347,13 +455,33 @@ fn furniture(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig, lo: [f64; 
             placed.push(p);
             let (mut s, mut t) = (TriMesh::default(), TriMesh::default());
             if rng.random_bool(0.5) {
-                push_box(&mut s, &mut t, p, z0, [0.6, 0.6, 1.0], yaw, BoxUv::uniform(1.0));
-                town.group("bin", colour([0.08, 0.25, 0.12], Finish::Glossy(0.4))).append(&s);
-                town.group("bin", colour([0.08, 0.25, 0.12], Finish::Glossy(0.4))).append(&t);
+                push_box(
+                    &mut s,
+                    &mut t,
+                    p,
+                    z0,
+                    [0.6, 0.6, 1.0],
+                    yaw,
+                    BoxUv::uniform(1.0),
+                );
+                town.group("bin", colour([0.08, 0.25, 0.12], Finish::Glossy(0.4)))
+                    .append(&s);
+                town.group("bin", colour([0.08, 0.25, 0.12], Finish::Glossy(0.4)))
+                    .append(&t);
             } else {
-                push_box(&mut s, &mut t, p, z0, [0.2, 0.2, 0.9], yaw, BoxUv::uniform(1.0));
-                town.group("bollard", colour([0.7, 0.6, 0.1], Finish::Matte)).append(&s);
-                town.group("bollard", colour([0.7, 0.6, 0.1], Finish::Matte)).append(&t);
+                push_box(
+                    &mut s,
+                    &mut t,
+                    p,
+                    z0,
+                    [0.2, 0.2, 0.9],
+                    yaw,
+                    BoxUv::uniform(1.0),
+                );
+                town.group("bollard", colour([0.7, 0.6, 0.1], Finish::Matte))
+                    .append(&s);
+                town.group("bollard", colour([0.7, 0.6, 0.1], Finish::Matte))
+                    .append(&t);
             }
         }
     }
@@ -387,7 +515,8 @@ fn parked_cars(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig) {
         }
         for side in [-1.0, 1.0] {
             let mean = cfg.parked_cars_per_100m * usable / 100.0;
-            let n = mean.floor() as usize + usize::from(rng.random_bool(mean.fract().clamp(0.0, 1.0)));
+            let n =
+                mean.floor() as usize + usize::from(rng.random_bool(mean.fract().clamp(0.0, 1.0)));
             let slots = (usable / 5.5).floor() as usize;
             let mut taken = vec![false; slots];
             for _ in 0..n.min(slots) {
@@ -402,7 +531,12 @@ fn parked_cars(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig) {
                     origin[0] + dir[0] * s + left[0] * side * offset,
                     origin[1] + dir[1] * s + left[1] * side * offset,
                 ];
-                let yaw = dir[1].atan2(dir[0]) + if rng.random_bool(0.5) { 0.0 } else { std::f64::consts::PI };
+                let yaw = dir[1].atan2(dir[0])
+                    + if rng.random_bool(0.5) {
+                        0.0
+                    } else {
+                        std::f64::consts::PI
+                    };
                 let colour_k = rng.random_range(0..CAR_COLOURS.len());
                 car(town, c, yaw, colour_k);
             }
@@ -412,7 +546,15 @@ fn parked_cars(town: &mut Town, rng: &mut ChaCha8Rng, cfg: &TownConfig) {
 
 fn car(town: &mut Town, c: [f64; 2], yaw: f64, colour_k: usize) {
     let (mut s, mut t) = (TriMesh::default(), TriMesh::default());
-    push_box(&mut s, &mut t, c, 0.3, [4.3, 1.8, 0.75], yaw, BoxUv::uniform(1.0));
+    push_box(
+        &mut s,
+        &mut t,
+        c,
+        0.3,
+        [4.3, 1.8, 0.75],
+        yaw,
+        BoxUv::uniform(1.0),
+    );
     let paint = colour(CAR_COLOURS[colour_k], Finish::Glossy(0.08));
     let name = format!("car_paint_{colour_k}");
     town.group(&name, paint.clone()).append(&s);
@@ -420,13 +562,39 @@ fn car(town: &mut Town, c: [f64; 2], yaw: f64, colour_k: usize) {
     let (cos, sin) = (yaw.cos(), yaw.sin());
     let local = |x: f64, y: f64| [c[0] + cos * x - sin * y, c[1] + sin * x + cos * y];
     let (mut gs, mut gt) = (TriMesh::default(), TriMesh::default());
-    push_box(&mut gs, &mut gt, local(-0.2, 0.0), 1.05, [2.3, 1.6, 0.6], yaw, BoxUv::uniform(1.0));
-    town.group("car_glass", colour([0.03, 0.035, 0.04], Finish::Glossy(0.02))).append(&gs);
-    town.group("car_glass", colour([0.03, 0.035, 0.04], Finish::Glossy(0.02))).append(&gt);
+    push_box(
+        &mut gs,
+        &mut gt,
+        local(-0.2, 0.0),
+        1.05,
+        [2.3, 1.6, 0.6],
+        yaw,
+        BoxUv::uniform(1.0),
+    );
+    town.group(
+        "car_glass",
+        colour([0.03, 0.035, 0.04], Finish::Glossy(0.02)),
+    )
+    .append(&gs);
+    town.group(
+        "car_glass",
+        colour([0.03, 0.035, 0.04], Finish::Glossy(0.02)),
+    )
+    .append(&gt);
     let (mut ws, mut wt) = (TriMesh::default(), TriMesh::default());
     for (x, y) in [(1.35, 0.8), (1.35, -0.8), (-1.35, 0.8), (-1.35, -0.8)] {
-        push_box(&mut ws, &mut wt, local(x, y), 0.0, [0.65, 0.3, 0.62], yaw, BoxUv::uniform(1.0));
+        push_box(
+            &mut ws,
+            &mut wt,
+            local(x, y),
+            0.0,
+            [0.65, 0.3, 0.62],
+            yaw,
+            BoxUv::uniform(1.0),
+        );
     }
-    town.group("tire", colour([0.03, 0.03, 0.03], Finish::Matte)).append(&ws);
-    town.group("tire", colour([0.03, 0.03, 0.03], Finish::Matte)).append(&wt);
+    town.group("tire", colour([0.03, 0.03, 0.03], Finish::Matte))
+        .append(&ws);
+    town.group("tire", colour([0.03, 0.03, 0.03], Finish::Matte))
+        .append(&wt);
 }

@@ -14,9 +14,18 @@ use crate::{GenError, Result};
 /// A piece of the route's centre line.
 #[derive(Clone, Debug)]
 enum Piece {
-    Line { a: Vector2<f64>, dir: Vector2<f64>, len: f64 },
+    Line {
+        a: Vector2<f64>,
+        dir: Vector2<f64>,
+        len: f64,
+    },
     /// Arc around `center` with radius `r`, from angle `start` turning by `sweep` (signed).
-    Arc { center: Vector2<f64>, r: f64, start: f64, sweep: f64 },
+    Arc {
+        center: Vector2<f64>,
+        r: f64,
+        start: f64,
+        sweep: f64,
+    },
 }
 
 impl Piece {
@@ -31,7 +40,12 @@ impl Piece {
     fn eval(&self, s: f64) -> (Vector2<f64>, f64) {
         match self {
             Piece::Line { a, dir, .. } => (a + dir * s, dir.y.atan2(dir.x)),
-            Piece::Arc { center, r, start, sweep } => {
+            Piece::Arc {
+                center,
+                r,
+                start,
+                sweep,
+            } => {
                 let ang = start + sweep.signum() * s / r;
                 let p = center + Vector2::new(ang.cos(), ang.sin()) * *r;
                 (p, ang + sweep.signum() * std::f64::consts::FRAC_PI_2)
@@ -51,7 +65,11 @@ pub struct RoutePath {
 impl RoutePath {
     /// Builds the path through the route's intersections; corners are rounded with `radius`.
     pub fn new(route: &RouteConfig, town: &Town, radius: f64) -> Result<RoutePath> {
-        let pts: Vec<Vector2<f64>> = route.waypoints.iter().map(|w| Vector2::from(town.intersection(*w))).collect();
+        let pts: Vec<Vector2<f64>> = route
+            .waypoints
+            .iter()
+            .map(|w| Vector2::from(town.intersection(*w)))
+            .collect();
         let mut pieces = Vec::new();
         let mut cursor = pts[0];
         for k in 1..pts.len() {
@@ -76,7 +94,11 @@ impl RoutePath {
             match end {
                 None => {
                     let len = (pts[k] - cursor).norm();
-                    pieces.push(Piece::Line { a: cursor, dir: dir_in, len });
+                    pieces.push(Piece::Line {
+                        a: cursor,
+                        dir: dir_in,
+                        len,
+                    });
                     cursor = pts[k];
                 }
                 Some((dir_out, turn)) => {
@@ -88,18 +110,31 @@ impl RoutePath {
                             route.name, route.waypoints[k]
                         )));
                     }
-                    pieces.push(Piece::Line { a: cursor, dir: dir_in, len });
+                    pieces.push(Piece::Line {
+                        a: cursor,
+                        dir: dir_in,
+                        len,
+                    });
                     // Left turn (turn > 0): the centre is to the left of the incoming direction.
                     let left = Vector2::new(-dir_in.y, dir_in.x);
                     let center = t_in + left * turn * radius;
                     let start = (t_in - center).y.atan2((t_in - center).x);
-                    pieces.push(Piece::Arc { center, r: radius, start, sweep: turn * std::f64::consts::FRAC_PI_2 });
+                    pieces.push(Piece::Arc {
+                        center,
+                        r: radius,
+                        start,
+                        sweep: turn * std::f64::consts::FRAC_PI_2,
+                    });
                     cursor = pts[k] + dir_out * radius;
                 }
             }
         }
         let total: f64 = pieces.iter().map(Piece::len).sum();
-        let length = if route.length_m > 0.0 { route.length_m } else { total - route.start_m };
+        let length = if route.length_m > 0.0 {
+            route.length_m
+        } else {
+            total - route.start_m
+        };
         if route.start_m + length > total + 1e-9 || length <= 0.0 {
             return Err(GenError::Other(format!(
                 "route {:?}: start_m + length_m = {:.1} m exceeds the waypoint path ({total:.1} m)",
@@ -107,7 +142,11 @@ impl RoutePath {
                 route.start_m + length
             )));
         }
-        Ok(RoutePath { pieces, start: route.start_m, length })
+        Ok(RoutePath {
+            pieces,
+            start: route.start_m,
+            length,
+        })
     }
 
     /// Route length in metres.
@@ -142,15 +181,30 @@ impl Drive {
     /// Draws a drive from `motion`'s ranges with `seed`.
     pub fn sample(motion: &MotionConfig, seed: u64) -> Drive {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut range = |r: [f64; 2]| if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] };
+        let mut range = |r: [f64; 2]| {
+            if r[1] > r[0] {
+                rng.random_range(r[0]..=r[1])
+            } else {
+                r[0]
+            }
+        };
         let speed = range(motion.speed_mps);
         let lateral = range(motion.lateral_offset_m);
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51de);
         let wander_phase = rng.random_range(0.0..std::f64::consts::TAU);
         let jitter = [(); 4].map(|_| {
-            (rng.random_range(0.25..1.6), rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.6..1.0))
+            (
+                rng.random_range(0.25..1.6),
+                rng.random_range(0.0..std::f64::consts::TAU),
+                rng.random_range(0.6..1.0),
+            )
         });
-        Drive { speed, lateral, wander_phase, jitter }
+        Drive {
+            speed,
+            lateral,
+            wander_phase,
+            jitter,
+        }
     }
 }
 
@@ -158,7 +212,13 @@ impl Drive {
 ///
 /// The vehicle keeps to the right lane (`lane_offset` right of the centre line) plus the drive's
 /// lateral offset and a slow wander; roll and pitch are sums of two sinusoids each.
-pub fn drive_poses(path: &RoutePath, drive: &Drive, motion: &MotionConfig, lane_offset: f64, fps: f64) -> Vec<Pose> {
+pub fn drive_poses(
+    path: &RoutePath,
+    drive: &Drive,
+    motion: &MotionConfig,
+    lane_offset: f64,
+    fps: f64,
+) -> Vec<Pose> {
     let step = drive.speed / fps;
     let n = (path.length() / step).floor() as usize + 1;
     let amp = motion.roll_pitch_jitter_deg.to_radians();

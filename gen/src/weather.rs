@@ -96,7 +96,10 @@ impl Weather {
 
     /// Direction the sunlight travels (world frame, pointing down from the sun).
     pub fn sun_direction(&self) -> [f64; 3] {
-        let (el, az) = (self.sun_elevation_deg.to_radians(), self.sun_azimuth_deg.to_radians());
+        let (el, az) = (
+            self.sun_elevation_deg.to_radians(),
+            self.sun_azimuth_deg.to_radians(),
+        );
         [-el.cos() * az.cos(), -el.cos() * az.sin(), -el.sin()]
     }
 
@@ -117,7 +120,12 @@ pub fn load_weather(dir: &Path, name: &str) -> Result<Weather> {
         let mut known: Vec<String> = std::fs::read_dir(&wdir)
             .map(|rd| {
                 rd.flatten()
-                    .filter_map(|e| e.file_name().to_str()?.strip_suffix(".toml").map(str::to_string))
+                    .filter_map(|e| {
+                        e.file_name()
+                            .to_str()?
+                            .strip_suffix(".toml")
+                            .map(str::to_string)
+                    })
                     .collect()
             })
             .unwrap_or_default();
@@ -125,9 +133,14 @@ pub fn load_weather(dir: &Path, name: &str) -> Result<Weather> {
         return Err(GenError::Other(format!(
             "unknown weather {name:?}: {} does not exist (known: {})",
             path.display(),
-            if known.is_empty() { "none".to_string() } else { known.join(", ") }
+            if known.is_empty() {
+                "none".to_string()
+            } else {
+                known.join(", ")
+            }
         )));
     }
-    let text = std::fs::read_to_string(&path).map_err(|e| GenError::Other(format!("{}: {e}", path.display())))?;
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| GenError::Other(format!("{}: {e}", path.display())))?;
     toml::from_str(&text).map_err(|e| GenError::Other(format!("{}: {e}", path.display())))
 }

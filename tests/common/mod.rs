@@ -104,7 +104,11 @@ pub fn dataset_files(root: &Path) -> BTreeMap<String, Vec<u8>> {
         for entry in std::fs::read_dir(dir).expect("read_dir") {
             let entry = entry.expect("entry");
             let p = entry.path();
-            let rel = p.strip_prefix(root).expect("prefix").to_string_lossy().into_owned();
+            let rel = p
+                .strip_prefix(root)
+                .expect("prefix")
+                .to_string_lossy()
+                .into_owned();
             if p.is_dir() {
                 if rel != "logs" {
                     walk(root, &p, out);
@@ -124,15 +128,28 @@ pub fn assert_same_tree(a: &Path, b: &Path) {
     let (fa, fb) = (dataset_files(a), dataset_files(b));
     let ka: Vec<_> = fa.keys().collect();
     let kb: Vec<_> = fb.keys().collect();
-    assert_eq!(ka, kb, "different file lists in {} and {}", a.display(), b.display());
+    assert_eq!(
+        ka,
+        kb,
+        "different file lists in {} and {}",
+        a.display(),
+        b.display()
+    );
     for (k, v) in &fa {
-        assert!(v == &fb[k], "{k} differs between {} and {}", a.display(), b.display());
+        assert!(
+            v == &fb[k],
+            "{k} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
     }
 }
 
 /// The rerun CLI: `RELOCKIT_RERUN`, else `rerun` on the PATH.
 pub fn rerun_cli() -> PathBuf {
-    std::env::var_os("RELOCKIT_RERUN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("rerun"))
+    std::env::var_os("RELOCKIT_RERUN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("rerun"))
 }
 
 /// Runs `rerun rrd verify FILE` with its config folders in a temporary place.

@@ -33,7 +33,9 @@ pub fn cache_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
         return PathBuf::from(d).join("relockit");
     }
-    let home = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(std::env::temp_dir);
+    let home = std::env::var_os("HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(std::env::temp_dir);
     home.join(".cache").join("relockit")
 }
 
@@ -44,16 +46,32 @@ pub fn setup(progress: &dyn Fn(&str)) -> Result<PythonSetup> {
         None => ensure_venv(&cache_dir(), progress)?,
     };
     let (variant, reason, env) = pick_variant();
-    Ok(PythonSetup { python, variant, reason, env })
+    Ok(PythonSetup {
+        python,
+        variant,
+        reason,
+        env,
+    })
 }
 
 fn run(cmd: &mut Command, what: &str) -> Result<()> {
-    let out = cmd
-        .output()
-        .map_err(|e| GenError::Worker(format!("{what}: cannot start {:?}: {e}", cmd.get_program())))?;
+    let out = cmd.output().map_err(|e| {
+        GenError::Worker(format!("{what}: cannot start {:?}: {e}", cmd.get_program()))
+    })?;
     if !out.status.success() {
-        let tail: String = String::from_utf8_lossy(&out.stderr).lines().rev().take(15).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n");
-        return Err(GenError::Worker(format!("{what} failed ({}):\n{tail}", out.status)));
+        let tail: String = String::from_utf8_lossy(&out.stderr)
+            .lines()
+            .rev()
+            .take(15)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect::<Vec<_>>()
+            .join("\n");
+        return Err(GenError::Worker(format!(
+            "{what} failed ({}):\n{tail}",
+            out.status
+        )));
     }
     Ok(())
 }
@@ -68,10 +86,13 @@ fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
     if marker.is_file() && python.is_file() {
         return Ok(python);
     }
-    std::fs::create_dir_all(cache).map_err(|e| GenError::Worker(format!("{}: {e}", cache.display())))?;
+    std::fs::create_dir_all(cache)
+        .map_err(|e| GenError::Worker(format!("{}: {e}", cache.display())))?;
     let lock_path = cache.join("setup.lock");
-    let lock = std::fs::File::create(&lock_path).map_err(|e| GenError::Worker(format!("{}: {e}", lock_path.display())))?;
-    lock.lock().map_err(|e| GenError::Worker(format!("{}: cannot lock: {e}", lock_path.display())))?;
+    let lock = std::fs::File::create(&lock_path)
+        .map_err(|e| GenError::Worker(format!("{}: {e}", lock_path.display())))?;
+    lock.lock()
+        .map_err(|e| GenError::Worker(format!("{}: cannot lock: {e}", lock_path.display())))?;
     if marker.is_file() && python.is_file() {
         return Ok(python);
     }
@@ -83,24 +104,41 @@ fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
     let base = std::env::var("RELOCKIT_BASE_PYTHON").unwrap_or_else(|_| "python3".into());
     run(
         Command::new(&base).args(["-m", "venv"]).arg(&dir),
-        &format!("creating a venv with {base} (install python3 and python3-venv, or set RELOCKIT_PYTHON)"),
+        &format!(
+            "creating a venv with {base} (install python3 and python3-venv, or set RELOCKIT_PYTHON)"
+        ),
     )?;
     run(
-        Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args([
-            format!("mitsuba=={MITSUBA_VERSION}"),
-            format!("drjit=={DRJIT_VERSION}"),
-            NUMPY_SPEC.to_string(),
-        ]),
+        Command::new(&python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+            ])
+            .args([
+                format!("mitsuba=={MITSUBA_VERSION}"),
+                format!("drjit=={DRJIT_VERSION}"),
+                NUMPY_SPEC.to_string(),
+            ]),
         "pip install mitsuba",
     )?;
-    std::fs::write(&marker, b"ok\n").map_err(|e| GenError::Worker(format!("{}: {e}", marker.display())))?;
+    std::fs::write(&marker, b"ok\n")
+        .map_err(|e| GenError::Worker(format!("{}: {e}", marker.display())))?;
     Ok(python)
 }
 
 /// Major version from a `libLLVM` file name: `libLLVM-19.so`, `libLLVM.so.19.1`, `libLLVM-19.1.7.so`.
 fn llvm_major(name: &str) -> Option<u32> {
     let rest = name.strip_prefix("libLLVM")?;
-    let digits = |s: &str| s.chars().take_while(char::is_ascii_digit).collect::<String>().parse().ok();
+    let digits = |s: &str| {
+        s.chars()
+            .take_while(char::is_ascii_digit)
+            .collect::<String>()
+            .parse()
+            .ok()
+    };
     if let Some(r) = rest.strip_prefix('-') {
         return digits(r);
     }
@@ -109,20 +147,39 @@ fn llvm_major(name: &str) -> Option<u32> {
 
 /// The newest libLLVM on this machine, with its major version.
 pub fn find_libllvm() -> Option<(u32, PathBuf)> {
-    let mut dirs: Vec<PathBuf> = ["/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib", "/opt/homebrew/opt/llvm/lib"]
-        .iter()
-        .map(PathBuf::from)
-        .collect();
+    let mut dirs: Vec<PathBuf> = [
+        "/usr/lib/x86_64-linux-gnu",
+        "/usr/lib/aarch64-linux-gnu",
+        "/usr/lib64",
+        "/usr/lib",
+        "/usr/local/lib",
+        "/opt/homebrew/opt/llvm/lib",
+    ]
+    .iter()
+    .map(PathBuf::from)
+    .collect();
     if let Ok(rd) = std::fs::read_dir("/usr/lib") {
-        dirs.extend(rd.flatten().map(|e| e.path()).filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("llvm-"))).map(|p| p.join("lib")));
+        dirs.extend(
+            rd.flatten()
+                .map(|e| e.path())
+                .filter(|p| {
+                    p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("llvm-"))
+                })
+                .map(|p| p.join("lib")),
+        );
     }
     let mut best: Option<(u32, PathBuf)> = None;
     for dir in dirs {
-        let Ok(rd) = std::fs::read_dir(&dir) else { continue };
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            continue;
+        };
         let mut entries: Vec<_> = rd.flatten().map(|e| e.path()).collect();
         entries.sort();
         for p in entries {
-            let Some(major) = p.file_name().and_then(|n| llvm_major(&n.to_string_lossy())) else { continue };
+            let Some(major) = p.file_name().and_then(|n| llvm_major(&n.to_string_lossy())) else {
+                continue;
+            };
             if best.as_ref().is_none_or(|(b, _)| major > *b) {
                 best = Some((major, p));
             }
@@ -143,7 +200,11 @@ fn pick_variant() -> (String, String, Vec<(String, String)>) {
         return (v, "set by RELOCKIT_MITSUBA_VARIANT".into(), env);
     }
     if let Ok(p) = std::env::var("DRJIT_LIBLLVM_PATH") {
-        return ("llvm_ad_rgb".into(), format!("DRJIT_LIBLLVM_PATH={p}"), Vec::new());
+        return (
+            "llvm_ad_rgb".into(),
+            format!("DRJIT_LIBLLVM_PATH={p}"),
+            Vec::new(),
+        );
     }
     match find_libllvm() {
         Some((major, path)) if major >= 19 => (

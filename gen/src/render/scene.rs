@@ -31,7 +31,11 @@ pub fn mitsuba_to_world(world_from_cam: &Pose) -> [f64; 16] {
 
 /// The file name of texture `name` as seen in `weather` (weather variants for ground surfaces).
 pub fn texture_file(name: &str, weather_name: &str, changed: bool) -> String {
-    if changed { format!("{name}__{weather_name}.png") } else { format!("{name}.png") }
+    if changed {
+        format!("{name}__{weather_name}.png")
+    } else {
+        format!("{name}.png")
+    }
 }
 
 fn rgb(v: [f64; 3]) -> Value {
@@ -76,7 +80,10 @@ pub fn scene_dict(
 ) -> Value {
     let mut scene = serde_json::Map::new();
     scene.insert("type".into(), json!("scene"));
-    scene.insert("integrator".into(), json!({"type": "path", "max_depth": render.max_bounces + 1}));
+    scene.insert(
+        "integrator".into(),
+        json!({"type": "path", "max_depth": render.max_bounces + 1}),
+    );
     let identity: Vec<f64> = mitsuba_to_world(&Pose::identity()).to_vec();
     scene.insert(
         "sensor".into(),
@@ -104,10 +111,16 @@ pub fn scene_dict(
             json!({"type": "directional", "direction": weather.sun_direction(), "irradiance": rgb(weather.sun_irradiance)}),
         );
     }
-    scene.insert("sky".into(), json!({"type": "constant", "radiance": rgb(weather.sky_radiance)}));
+    scene.insert(
+        "sky".into(),
+        json!({"type": "constant", "radiance": rgb(weather.sky_radiance)}),
+    );
     if weather.has_street_lights() {
         for (k, p) in town.lamps.iter().enumerate() {
-            scene.insert(format!("lamp_{k}"), json!({"type": "point", "position": p, "intensity": rgb(weather.street_lights)}));
+            scene.insert(
+                format!("lamp_{k}"),
+                json!({"type": "point", "position": p, "intensity": rgb(weather.street_lights)}),
+            );
         }
     }
     for (name, group) in &town.groups {

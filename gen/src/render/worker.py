@@ -17,7 +17,8 @@
 # The film must use the box filter: a sample then lands in its own pixel only, so the parallel
 # accumulation is order-independent and the same seed gives the same image (a wider filter splats
 # into neighbours from other threads, and float sums then depend on scheduling).
-# Depth is an exact pass: one ray through each pixel centre, z = t * <ray dir, optical axis>.
+# Depth is an exact pass: one ray through each pixel centre, z = <hit point - camera centre, optical
+# axis> (Mitsuba starts camera rays on the near-clip plane, so the hit distance t is not usable).
 import json
 import os
 import sys
@@ -64,15 +65,16 @@ def main():
     def depth_pass(max_depth):
         sensor = scene.sensors()[0]
         to_world = params["sensor.to_world"]
-        fwd = to_world @ mi.ScalarVector3f(0.0, 0.0, 1.0) if scalar else None
         if scalar:
+            fwd = to_world @ mi.ScalarVector3f(0.0, 0.0, 1.0)
+            origin = to_world @ mi.ScalarPoint3f(0.0, 0.0, 0.0)
             out = np.zeros((height, width), dtype=np.float32)
             for v in range(height):
                 for u in range(width):
                     ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((u + 0.5) / width, (v + 0.5) / height), mi.Point2f(0.5, 0.5))
                     si = scene.ray_intersect(ray)
                     if si.is_valid():
-                        z = si.t * dr.dot(ray.d, fwd)
+                        z = dr.dot(si.p - origin, fwd)
                         if z < max_depth:
                             out[v, u] = z
             return out
@@ -82,7 +84,8 @@ def main():
         ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(u / width, v / height), mi.Point2f(0.5, 0.5))
         si = scene.ray_intersect(ray)
         fwd = mi.Transform4f(to_world) @ mi.Vector3f(0.0, 0.0, 1.0)
-        z = si.t * dr.dot(ray.d, fwd)
+        origin = mi.Transform4f(to_world) @ mi.Point3f(0.0, 0.0, 0.0)
+        z = dr.dot(si.p - origin, fwd)
         z = dr.select(si.is_valid() & (z < max_depth), z, 0.0)
         return np.array(z, dtype=np.float32).reshape(height, width)
 

@@ -47,7 +47,8 @@ fn script_path() -> Result<PathBuf> {
     let hash = crate::stable_hash(&[SCRIPT.as_bytes()]);
     let path = cache_dir().join(format!("worker-{hash:016x}.py"));
     if !path.is_file() {
-        relockit_core::atomic::write_bytes(&path, SCRIPT.as_bytes()).map_err(|e| GenError::Worker(e.to_string()))?;
+        relockit_core::atomic::write_bytes(&path, SCRIPT.as_bytes())
+            .map_err(|e| GenError::Worker(e.to_string()))?;
     }
     Ok(path)
 }
@@ -63,7 +64,8 @@ impl Worker {
     /// Starts the worker; its stderr goes to `log_path` (appended).
     pub fn start(setup: &PythonSetup, log_path: &Path) -> Result<Worker> {
         let script = script_path()?;
-        relockit_core::atomic::create_parent(log_path).map_err(|e| GenError::Worker(e.to_string()))?;
+        relockit_core::atomic::create_parent(log_path)
+            .map_err(|e| GenError::Worker(e.to_string()))?;
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -71,15 +73,19 @@ impl Worker {
             .map_err(|e| GenError::Worker(format!("{}: {e}", log_path.display())))?;
         let mut cmd = Command::new(&setup.python);
         cmd.arg("-u").arg(&script).arg(&setup.variant);
-        cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::from(log));
+        cmd.stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::from(log));
         for (k, v) in &setup.env {
             cmd.env(k, v);
         }
-        let mut child = cmd
-            .spawn()
-            .map_err(|e| GenError::Worker(format!("cannot start {}: {e}", setup.python.display())))?;
+        let mut child = cmd.spawn().map_err(|e| {
+            GenError::Worker(format!("cannot start {}: {e}", setup.python.display()))
+        })?;
         let (Some(stdin), Some(stdout)) = (child.stdin.take(), child.stdout.take()) else {
-            return Err(GenError::Worker("the worker's pipes could not be opened".into()));
+            return Err(GenError::Worker(
+                "the worker's pipes could not be opened".into(),
+            ));
         };
         let mut w = Worker {
             child,
@@ -93,7 +99,13 @@ impl Worker {
             },
         };
         let ready = w.recv("starting")?;
-        let s = |k: &str| ready.get(k).and_then(Value::as_str).unwrap_or("").to_string();
+        let s = |k: &str| {
+            ready
+                .get(k)
+                .and_then(Value::as_str)
+                .unwrap_or("")
+                .to_string()
+        };
         w.info = WorkerInfo {
             mitsuba: s("mitsuba"),
             drjit: s("drjit"),
@@ -104,14 +116,23 @@ impl Worker {
 
     fn send(&mut self, msg: &Value, what: &str) -> Result<()> {
         let line = format!("{msg}\n");
-        if self.stdin.write_all(line.as_bytes()).and_then(|_| self.stdin.flush()).is_err() {
+        if self
+            .stdin
+            .write_all(line.as_bytes())
+            .and_then(|_| self.stdin.flush())
+            .is_err()
+        {
             return Err(self.died(what));
         }
         Ok(())
     }
 
     fn died(&mut self, what: &str) -> GenError {
-        let status = self.child.wait().map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
+        let status = self
+            .child
+            .wait()
+            .map(|s| s.to_string())
+            .unwrap_or_else(|e| e.to_string());
         GenError::Worker(format!(
             "the Mitsuba worker died while {what} ({status}); re-run the same command to resume. Last lines of {}:\n{}",
             self.log_path.display(),
@@ -126,12 +147,20 @@ impl Worker {
             Ok(0) | Err(_) => return Err(self.died(what)),
             Ok(_) => {}
         }
-        let v: Value = serde_json::from_str(line.trim())
-            .map_err(|e| GenError::Worker(format!("unreadable reply from the worker while {what}: {e}: {line:?}")))?;
+        let v: Value = serde_json::from_str(line.trim()).map_err(|e| {
+            GenError::Worker(format!(
+                "unreadable reply from the worker while {what}: {e}: {line:?}"
+            ))
+        })?;
         if v.get("ok").and_then(Value::as_bool) != Some(true) {
-            let err = v.get("error").and_then(Value::as_str).unwrap_or("unknown error");
+            let err = v
+                .get("error")
+                .and_then(Value::as_str)
+                .unwrap_or("unknown error");
             let trace = v.get("trace").and_then(Value::as_str).unwrap_or("");
-            return Err(GenError::Worker(format!("Mitsuba failed while {what}: {err}\n{trace}")));
+            return Err(GenError::Worker(format!(
+                "Mitsuba failed while {what}: {err}\n{trace}"
+            )));
         }
         Ok(v)
     }
