@@ -242,3 +242,101 @@ pub fn drive_poses(
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{MotionConfig, TownConfig};
+    use crate::town::build_town;
+
+    fn town() -> Town {
+        build_town(&TownConfig::default(), 1, &[], &[])
+    }
+
+    fn route(waypoints: Vec<[u32; 2]>) -> RouteConfig {
+        RouteConfig {
+            name: "r".into(),
+            split: "train".into(),
+            waypoints,
+            start_m: 0.0,
+            length_m: 0.0,
+        }
+    }
+
+    #[test]
+    fn path_length_accounts_for_the_rounded_corner() {
+        let t = town();
+        let (bx, by) = (t.block_size[0], t.block_size[1]);
+        let r = 9.0;
+        let path = RoutePath::new(&route(vec![[0, 0], [1, 0], [1, 1]]), &t, r).expect("path");
+        // Two straights shortened by r each, plus a quarter circle.
+        let expect = bx + by - 2.0 * r + std::f64::consts::FRAC_PI_2 * r;
+        assert!(
+            (path.length() - expect).abs() < 1e-9,
+            "{} vs {expect}",
+            path.length()
+        );
+        let (end, heading) = path.eval(path.length());
+        assert!((end - Vector2::new(bx, by)).norm() < 1e-9);
+        assert!(
+            (heading - std::f64::consts::FRAC_PI_2).abs() < 1e-9,
+            "left turn ends heading +y"
+        );
+    }
+
+    #[test]
+    fn drive_keeps_speed_lane_and_small_jitter() {
+        let t = town();
+        let motion = MotionConfig::default();
+        let path =
+            RoutePath::new(&route(vec![[0, 0], [2, 0]]), &t, motion.turn_radius_m).expect("path");
+        let drive = Drive::sample(&motion, 42);
+        let fps = 10.0;
+        let poses = drive_poses(&path, &drive, &motion, motion.lane_offset_m, fps);
+        assert!(poses.len() > 50);
+        let max_jitter = motion.roll_pitch_jitter_deg.to_radians() * 1.0001;
+        let (mut saw_roll, mut saw_pitch) = (false, false);
+        for w in poses.windows(2) {
+            let step = (w[1].translation.vector - w[0].translation.vector).norm();
+            assert!(
+                (step - drive.speed / fps).abs() < 0.01,
+                "step {step} at speed {}",
+                drive.speed
+            );
+        }
+        for p in &poses {
+            // Driving along +x on the street y = 0: the right lane is at negative y.
+            let y = p.translation.vector.y;
+            let lateral = -(y) - motion.lane_offset_m;
+            assert!(
+                (lateral - drive.lateral).abs() <= motion.wander_m + 1e-9,
+                "lateral {lateral}"
+            );
+            let (roll, pitch, yaw) = p.rotation.euler_angles();
+            assert!(yaw.abs() < 1e-9 && roll.abs() <= max_jitter && pitch.abs() <= max_jitter);
+            saw_roll |= roll.abs() > 0.1 * max_jitter;
+            saw_pitch |= pitch.abs() > 0.1 * max_jitter;
+        }
+        assert!(
+            saw_roll && saw_pitch,
+            "the drive must not be perfectly level"
+        );
+    }
+
+    #[test]
+    fn u_turns_and_short_streets_are_rejected() {
+        let t = town();
+        let e = RoutePath::new(&route(vec![[0, 0], [1, 0], [0, 0]]), &t, 9.0)
+            .expect_err("u-turn")
+            .to_string();
+        assert!(e.contains("turns back"), "{e}");
+        let mut r = route(vec![[0, 0], [1, 0]]);
+        r.length_m = 1000.0;
+        assert!(
+            RoutePath::new(&r, &t, 9.0)
+                .expect_err("too long")
+                .to_string()
+                .contains("exceeds")
+        );
+    }
+}
