@@ -115,6 +115,8 @@ pub struct MotionConfig {
     pub roll_pitch_jitter_deg: f64,
     /// Radius of the rounded corners at turns, metres.
     pub turn_radius_m: f64,
+    /// At most this many frames per sequence (0 = drive the whole route).
+    pub max_frames: usize,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -241,6 +243,7 @@ impl Default for MotionConfig {
             wander_m: 0.15,
             roll_pitch_jitter_deg: 0.6,
             turn_radius_m: 9.0,
+            max_frames: 0,
         }
     }
 }
@@ -328,7 +331,7 @@ impl SceneConfig {
         }
         for (i, size) in t.block_size_m.iter().enumerate() {
             let inner = size - t.road_width_m - 2.0 * t.sidewalk_width_m;
-            if !(inner >= 2.0 * t.building_depth_m[1]) {
+            if inner.is_nan() || inner < 2.0 * t.building_depth_m[1] {
                 return bad(format!(
                     "town.block_size_m[{i}] = {size} leaves {inner:.1} m inside the sidewalks, less than two building depths ({} m)",
                     2.0 * t.building_depth_m[1]
@@ -450,7 +453,10 @@ impl SceneConfig {
             }
         }
         for mk in &self.markers {
-            if !(mk.radius_m > 0.0) || mk.position_m.iter().any(|v| !v.is_finite()) {
+            if mk.radius_m.is_nan()
+                || mk.radius_m <= 0.0
+                || mk.position_m.iter().any(|v| !v.is_finite())
+            {
                 return bad("markers need a positive radius_m and a finite position_m".into());
             }
         }

@@ -238,16 +238,16 @@ pub fn generate(
             "{}-{}-shard-{}-of-{}",
             scene.config.name, scene.config.seed, opts.shard.index, opts.shard.count
         );
-        crate::recording::write_recording(
-            &layout,
-            &plan,
-            manifest.depth_scale,
-            manifest.fps,
-            shard_items,
-            scene.config.recording.image_every,
-            &rec_id,
-            &recording_path,
-        )?;
+        crate::recording::write_recording(&crate::recording::RecordingJob {
+            layout: &layout,
+            plan: &plan,
+            depth_scale: manifest.depth_scale,
+            fps: manifest.fps,
+            frames: shard_items,
+            image_every: scene.config.recording.image_every,
+            recording_id: &rec_id,
+            path: &recording_path,
+        })?;
         Some(recording_path)
     } else {
         None
@@ -519,11 +519,11 @@ impl Renderer<'_> {
             };
             self.worker.send_render(&req, &self.what(job))?;
             inflight.push_back((*job, req));
-            if inflight.len() >= 2 {
-                if let Some((j, r)) = inflight.pop_front() {
-                    self.finish_job(&j, &r)?;
-                    progress.inc();
-                }
+            if inflight.len() >= 2
+                && let Some((j, r)) = inflight.pop_front()
+            {
+                self.finish_job(&j, &r)?;
+                progress.inc();
             }
         }
         while let Some((j, r)) = inflight.pop_front() {
@@ -619,7 +619,7 @@ impl Progress {
             Some(b) => b.inc(1),
             None => {
                 let step = (self.total / 10).max(1);
-                if d % step == 0 || d == self.total {
+                if d.is_multiple_of(step) || d == self.total {
                     let el = self.start.elapsed().as_secs_f64();
                     let eta = el / d as f64 * (self.total - d) as f64;
                     eprintln!(

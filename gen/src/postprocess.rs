@@ -50,8 +50,8 @@ pub fn finish_image(
             } else {
                 0.0
             };
-            for c in 0..3 {
-                px[c] = px[c] * t + weather.fog_color[c] * (1.0 - t);
+            for (c, fog) in px.iter_mut().zip(weather.fog_color) {
+                *c = *c * t + fog * (1.0 - t);
             }
         }
     }

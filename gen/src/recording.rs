@@ -29,25 +29,40 @@ fn colour_of(group: &crate::town::MeshGroup, plan: &Plan) -> [u8; 3] {
 fn mean_colour(img: &image::RgbImage) -> [f64; 3] {
     let mut s = [0.0; 3];
     for p in img.pixels() {
-        for c in 0..3 {
-            s[c] += (f64::from(p.0[c]) / 255.0).powi(2);
+        for (acc, v) in s.iter_mut().zip(p.0) {
+            *acc += (f64::from(v) / 255.0).powi(2);
         }
     }
     let n = (img.width() * img.height()).max(1) as f64;
     s.map(|v| v / n)
 }
 
-/// Writes the recording of `frames` (`(sequence index, frame)`) to `path`.
-pub fn write_recording(
-    layout: &Layout,
-    plan: &Plan,
-    depth_scale: f64,
-    fps: f64,
-    frames: &[(usize, usize)],
-    image_every: usize,
-    recording_id: &str,
-    path: &Path,
-) -> Result<()> {
+/// What to record and where.
+pub struct RecordingJob<'a> {
+    pub layout: &'a Layout,
+    pub plan: &'a Plan,
+    pub depth_scale: f64,
+    pub fps: f64,
+    /// `(sequence index, frame)` to record.
+    pub frames: &'a [(usize, usize)],
+    /// Log images of every n-th frame (0 = none).
+    pub image_every: usize,
+    pub recording_id: &'a str,
+    pub path: &'a Path,
+}
+
+/// Writes the recording of `job.frames` to `job.path`.
+pub fn write_recording(job: &RecordingJob) -> Result<()> {
+    let RecordingJob {
+        layout,
+        plan,
+        depth_scale,
+        fps,
+        frames,
+        image_every,
+        recording_id,
+        path,
+    } = *job;
     // Written beside the target and renamed when complete: a killed run leaves no broken recording.
     let tmp = path.with_extension("rrd.partial");
     let rec = viz::create_recording(&tmp, recording_id)?;

@@ -220,7 +220,10 @@ pub fn drive_poses(
     fps: f64,
 ) -> Vec<Pose> {
     let step = drive.speed / fps;
-    let n = (path.length() / step).floor() as usize + 1;
+    let mut n = (path.length() / step).floor() as usize + 1;
+    if motion.max_frames > 0 {
+        n = n.min(motion.max_frames);
+    }
     let amp = motion.roll_pitch_jitter_deg.to_radians();
     let wave = |t: f64, a: (f64, f64, f64), b: (f64, f64, f64)| {
         let tau = std::f64::consts::TAU;

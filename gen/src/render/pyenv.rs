@@ -192,10 +192,10 @@ pub fn find_libllvm() -> Option<(u32, PathBuf)> {
 fn pick_variant() -> (String, String, Vec<(String, String)>) {
     if let Ok(v) = std::env::var("RELOCKIT_MITSUBA_VARIANT") {
         let mut env = Vec::new();
-        if v.starts_with("llvm") {
-            if let Some((_, p)) = find_libllvm() {
-                env.push(("DRJIT_LIBLLVM_PATH".into(), p.display().to_string()));
-            }
+        if v.starts_with("llvm")
+            && let Some((_, p)) = find_libllvm()
+        {
+            env.push(("DRJIT_LIBLLVM_PATH".into(), p.display().to_string()));
         }
         return (v, "set by RELOCKIT_MITSUBA_VARIANT".into(), env);
     }

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The whole test suite, on a new machine too: installs what is missing, then runs cargo test.
+#
+# - Debian's libllvm19 (Mitsuba's fast llvm_ad_rgb variant; without it relockit falls back to
+#   scalar_rgb) and python3-venv, when run as root on Debian/Ubuntu and they are missing.
+# - The rerun CLI (PyPI rerun-sdk==0.36.3, the SDK version relockit links) in a venv under the
+#   cache folder, for `rerun rrd verify` in the tests.
+# - relockit creates its own Mitsuba venv on first use (same cache folder).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+RERUN_VERSION=0.36.3
+CACHE="${RELOCKIT_CACHE_DIR:-${XDG_CACHE_HOME:-$HOME/.cache}/relockit}"
+
+have_llvm19() {
+  ls /usr/lib/x86_64-linux-gnu/libLLVM-19.so* /usr/lib/x86_64-linux-gnu/libLLVM.so.19* \
+     /usr/lib/aarch64-linux-gnu/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1
+}
+have_venv() { python3 -c 'import venv, ensurepip' >/dev/null 2>&1; }
+
+need=()
+have_llvm19 || need+=(libllvm19)
+have_venv || need+=(python3-venv)
+if [ ${#need[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "installing ${need[*]}"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+  else
+    echo "warning: missing ${need[*]} (install them for the fast Mitsuba variant); continuing" >&2
+  fi
+fi
+
+RERUN_VENV="$CACHE/rerun-sdk-$RERUN_VERSION"
+if [ ! -x "$RERUN_VENV/bin/rerun" ]; then
+  echo "installing the rerun CLI (rerun-sdk==$RERUN_VERSION) into $RERUN_VENV"
+  rm -rf "$RERUN_VENV"
+  python3 -m venv "$RERUN_VENV"
+  "$RERUN_VENV/bin/pip" install --quiet --disable-pip-version-check "rerun-sdk==$RERUN_VERSION"
+fi
+export RELOCKIT_RERUN="$RERUN_VENV/bin/rerun"
+
+cargo test --workspace "$@"
