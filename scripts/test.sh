@@ -13,8 +13,11 @@ RERUN_VERSION=0.36.3
 CACHE="${RELOCKIT_CACHE_DIR:-${XDG_CACHE_HOME:-$HOME/.cache}/relockit}"
 
 have_llvm19() {
-  ls /usr/lib/x86_64-linux-gnu/libLLVM-19.so* /usr/lib/x86_64-linux-gnu/libLLVM.so.19* \
-     /usr/lib/aarch64-linux-gnu/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1
+  local f
+  for f in /usr/lib/*-linux-gnu/libLLVM-19.so* /usr/lib/*-linux-gnu/libLLVM.so.19* /usr/lib/llvm-19/lib/libLLVM*.so*; do
+    [ -e "$f" ] && return 0
+  done
+  return 1
 }
 have_venv() { python3 -c 'import venv, ensurepip' >/dev/null 2>&1; }
 
