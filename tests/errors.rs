@@ -8,7 +8,10 @@ use std::os::unix::fs::PermissionsExt;
 #[test]
 fn worker_crash_is_a_clear_error_and_writes_no_image() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let scene = common::write_scene(dir.path(), &common::tiny_scene("weathers = [\"clear_noon\"]", 32, 32, 2, 1.0));
+    let scene = common::write_scene(
+        dir.path(),
+        &common::tiny_scene("weathers = [\"clear_noon\"]", 32, 32, 2, 1.0),
+    );
     // A stand-in interpreter that starts like the worker, then dies when asked to load the scene.
     let fake = dir.path().join("fake-python");
     std::fs::write(
@@ -32,8 +35,14 @@ fn worker_crash_is_a_clear_error_and_writes_no_image() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("worker died while loading the scene"), "{err}");
     assert!(err.contains("re-run the same command"), "{err}");
-    assert!(err.contains("segfault in the renderer"), "the worker log tail is shown: {err}");
-    let rgb = common::dataset_files(&out_dir).keys().filter(|k| k.contains("/rgb/")).count();
+    assert!(
+        err.contains("segfault in the renderer"),
+        "the worker log tail is shown: {err}"
+    );
+    let rgb = common::dataset_files(&out_dir)
+        .keys()
+        .filter(|k| k.contains("/rgb/"))
+        .count();
     assert_eq!(rgb, 0);
 }
 
@@ -48,11 +57,18 @@ fn missing_and_mistyped_scene_files_are_named() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/no/such/scene.toml"));
 
-    let body = common::tiny_scene("weathers = [\"clear_noon\"]", 32, 32, 2, 1.0).replace("spp = 2", "sp = 2");
+    let body = common::tiny_scene("weathers = [\"clear_noon\"]", 32, 32, 2, 1.0)
+        .replace("spp = 2", "sp = 2");
     let scene = common::write_scene(dir.path(), &body);
     let out = common::generate(&scene, &dir.path().join("o"), &[]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("scene.toml") && err.contains("unknown field `sp`"), "{err}");
-    assert!(!dir.path().join("o").join("benchmark.json").exists(), "nothing written for a bad scene");
+    assert!(
+        err.contains("scene.toml") && err.contains("unknown field `sp`"),
+        "{err}"
+    );
+    assert!(
+        !dir.path().join("o").join("benchmark.json").exists(),
+        "nothing written for a bad scene"
+    );
 }

@@ -9,6 +9,12 @@
 //! <root>/sequences/<seq>/poses.txt              TUM, world_from_vehicle, one line per frame
 //! <root>/sequences/<seq>/<cam>/rgb/NNNNNN.png   8-bit sRGB
 //! <root>/sequences/<seq>/<cam>/depth/NNNNNN.png 16-bit z-depth, value = metres * depth_scale
+//! <root>/sequences/<seq>/odometry.txt           TUM, odom_from_vehicle (simulated drifting VO)
+//! <root>/sequences/<seq>/lidar/<l>/NNNNNN.ply   lidar scans in the lidar frame (x y z intensity ring)
+//! <root>/sequences/<seq>/lidar/<l>/timestamps.txt  `index timestamp_s` per scan
+//! <root>/sequences/<seq>/lidar/<l>/poses_gt.txt    ground-truth world_from_vehicle per scan (TUM)
+//! <root>/pairs/<split>.csv                      relocalization pairs (`relockit_core::pairs`)
+//! <root>/ground_truth/<split>.csv               the poses of a withheld split
 //! <root>/recording.rrd                          Rerun recording (recording-shard-I-of-N.rrd per shard)
 //! ```
 
@@ -42,6 +48,55 @@ pub struct Manifest {
     pub sequences: Vec<SequenceInfo>,
     /// Split name (`train`, `val`, `test`) to the sequences recorded in it.
     pub splits: BTreeMap<String, Vec<String>>,
+    /// The lidars of the rig; scans in `sequences/<seq>/lidar/<name>/`.
+    #[serde(default)]
+    pub lidars: Vec<LidarInfo>,
+    /// The drift model of `sequences/<seq>/odometry.txt`.
+    #[serde(default)]
+    pub odometry: Option<OdometryInfo>,
+    /// The weather of the reference sequences of the relocalization pairs.
+    #[serde(default)]
+    pub reference_weather: String,
+    /// Relocalization pairs per split.
+    #[serde(default)]
+    pub pairs: BTreeMap<String, PairStats>,
+}
+
+/// A lidar as stored in the manifest.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct LidarInfo {
+    pub name: String,
+    /// `pushbroom` (2D) or `spinning` (3D).
+    pub kind: String,
+    pub rate_hz: f64,
+    pub max_range_m: f64,
+    pub range_noise_m: f64,
+    /// Beams per scan line (push-broom) or rings (spinning).
+    pub beams: u32,
+    #[serde(with = "crate::pose::serde_pose")]
+    pub vehicle_from_lidar: crate::pose::Pose,
+}
+
+/// The simulated odometry's noise.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct OdometryInfo {
+    /// `odom_from_vehicle`, TUM, one line per frame, starting at identity.
+    pub file: String,
+    pub translation_noise: f64,
+    pub rotation_noise_deg_per_m: f64,
+}
+
+/// What a split's pairs file holds.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PairStats {
+    pub file: String,
+    pub count: usize,
+    /// Poses withheld (in `ground_truth/<split>.csv`, not in `file`).
+    pub withheld: bool,
+    pub mean_distance_m: f64,
+    pub median_distance_m: f64,
+    pub mean_rotation_deg: f64,
+    pub median_rotation_deg: f64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -120,6 +175,30 @@ impl Layout {
     }
     pub fn poses(&self, seq: &str) -> PathBuf {
         self.sequence_dir(seq).join("poses.txt")
+    }
+    pub fn odometry(&self, seq: &str) -> PathBuf {
+        self.sequence_dir(seq).join("odometry.txt")
+    }
+    pub fn lidar_dir(&self, seq: &str, lidar: &str) -> PathBuf {
+        self.sequence_dir(seq).join("lidar").join(lidar)
+    }
+    /// Scan `index` of a lidar, PLY in the lidar frame.
+    pub fn lidar_scan(&self, seq: &str, lidar: &str, index: usize) -> PathBuf {
+        self.lidar_dir(seq, lidar).join(format!("{index:06}.ply"))
+    }
+    /// `index timestamp` per scan.
+    pub fn lidar_timestamps(&self, seq: &str, lidar: &str) -> PathBuf {
+        self.lidar_dir(seq, lidar).join("timestamps.txt")
+    }
+    /// Ground-truth `world_from_vehicle` at each scan time (TUM); alignment must not use it.
+    pub fn lidar_gt_poses(&self, seq: &str, lidar: &str) -> PathBuf {
+        self.lidar_dir(seq, lidar).join("poses_gt.txt")
+    }
+    pub fn pairs(&self, split: &str) -> PathBuf {
+        self.root.join("pairs").join(format!("{split}.csv"))
+    }
+    pub fn withheld_truth(&self, split: &str) -> PathBuf {
+        self.root.join("ground_truth").join(format!("{split}.csv"))
     }
     pub fn rgb_dir(&self, seq: &str, cam: &str) -> PathBuf {
         self.sequence_dir(seq).join(cam).join("rgb")

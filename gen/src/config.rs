@@ -29,6 +29,10 @@ pub struct SceneConfig {
     #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub weather_defs: std::collections::BTreeMap<String, Weather>,
     pub routes: Vec<RouteConfig>,
+    /// The lidars of the rig (default: a push-broom 2D scanner and a 32-ring spinning one).
+    pub lidars: Vec<crate::lidar::LidarConfig>,
+    pub odometry: crate::odometry::OdometryConfig,
+    pub pairs: crate::pairs::PairsConfig,
     /// Small emissive spheres at known world points (for checking the camera model).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub markers: Vec<MarkerConfig>,
@@ -171,6 +175,12 @@ impl Default for SceneConfig {
             weathers: vec!["clear_noon".into()],
             weather_defs: Default::default(),
             routes: Vec::new(),
+            lidars: vec![
+                crate::lidar::LidarConfig::default_pushbroom(),
+                crate::lidar::LidarConfig::default_spinning(),
+            ],
+            odometry: Default::default(),
+            pairs: Default::default(),
             markers: Vec::new(),
         }
     }
@@ -266,6 +276,15 @@ pub struct LoadedScene {
 }
 
 impl SceneConfig {
+    /// The weather of the reference sequences: `pairs.reference_weather`, else the first weather.
+    pub fn reference_weather(&self) -> &str {
+        if self.pairs.reference_weather.is_empty() {
+            self.weathers.first().map_or("", String::as_str)
+        } else {
+            &self.pairs.reference_weather
+        }
+    }
+
     /// Parses TOML; errors name `path`.
     pub fn from_toml(path: &Path, text: &str) -> Result<SceneConfig> {
         toml::from_str(text).map_err(|e| GenError::Scene {
@@ -451,6 +470,31 @@ impl SceneConfig {
                     route.name
                 ));
             }
+        }
+        let mut lidar_names = std::collections::BTreeSet::new();
+        for l in &self.lidars {
+            l.validate().map_err(|msg| GenError::Scene {
+                path: path.to_path_buf(),
+                msg,
+            })?;
+            if !lidar_names.insert(l.name.as_str()) {
+                return bad(format!("lidar name {:?} is used twice", l.name));
+            }
+        }
+        self.odometry.validate().map_err(|msg| GenError::Scene {
+            path: path.to_path_buf(),
+            msg,
+        })?;
+        if !self.pairs.reference_weather.is_empty()
+            && !self.weathers.contains(&self.pairs.reference_weather)
+        {
+            return bad(format!(
+                "pairs.reference_weather {:?} is not one of the weathers {:?}",
+                self.pairs.reference_weather, self.weathers
+            ));
+        }
+        if self.pairs.query_every == 0 {
+            return bad("pairs.query_every must be at least 1".into());
         }
         for mk in &self.markers {
             if mk.radius_m.is_nan()

@@ -7,13 +7,17 @@
 //! → `relockit_core::dataset` files → `recording` (Rerun).
 
 pub mod config;
+pub mod lidar;
 pub mod mesh;
+pub mod odometry;
+pub mod pairs;
 pub mod pipeline;
 pub mod plan;
 pub mod postprocess;
 pub mod raycast;
 pub mod recording;
 pub mod render;
+pub mod sensors;
 pub mod textures;
 pub mod town;
 pub mod trajectory;
@@ -49,4 +53,11 @@ pub fn stable_hash(parts: &[&[u8]]) -> u64 {
         }
     }
     h
+}
+
+/// A standard normal sample (Box-Muller) from `rng`.
+pub fn standard_normal(rng: &mut impl rand::Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }

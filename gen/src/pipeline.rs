@@ -93,6 +93,7 @@ pub struct Summary {
     pub total_s: f64,
     pub peak_rss_mib: f64,
     pub worker_peak_rss_mib: f64,
+    pub lidar: crate::sensors::LidarStats,
 }
 
 impl Summary {
@@ -162,9 +163,11 @@ pub fn generate(
     ));
     let logs = out.join("logs");
     let mut worker = Worker::start(&setup, &logs.join("worker.log"))?;
-    let manifest = build_manifest(&scene, &plan, &worker.info);
+    let (pairs, pair_stats) = crate::sensors::pairs_and_stats(&scene, &plan);
+    let manifest = build_manifest(&scene, &plan, &worker.info, pair_stats);
     check_existing(&layout, &manifest)?;
     write_static(&layout, &scene, &plan, &manifest)?;
+    crate::sensors::write_sensor_files(&layout, &scene, &plan, &pairs)?;
 
     // The shard's items and the images still missing.
     let items: Vec<(usize, usize)> = plan
@@ -203,6 +206,7 @@ pub fn generate(
     if let Some(m) = opts.max_images {
         jobs.truncate(m);
     }
+    let lidar = simulate_lidars_of_shard(&layout, &scene, &plan, shard_items, opts.progress, say)?;
     let images_in_shard = shard_items.len() * n_cams;
     say(&format!(
         "{} images in this shard: {} to render, {} already done",
@@ -266,6 +270,7 @@ pub fn generate(
         total_s: t_start.elapsed().as_secs_f64(),
         peak_rss_mib: peak_rss_mib(),
         worker_peak_rss_mib: worker_peak,
+        lidar,
     };
     let timing = logs.join(format!(
         "timing-shard-{}-of-{}.json",
@@ -290,6 +295,7 @@ fn build_manifest(
     scene: &LoadedScene,
     plan: &Plan,
     info: &crate::render::worker::WorkerInfo,
+    pairs: BTreeMap<String, relockit_core::dataset::PairStats>,
 ) -> Manifest {
     let cfg = &scene.config;
     let mut splits: BTreeMap<String, Vec<String>> = BTreeMap::new();
@@ -336,6 +342,10 @@ fn build_manifest(
         rig: RigInfo(plan.rig.clone()),
         sequences: plan.sequences.iter().map(|s| s.info.clone()).collect(),
         splits,
+        lidars: crate::sensors::lidar_infos(scene),
+        odometry: Some(crate::sensors::odometry_info(scene)),
+        reference_weather: cfg.reference_weather().to_string(),
+        pairs,
     }
 }
 
@@ -565,6 +575,46 @@ impl Renderer<'_> {
         )?;
         Ok(())
     }
+}
+
+/// Lidar scans of the shard's frames, with a progress line per 10 %.
+fn simulate_lidars_of_shard(
+    layout: &Layout,
+    scene: &LoadedScene,
+    plan: &Plan,
+    items: &[(usize, usize)],
+    progress: bool,
+    say: &dyn Fn(&str),
+) -> Result<crate::sensors::LidarStats> {
+    let start = Instant::now();
+    let reflectivity = |group: &str| {
+        plan.town.groups.get(group).map_or(0.5, |g| {
+            let a = crate::town::material_albedo(&g.material, &plan.town);
+            ((a[0] + a[1] + a[2]) / 3.0).clamp(0.02, 1.0) as f32
+        })
+    };
+    let on_scan = |done: usize, total: usize| {
+        let step = (total / 10).max(1);
+        if progress && (done.is_multiple_of(step) || done == total) {
+            let el = start.elapsed().as_secs_f64();
+            eprintln!(
+                "lidar: {done}/{total} scans ({el:.0} s elapsed, ETA {:.0} s)",
+                el / done as f64 * (total - done) as f64
+            );
+        }
+    };
+    let stats =
+        crate::sensors::simulate_lidars(layout, scene, plan, items, &reflectivity, &on_scan)?;
+    if stats.scans > 0 {
+        say(&format!(
+            "lidar: {} scans, {} rays in {:.1} s ({:.2} M rays/s)",
+            stats.scans,
+            stats.rays,
+            stats.seconds,
+            stats.rays_per_second() / 1e6
+        ));
+    }
+    Ok(stats)
 }
 
 /// Reads `n` little-endian f32 values the worker wrote.

@@ -19,6 +19,21 @@ pub struct SequencePlan {
     pub weather: Weather,
     /// `world_from_vehicle` per frame.
     pub poses: Vec<Pose>,
+    /// The continuous trajectory (for sensors faster than the cameras).
+    pub path: RoutePath,
+    pub drive: Drive,
+}
+
+impl SequencePlan {
+    /// `world_from_vehicle` at `t` seconds from the start.
+    pub fn pose_at(&self, motion: &crate::config::MotionConfig, t: f64) -> Pose {
+        crate::trajectory::drive_pose_at(&self.path, &self.drive, motion, motion.lane_offset_m, t)
+    }
+
+    /// Duration from the first to the last frame, seconds.
+    pub fn duration(&self, fps: f64) -> f64 {
+        self.poses.len().saturating_sub(1) as f64 / fps
+    }
 }
 
 /// Everything to render.
@@ -95,6 +110,8 @@ pub fn build_plan(scene: &LoadedScene, extra_facades: &[image::RgbImage]) -> Res
                 },
                 weather: weather.clone(),
                 poses,
+                path: path.clone(),
+                drive,
             });
         }
     }

@@ -3,8 +3,8 @@
 
 use nalgebra::{Isometry3, Point2, Vector3};
 use parry3d::math::Vec3;
-use parry3d::query::{Ray, RayCast};
-use parry3d::shape::TriMesh as ParryMesh;
+use parry3d::query::{PointQuery, Ray, RayCast};
+use parry3d::shape::{CompositeShapeRef, TriMesh as ParryMesh};
 use relockit_core::PinholeCamera;
 use relockit_core::ply::TriMesh;
 
@@ -13,13 +13,24 @@ use crate::{GenError, Result};
 /// The scene geometry, ready for ray queries.
 pub struct Raycaster {
     mesh: ParryMesh,
+    /// Lidar reflectivity (0..1) of every triangle.
+    reflectivity: Vec<f32>,
 }
 
 impl Raycaster {
-    /// Merges `meshes` (world frame) into one BVH.
+    /// Merges `meshes` (world frame) into one BVH, every triangle with reflectivity 1.
     pub fn new<'a>(meshes: impl IntoIterator<Item = &'a TriMesh>) -> Result<Raycaster> {
+        Self::with_reflectivity(meshes.into_iter().map(|m| (m, 1.0)))
+    }
+
+    /// Merges `(mesh, reflectivity)` pairs into one BVH.
+    pub fn with_reflectivity<'a>(
+        meshes: impl IntoIterator<Item = (&'a TriMesh, f32)>,
+    ) -> Result<Raycaster> {
         let mut all = TriMesh::default();
-        for m in meshes {
+        let mut reflectivity = Vec::new();
+        for (m, r) in meshes {
+            reflectivity.extend(std::iter::repeat_n(r, m.triangles.len()));
             all.append(&TriMesh {
                 positions: m.positions.clone(),
                 normals: Vec::new(),
@@ -34,7 +45,40 @@ impl Raycaster {
             .collect();
         let mesh = ParryMesh::new(vertices, all.triangles)
             .map_err(|e| GenError::Other(format!("cannot build the ray-casting mesh: {e:?}")))?;
-        Ok(Raycaster { mesh })
+        Ok(Raycaster { mesh, reflectivity })
+    }
+
+    /// Like [`Raycaster::cast`], also returning the unit surface normal and the reflectivity.
+    pub fn cast_with_normal(
+        &self,
+        origin: &Vector3<f64>,
+        dir: &Vector3<f64>,
+        max_dist: f64,
+    ) -> Option<(f64, Vector3<f64>, f64)> {
+        let d = dir.normalize();
+        let ray = Ray::new(
+            Vec3::new(origin.x as f32, origin.y as f32, origin.z as f32),
+            Vec3::new(d.x as f32, d.y as f32, d.z as f32),
+        );
+        let (tri, hit) = CompositeShapeRef(&self.mesh).cast_local_ray_and_get_normal(
+            &ray,
+            max_dist as f32,
+            true,
+        )?;
+        let n = Vector3::new(
+            f64::from(hit.normal.x),
+            f64::from(hit.normal.y),
+            f64::from(hit.normal.z),
+        );
+        let r = self.reflectivity.get(tri as usize).copied().unwrap_or(1.0);
+        Some((f64::from(hit.time_of_impact), n, f64::from(r)))
+    }
+
+    /// Distance from `p` to the nearest surface point.
+    pub fn distance_to_surface(&self, p: &Vector3<f64>) -> f64 {
+        let q = Vec3::new(p.x as f32, p.y as f32, p.z as f32);
+        let proj = self.mesh.project_local_point(q, false);
+        f64::from((proj.point - q).length())
     }
 
     /// Distance along the unit direction `dir` from `origin` to the first hit within `max_dist`.

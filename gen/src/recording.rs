@@ -12,29 +12,8 @@ use crate::plan::Plan;
 use crate::{GenError, Result};
 
 fn colour_of(group: &crate::town::MeshGroup, plan: &Plan) -> [u8; 3] {
-    let m = &group.material;
-    let rgb = match &m.texture {
-        Some(t) => plan
-            .town
-            .textures
-            .get(t)
-            .map(mean_colour)
-            .unwrap_or([0.5; 3]),
-        None => m.rgb,
-    };
-    rgb.map(|v| (crate::postprocess::linear_to_srgb(v).clamp(0.0, 1.0) * 255.0) as u8)
-}
-
-/// Mean linear colour of an sRGB texture (approximated by squaring).
-fn mean_colour(img: &image::RgbImage) -> [f64; 3] {
-    let mut s = [0.0; 3];
-    for p in img.pixels() {
-        for (acc, v) in s.iter_mut().zip(p.0) {
-            *acc += (f64::from(v) / 255.0).powi(2);
-        }
-    }
-    let n = (img.width() * img.height()).max(1) as f64;
-    s.map(|v| v / n)
+    crate::town::material_albedo(&group.material, &plan.town)
+        .map(|v| (crate::postprocess::linear_to_srgb(v).clamp(0.0, 1.0) * 255.0) as u8)
 }
 
 /// What to record and where.

@@ -78,6 +78,23 @@ impl Town {
     }
 }
 
+/// Mean linear albedo of a material (texture mean, sRGB decoded by squaring).
+pub fn material_albedo(m: &Material, town: &Town) -> [f64; 3] {
+    match &m.texture {
+        Some(t) => town.textures.get(t).map_or([0.5; 3], |img| {
+            let mut s = [0.0; 3];
+            for p in img.pixels() {
+                for (acc, v) in s.iter_mut().zip(p.0) {
+                    *acc += (f64::from(v) / 255.0).powi(2);
+                }
+            }
+            let n = f64::from((img.width() * img.height()).max(1));
+            s.map(|v| v / n)
+        }),
+        None => m.rgb,
+    }
+}
+
 fn textured(name: &str, kind: SurfaceKind) -> Material {
     Material {
         texture: Some(name.to_string()),

@@ -208,10 +208,46 @@ impl Drive {
     }
 }
 
-/// `world_from_vehicle` for every frame of a drive along `path` at `fps`.
+/// Number of frames of a drive along `path` at `fps` (capped by `motion.max_frames`).
+pub fn drive_frames(path: &RoutePath, drive: &Drive, motion: &MotionConfig, fps: f64) -> usize {
+    let n = (path.length() / (drive.speed / fps)).floor() as usize + 1;
+    if motion.max_frames > 0 {
+        n.min(motion.max_frames)
+    } else {
+        n
+    }
+}
+
+/// `world_from_vehicle` at time `t` (seconds from the start) of a drive along `path`.
 ///
 /// The vehicle keeps to the right lane (`lane_offset` right of the centre line) plus the drive's
-/// lateral offset and a slow wander; roll and pitch are sums of two sinusoids each.
+/// lateral offset and a slow wander; roll and pitch are sums of two sinusoids each. Continuous in
+/// `t`, so sensors faster than the cameras (lidar) get exact poses too.
+pub fn drive_pose_at(
+    path: &RoutePath,
+    drive: &Drive,
+    motion: &MotionConfig,
+    lane_offset: f64,
+    t: f64,
+) -> Pose {
+    let amp = motion.roll_pitch_jitter_deg.to_radians();
+    let wave = |a: (f64, f64, f64), b: (f64, f64, f64)| {
+        let tau = std::f64::consts::TAU;
+        amp * (0.6 * a.2 * (tau * a.0 * t + a.1).sin() + 0.4 * b.2 * (tau * b.0 * t + b.1).sin())
+    };
+    let s = (t * drive.speed).clamp(0.0, path.length());
+    let (c, heading) = path.eval(s);
+    let wander = motion.wander_m * (s / 23.0 + drive.wander_phase).sin();
+    let offset = lane_offset + drive.lateral + wander;
+    let right = Vector2::new(heading.sin(), -heading.cos());
+    let p = c + right * offset;
+    let roll = wave(drive.jitter[0], drive.jitter[1]);
+    let pitch = wave(drive.jitter[2], drive.jitter[3]);
+    let z = 0.01 * (t * 3.1 + drive.wander_phase).sin();
+    from_translation_ypr(Vector3::new(p.x, p.y, z), heading, pitch, roll)
+}
+
+/// `world_from_vehicle` for every frame of a drive along `path` at `fps`.
 pub fn drive_poses(
     path: &RoutePath,
     drive: &Drive,
@@ -219,30 +255,8 @@ pub fn drive_poses(
     lane_offset: f64,
     fps: f64,
 ) -> Vec<Pose> {
-    let step = drive.speed / fps;
-    let mut n = (path.length() / step).floor() as usize + 1;
-    if motion.max_frames > 0 {
-        n = n.min(motion.max_frames);
-    }
-    let amp = motion.roll_pitch_jitter_deg.to_radians();
-    let wave = |t: f64, a: (f64, f64, f64), b: (f64, f64, f64)| {
-        let tau = std::f64::consts::TAU;
-        amp * (0.6 * a.2 * (tau * a.0 * t + a.1).sin() + 0.4 * b.2 * (tau * b.0 * t + b.1).sin())
-    };
-    (0..n)
-        .map(|k| {
-            let t = k as f64 / fps;
-            let s = (k as f64 * step).min(path.length());
-            let (c, heading) = path.eval(s);
-            let wander = motion.wander_m * (s / 23.0 + drive.wander_phase).sin();
-            let offset = lane_offset + drive.lateral + wander;
-            let right = Vector2::new(heading.sin(), -heading.cos());
-            let p = c + right * offset;
-            let roll = wave(t, drive.jitter[0], drive.jitter[1]);
-            let pitch = wave(t, drive.jitter[2], drive.jitter[3]);
-            let z = 0.01 * (t * 3.1 + drive.wander_phase).sin();
-            from_translation_ypr(Vector3::new(p.x, p.y, z), heading, pitch, roll)
-        })
+    (0..drive_frames(path, drive, motion, fps))
+        .map(|k| drive_pose_at(path, drive, motion, lane_offset, k as f64 / fps))
         .collect()
 }
 

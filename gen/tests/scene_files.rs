@@ -174,3 +174,16 @@ fn smoke_preset_relocalization_distances() {
         dists[dists.len() * 9 / 10]
     );
 }
+
+#[test]
+fn bad_sensor_settings_are_explained() {
+    let lidar = "\n[[lidars]]\nname = \"l\"\nkind = \"spinning\"\nposition_m = [0.0, 0.0, 2.0]\nrate_hz = 10.0\nmax_range_m = -20.0\n";
+    let e = error_of(&format!("{GOOD}{lidar}"));
+    assert!(e.contains("scene.toml") && e.contains("max_range_m"), "{e}");
+    let e = error_of(&format!("{GOOD}\n[odometry]\ntranslation_noise = -1.0\n"));
+    assert!(e.contains("translation_noise"), "{e}");
+    let e = error_of(&format!("{GOOD}\n[pairs]\nreference_weather = \"sunny\"\n"));
+    assert!(e.contains("reference_weather"), "{e}");
+    let e = error_of(&format!("{GOOD}{}", lidar.replace("spinning", "rotating")));
+    assert!(e.contains("rotating"), "{e}");
+}

@@ -1,0 +1,164 @@
+//! Relocalization-tracking pairs (`pairs/<split>.csv`): each row names a reference image and a query
+//! image and, unless withheld, the ground-truth `refcam_from_querycam` as a 3x4 row-major matrix.
+//!
+//! Columns: `ref_sequence,ref_frame,ref_camera,query_sequence,query_frame,query_camera` and, with
+//! ground truth, `distance_m,rotation_deg,r00,r01,r02,tx,r10,r11,r12,ty,r20,r21,r22,tz`.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use crate::dataset::{Layout, Manifest};
+use crate::pose::Pose;
+use crate::{Error, Result, atomic};
+
+const ID_HEADER: &str = "ref_sequence,ref_frame,ref_camera,query_sequence,query_frame,query_camera";
+const GT_HEADER: &str = "distance_m,rotation_deg,r00,r01,r02,tx,r10,r11,r12,ty,r20,r21,r22,tz";
+
+/// One reference/query pair.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pair {
+    pub ref_sequence: String,
+    pub ref_frame: usize,
+    pub ref_camera: String,
+    pub query_sequence: String,
+    pub query_frame: usize,
+    pub query_camera: String,
+    /// Ground truth, `None` in a withheld split.
+    pub refcam_from_querycam: Option<Pose>,
+}
+
+/// Writes pairs as CSV atomically; `with_truth = false` writes the id columns only (a withheld split).
+pub fn write_pairs(path: &Path, pairs: &[Pair], with_truth: bool) -> Result<()> {
+    let mut s = String::from(ID_HEADER);
+    if with_truth {
+        s.push(',');
+        s.push_str(GT_HEADER);
+    }
+    s.push('\n');
+    for p in pairs {
+        let _ = write!(
+            s,
+            "{},{},{},{},{},{}",
+            p.ref_sequence,
+            p.ref_frame,
+            p.ref_camera,
+            p.query_sequence,
+            p.query_frame,
+            p.query_camera
+        );
+        if with_truth {
+            let t = p.refcam_from_querycam.ok_or_else(|| {
+                Error::format(
+                    path,
+                    "a pair without ground truth in a file with ground truth",
+                )
+            })?;
+            let m = t.to_homogeneous();
+            let _ = write!(
+                s,
+                ",{:.6},{:.6}",
+                t.translation.vector.norm(),
+                t.rotation.angle().to_degrees()
+            );
+            for r in 0..3 {
+                for c in 0..4 {
+                    let _ = write!(s, ",{:.9}", m[(r, c)]);
+                }
+            }
+        }
+        s.push('\n');
+    }
+    atomic::write_bytes(path, s.as_bytes())
+}
+
+/// Reads a pairs file and checks every row against the dataset: sequences and cameras exist, frames
+/// are inside the sequences and their images exist, rotations are orthonormal.
+pub fn read_pairs(path: &Path, manifest: &Manifest, layout: &Layout) -> Result<Vec<Pair>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut lines = text.lines().enumerate();
+    let header = lines.next().map(|(_, l)| l.trim()).unwrap_or("");
+    let with_truth = if header == ID_HEADER {
+        false
+    } else if header == format!("{ID_HEADER},{GT_HEADER}") {
+        true
+    } else {
+        return Err(Error::format(
+            path,
+            format!("unexpected header {header:?}; expected {ID_HEADER:?}[,{GT_HEADER}]"),
+        ));
+    };
+    let ncols = if with_truth { 20 } else { 6 };
+    let mut out = Vec::new();
+    for (i, line) in lines {
+        let lineno = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad = |msg: String| Error::format(path, format!("line {lineno}: {msg}"));
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.len() != ncols {
+            return Err(bad(format!("{} columns, expected {ncols}", f.len())));
+        }
+        let frame = |s: &str| {
+            s.parse::<usize>()
+                .map_err(|_| bad(format!("frame {s:?} is not a frame index")))
+        };
+        let (ref_frame, query_frame) = (frame(f[1])?, frame(f[4])?);
+        for (seq, fr, cam, role) in [
+            (f[0], ref_frame, f[2], "reference"),
+            (f[3], query_frame, f[5], "query"),
+        ] {
+            let info = manifest
+                .sequence(seq)
+                .ok_or_else(|| bad(format!("{role} sequence {seq:?} is not in the benchmark")))?;
+            if fr >= info.num_frames {
+                return Err(bad(format!(
+                    "{role} frame {fr} of {seq} does not exist ({} has {} frames)",
+                    seq, info.num_frames
+                )));
+            }
+            if manifest.rig().camera(cam).is_none() {
+                return Err(bad(format!("{role} camera {cam:?} is not in the rig")));
+            }
+            let img = layout.rgb(seq, cam, fr);
+            if !img.is_file() {
+                return Err(bad(format!("{role} image {} is missing", img.display())));
+            }
+        }
+        let refcam_from_querycam = if with_truth {
+            let v: std::result::Result<Vec<f64>, _> =
+                f[8..20].iter().map(|s| s.parse::<f64>()).collect();
+            let v = v.map_err(|e| bad(format!("pose: {e}")))?;
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(bad("pose has a non-finite number".into()));
+            }
+            let r = Matrix3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
+            let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
+            if ortho > 1e-4 || r.determinant() < 0.0 {
+                return Err(bad(format!(
+                    "rotation is not orthonormal (|R^T R - I| = {ortho:.2e}, det {:.4})",
+                    r.determinant()
+                )));
+            }
+            let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+            Some(Isometry3::from_parts(
+                Translation3::from(Vector3::new(v[3], v[7], v[11])),
+                rot,
+            ))
+        } else {
+            None
+        };
+        out.push(Pair {
+            ref_sequence: f[0].to_string(),
+            ref_frame,
+            ref_camera: f[2].to_string(),
+            query_sequence: f[3].to_string(),
+            query_frame,
+            query_camera: f[5].to_string(),
+            refcam_from_querycam,
+        });
+    }
+    Ok(out)
+}

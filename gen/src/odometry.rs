@@ -1,0 +1,175 @@
+//! Simulated visual odometry: the trajectory as a VO system would report it, drifting.
+//!
+//! Each relative motion `T_k = world_from_vehicle_k^-1 * world_from_vehicle_{k+1}` (step length
+//! `l_k`) is perturbed by `exp(xi)` with independent Gaussian `xi`: translation std
+//! `translation_noise * l_k` per axis, rotation std `rotation_noise_deg_per_m * l_k` per axis. The
+//! composition of the perturbed steps is a random walk: position error grows with the distance
+//! driven, heading error makes it grow faster than linearly, as real VO drift does. The odometry
+//! frame starts at the first vehicle pose (`odom_from_vehicle_0 = identity`).
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use relockit_core::pose::Pose;
+
+use crate::standard_normal;
+use serde::{Deserialize, Serialize};
+
+/// Drift of the simulated odometry.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct OdometryConfig {
+    /// Std of the translation error of a step, as a fraction of the step length, per axis.
+    pub translation_noise: f64,
+    /// Std of the rotation error of a step, degrees per metre driven, per axis.
+    pub rotation_noise_deg_per_m: f64,
+}
+
+impl Default for OdometryConfig {
+    fn default() -> Self {
+        OdometryConfig {
+            translation_noise: 0.01,
+            rotation_noise_deg_per_m: 0.02,
+        }
+    }
+}
+
+impl OdometryConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if !(self.translation_noise.is_finite() && self.translation_noise >= 0.0) {
+            return Err(format!(
+                "odometry.translation_noise = {} must be >= 0",
+                self.translation_noise
+            ));
+        }
+        if !(self.rotation_noise_deg_per_m.is_finite() && self.rotation_noise_deg_per_m >= 0.0) {
+            return Err(format!(
+                "odometry.rotation_noise_deg_per_m = {} must be >= 0",
+                self.rotation_noise_deg_per_m
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `odom_from_vehicle` for every pose of `gt` (`world_from_vehicle`), seeded.
+pub fn simulate_odometry(gt: &[Pose], cfg: &OdometryConfig, seed: u64) -> Vec<Pose> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(gt.len());
+    let mut odom = Isometry3::identity();
+    out.push(odom);
+    for w in gt.windows(2) {
+        let step = w[0].inverse() * w[1];
+        let len = step.translation.vector.norm();
+        let st = cfg.translation_noise * len;
+        let sr = cfg.rotation_noise_deg_per_m.to_radians() * len;
+        let mut n3 = || {
+            Vector3::new(
+                standard_normal(&mut rng),
+                standard_normal(&mut rng),
+                standard_normal(&mut rng),
+            )
+        };
+        let dt = n3() * st;
+        let dr = n3() * sr;
+        let noise =
+            Isometry3::from_parts(Translation3::from(dt), UnitQuaternion::from_scaled_axis(dr));
+        odom *= step * noise;
+        out.push(odom);
+    }
+    out
+}
+
+/// KITTI-style drift: mean translation error over all segments of `segment_m` metres, as a fraction
+/// of the segment length, after aligning each segment's start.
+pub fn segment_drift(gt: &[Pose], est: &[Pose], segment_m: f64) -> Option<f64> {
+    let mut dist = vec![0.0];
+    for w in gt.windows(2) {
+        let d = dist[dist.len() - 1] + (w[1].translation.vector - w[0].translation.vector).norm();
+        dist.push(d);
+    }
+    let mut errs = Vec::new();
+    let mut j = 0;
+    for i in 0..gt.len() {
+        while j < gt.len() && dist[j] - dist[i] < segment_m {
+            j += 1;
+        }
+        if j >= gt.len() {
+            break;
+        }
+        let rel_gt = gt[i].inverse() * gt[j];
+        let rel_est = est[i].inverse() * est[j];
+        let e = (rel_gt.inverse() * rel_est).translation.vector.norm();
+        errs.push(e / (dist[j] - dist[i]));
+    }
+    (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use relockit_core::pose::from_translation_ypr;
+
+    /// A long drive: a gentle S-curve, 0.8 m steps, 3000 steps.
+    fn long_drive() -> Vec<Pose> {
+        let mut poses = Vec::new();
+        let (mut x, mut y, mut yaw) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..3000 {
+            yaw = 0.3 * (k as f64 / 200.0).sin();
+            poses.push(from_translation_ypr(
+                Vector3::new(x, y, 0.0),
+                yaw,
+                0.002 * (k as f64).sin(),
+                0.0,
+            ));
+            x += 0.8 * yaw.cos();
+            y += 0.8 * yaw.sin();
+        }
+        let _ = yaw;
+        poses
+    }
+
+    #[test]
+    fn step_errors_match_the_configured_statistics() {
+        let gt = long_drive();
+        let cfg = OdometryConfig::default();
+        let est = simulate_odometry(&gt, &cfg, 11);
+        assert_eq!(est.len(), gt.len());
+        assert!(est[0].translation.vector.norm() == 0.0);
+        let (mut t2, mut r2, mut n) = (0.0, 0.0, 0.0);
+        for k in 0..gt.len() - 1 {
+            let step_gt = gt[k].inverse() * gt[k + 1];
+            let step_est = est[k].inverse() * est[k + 1];
+            let err = step_gt.inverse() * step_est;
+            let len = step_gt.translation.vector.norm();
+            t2 += err.translation.vector.norm_squared() / (len * len);
+            r2 += err.rotation.scaled_axis().norm_squared() / (len * len);
+            n += 3.0;
+        }
+        let t_std = (t2 / n).sqrt();
+        let r_std = (r2 / n).sqrt().to_degrees();
+        assert!(
+            (t_std / cfg.translation_noise - 1.0).abs() < 0.05,
+            "translation std {t_std}"
+        );
+        assert!(
+            (r_std / cfg.rotation_noise_deg_per_m - 1.0).abs() < 0.05,
+            "rotation std {r_std}"
+        );
+        let drift = segment_drift(&gt, &est, 100.0).expect("segments");
+        assert!(drift > 0.001 && drift < 0.05, "100 m drift {drift}");
+        // Noise-free odometry reproduces the ground truth relative to the start.
+        let exact = simulate_odometry(
+            &gt,
+            &OdometryConfig {
+                translation_noise: 0.0,
+                rotation_noise_deg_per_m: 0.0,
+            },
+            1,
+        );
+        let last = gt[0].inverse() * gt[gt.len() - 1];
+        assert!(
+            (exact[exact.len() - 1].translation.vector - last.translation.vector).norm() < 1e-6
+        );
+    }
+}
