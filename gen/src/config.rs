@@ -493,6 +493,12 @@ impl SceneConfig {
                 self.pairs.reference_weather, self.weathers
             ));
         }
+        if self.pairs.max_distance_m.is_nan() || self.pairs.max_distance_m <= 0.0 {
+            return bad(format!(
+                "pairs.max_distance_m = {} must be positive",
+                self.pairs.max_distance_m
+            ));
+        }
         if self.pairs.query_every == 0 {
             return bad("pairs.query_every must be at least 1".into());
         }

@@ -176,7 +176,10 @@ impl LidarConfig {
                     || self.azimuth_steps < 3
                     || self.vertical_fov_deg[0].is_nan()
                     || self.vertical_fov_deg[0] > self.vertical_fov_deg[1]
-                    || self.vertical_fov_deg.iter().any(|v| !v.is_finite() || v.abs() > 90.0) =>
+                    || self
+                        .vertical_fov_deg
+                        .iter()
+                        .any(|v| !v.is_finite() || v.abs() > 90.0) =>
             {
                 Err(format!(
                     "lidar {name:?}: needs rings >= 1, azimuth_steps >= 3 and vertical_fov_deg = [low, high] within +-90"

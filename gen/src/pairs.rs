@@ -24,6 +24,9 @@ pub struct PairsConfig {
     pub cross_camera_max_angle_deg: f64,
     /// Write the test split without poses; the ground truth goes to `ground_truth/test.csv`.
     pub withhold_test: bool,
+    /// Skip query frames whose nearest reference frame (vehicle positions) is farther than this,
+    /// metres: where one drive went farther along the route than the reference.
+    pub max_distance_m: f64,
 }
 
 impl Default for PairsConfig {
@@ -34,6 +37,7 @@ impl Default for PairsConfig {
             cross_camera: false,
             cross_camera_max_angle_deg: 60.0,
             withhold_test: false,
+            max_distance_m: 4.0,
         }
     }
 }
@@ -68,6 +72,9 @@ pub fn build_pairs(
                     })
                     .unwrap_or(0);
                 let r = &reference.poses[rf];
+                if (r.translation.vector - q.translation.vector).norm() > cfg.max_distance_m {
+                    continue;
+                }
                 for qc in &plan.rig.cameras {
                     let world_from_querycam = q * qc.vehicle_from_cam;
                     for rc in &plan.rig.cameras {
