@@ -32,6 +32,9 @@ rate_hz = 10.0
 max_range_m = 60.0
 rings = 8
 azimuth_steps = 180
+
+[pairs]
+withhold_test = true
 "#;
     let body = common::tiny_scene("weathers = [\"clear_noon\", \"wet_noon\"]", 64, 48, 4, 6.0);
     format!("{body}\n{lidars}")
@@ -118,8 +121,15 @@ fn lidar_points_lie_on_the_surfaces_and_pairs_are_consistent() {
     // the surface the query camera sees there.
     assert_eq!(ds.manifest.reference_weather, "clear_noon");
     let stats = &ds.manifest.pairs["test"];
-    let pairs = read_pairs(&ds.layout.pairs("test"), &ds.manifest, &ds.layout).expect("pairs");
+    assert!(stats.withheld);
+    // The withheld split carries no poses; its ground truth is a separate file.
+    let public = read_pairs(&ds.layout.pairs("test"), &ds.manifest, &ds.layout).expect("pairs");
+    assert!(public.iter().all(|p| p.refcam_from_querycam.is_none()));
+    let pairs =
+        read_pairs(&ds.layout.withheld_truth("test"), &ds.manifest, &ds.layout).expect("truth");
     assert_eq!(pairs.len(), stats.count);
+    assert_eq!(public.len(), pairs.len());
+    common::rrd_verify(&out.join("recording.rrd"));
     assert!(!pairs.is_empty());
     for pair in &pairs {
         let t = pair.refcam_from_querycam.expect("ground truth");
@@ -206,7 +216,7 @@ fn lidar_points_lie_on_the_surfaces_and_pairs_are_consistent() {
     }
 
     // Bad pairs files: a missing frame, a non-orthonormal rotation.
-    let text = std::fs::read_to_string(ds.layout.pairs("test")).expect("read");
+    let text = std::fs::read_to_string(ds.layout.withheld_truth("test")).expect("read");
     let header = text.lines().next().expect("header");
     let row: Vec<String> = text
         .lines()

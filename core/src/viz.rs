@@ -10,6 +10,7 @@
 //! world/<seq>/vehicle/<cam>                Transform3D vehicle_from_cam (static) + Pinhole
 //! world/<seq>/vehicle/<cam>/rgb            EncodedImage (PNG)
 //! world/<seq>/vehicle/<cam>/depth          DepthImage (16-bit, meter = depth_scale)
+//! world/<seq>/lidar/<lidar>                Points3D, one scan in the world frame (per scan time)
 //! ```
 //! # Timelines
 //! `frame` (sequence index of the frame) and `time` (seconds since the sequence start).
@@ -44,6 +45,9 @@ pub fn vehicle_entity(seq: &str) -> String {
 }
 pub fn camera_entity(seq: &str, cam: &str) -> String {
     format!("world/{seq}/vehicle/{cam}")
+}
+pub fn lidar_entity(seq: &str, lidar: &str) -> String {
+    format!("world/{seq}/lidar/{lidar}")
 }
 
 fn rr_err(e: impl std::fmt::Display) -> Error {
@@ -155,6 +159,26 @@ pub fn log_trajectory_static(
         )])
         .with_radii([0.05f32]);
     rec.log_static(entity, &lines).map_err(rr_err)
+}
+
+/// Logs points (world frame) coloured by intensity in `[0, 1]`.
+pub fn log_points(
+    rec: &RecordingStream,
+    entity: &str,
+    points: &[[f32; 3]],
+    intensity: &[f32],
+) -> Result<()> {
+    let colours: Vec<re_sdk_types::datatypes::Rgba32> = intensity
+        .iter()
+        .map(|i| {
+            let v = (i.clamp(0.0, 1.0).sqrt() * 255.0) as u8;
+            re_sdk_types::datatypes::Rgba32::from_rgb(v, 255 - v / 2, 255 - v)
+        })
+        .collect();
+    let pts = re_sdk_types::archetypes::Points3D::new(points.iter().copied())
+        .with_colors(colours)
+        .with_radii([0.03f32]);
+    rec.log(entity, &pts).map_err(rr_err)
 }
 
 /// Logs an encoded (PNG) image.

@@ -251,6 +251,7 @@ pub fn generate(
             image_every: scene.config.recording.image_every,
             recording_id: &rec_id,
             path: &recording_path,
+            scene: Some(&scene),
         })?;
         Some(recording_path)
     } else {

@@ -28,6 +28,55 @@ pub struct RecordingJob<'a> {
     pub image_every: usize,
     pub recording_id: &'a str,
     pub path: &'a Path,
+    /// The scene, for its lidars (None: no lidar in the recording).
+    pub scene: Option<&'a crate::config::LoadedScene>,
+}
+
+/// The lidar scans taken during the recorded frames, in the world frame.
+fn log_lidar(rec: &re_sdk::RecordingStream, job: &RecordingJob) -> Result<()> {
+    let Some(scene) = job.scene else {
+        return Ok(());
+    };
+    let frames: std::collections::BTreeSet<(usize, usize)> = job.frames.iter().copied().collect();
+    for (si, seq) in job.plan.sequences.iter().enumerate() {
+        for lidar in &scene.config.lidars {
+            let vehicle_from_lidar = lidar.vehicle_from_lidar();
+            for (k, &t) in crate::sensors::scan_times(seq, lidar, job.fps)
+                .iter()
+                .enumerate()
+            {
+                let frame =
+                    ((t * job.fps + 1e-9).floor() as usize).min(seq.poses.len().saturating_sub(1));
+                if !frames.contains(&(si, frame)) {
+                    continue;
+                }
+                let path = job.layout.lidar_scan(&seq.info.name, &lidar.name, k);
+                let cloud = relockit_core::pointcloud::read_ply_cloud(&path)?;
+                let world_from_lidar = seq.pose_at(&scene.config.motion, t) * vehicle_from_lidar;
+                let pts: Vec<[f32; 3]> = cloud
+                    .points
+                    .iter()
+                    .map(|p| {
+                        let w = world_from_lidar
+                            * nalgebra::Point3::new(
+                                f64::from(p[0]),
+                                f64::from(p[1]),
+                                f64::from(p[2]),
+                            );
+                        [w.x as f32, w.y as f32, w.z as f32]
+                    })
+                    .collect();
+                viz::set_frame(rec, frame, t);
+                viz::log_points(
+                    rec,
+                    &viz::lidar_entity(&seq.info.name, &lidar.name),
+                    &pts,
+                    &cloud.intensity,
+                )?;
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Writes the recording of `job.frames` to `job.path`.
@@ -41,6 +90,7 @@ pub fn write_recording(job: &RecordingJob) -> Result<()> {
         image_every,
         recording_id,
         path,
+        scene: _,
     } = *job;
     // Written beside the target and renamed when complete: a killed run leaves no broken recording.
     let tmp = path.with_extension("rrd.partial");
@@ -67,6 +117,7 @@ pub fn write_recording(job: &RecordingJob) -> Result<()> {
             viz::log_pinhole_static(&rec, &e, &cam.intrinsics)?;
         }
     }
+    log_lidar(&rec, job)?;
     for &(si, frame) in frames {
         let seq = &plan.sequences[si];
         let name = &seq.info.name;
