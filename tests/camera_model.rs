@@ -106,6 +106,7 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
     let seq = &ds.manifest.sequences[0].name;
     let poses = ds.poses(seq).expect("poses");
     let mut checked = 0;
+    let mut worst_px = 0.0f64;
     for (ci, cam) in ds.manifest.rig().cameras.iter().enumerate() {
         let img = ds.rgb(seq, &cam.name, 0).expect("rgb");
         let found = blobs(&img);
@@ -137,6 +138,7 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
                 uv.y
             );
             checked += 1;
+            worst_px = worst_px.max(nearest);
         }
         for b in &found {
             let near = expected
@@ -152,6 +154,7 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
         }
     }
     assert!(checked >= TARGETS.len());
+    eprintln!("{checked} markers, worst distance to the projected pixel {worst_px:.3} px");
 
     // Depth: the rendered exact pass against parry3d on the exported PLY meshes.
     let meshes: Vec<_> = ds

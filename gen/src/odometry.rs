@@ -158,6 +158,10 @@ mod tests {
         );
         let drift = segment_drift(&gt, &est, 100.0).expect("segments");
         assert!(drift > 0.001 && drift < 0.05, "100 m drift {drift}");
+        eprintln!(
+            "step std: translation {t_std:.4}, rotation {r_std:.4} deg/m; 100 m segment drift {:.2} %",
+            100.0 * drift
+        );
         // Noise-free odometry reproduces the ground truth relative to the start.
         let exact = simulate_odometry(
             &gt,
