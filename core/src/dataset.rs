@@ -84,6 +84,10 @@ pub struct OdometryInfo {
     pub file: String,
     pub translation_noise: f64,
     pub rotation_noise_deg_per_m: f64,
+    #[serde(default)]
+    pub scale_bias: f64,
+    #[serde(default)]
+    pub scale_walk_per_sqrt_m: f64,
 }
 
 /// What a split's pairs file holds.

@@ -1,11 +1,13 @@
 //! Simulated visual odometry: the trajectory as a VO system would report it, drifting.
 //!
 //! Each relative motion `T_k = world_from_vehicle_k^-1 * world_from_vehicle_{k+1}` (step length
-//! `l_k`) is perturbed by `exp(xi)` with independent Gaussian `xi`: translation std
-//! `translation_noise * l_k` per axis, rotation std `rotation_noise_deg_per_m * l_k` per axis. The
-//! composition of the perturbed steps is a random walk: position error grows with the distance
-//! driven, heading error makes it grow faster than linearly, as real VO drift does. The odometry
-//! frame starts at the first vehicle pose (`odom_from_vehicle_0 = identity`).
+//! `l_k`) has its translation scaled by `1 + b_k` and is then perturbed by `exp(xi)` with
+//! independent Gaussian `xi`: translation std `translation_noise * l_k` per axis, rotation std
+//! `rotation_noise_deg_per_m * l_k` per axis. The scale error `b` is a random walk over the distance
+//! driven: `b_0 ~ N(0, scale_bias^2)`, `b_{k+1} = b_k + N(0, scale_walk_per_sqrt_m^2 * l_k)` — the
+//! part that makes the drift proportional to the distance (about `scale_bias` of it, like the ~1 %
+//! of monocular/stereo VO), while the white noise makes it a random walk. The odometry frame starts
+//! at the first vehicle pose (`odom_from_vehicle_0 = identity`).
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
@@ -23,6 +25,10 @@ pub struct OdometryConfig {
     pub translation_noise: f64,
     /// Std of the rotation error of a step, degrees per metre driven, per axis.
     pub rotation_noise_deg_per_m: f64,
+    /// Std of the initial scale error of the translations (fraction).
+    pub scale_bias: f64,
+    /// Std of the scale error's random walk per square-root metre.
+    pub scale_walk_per_sqrt_m: f64,
 }
 
 impl Default for OdometryConfig {
@@ -30,6 +36,8 @@ impl Default for OdometryConfig {
         OdometryConfig {
             translation_noise: 0.01,
             rotation_noise_deg_per_m: 0.02,
+            scale_bias: 0.01,
+            scale_walk_per_sqrt_m: 0.0005,
         }
     }
 }
@@ -41,6 +49,14 @@ impl OdometryConfig {
                 "odometry.translation_noise = {} must be >= 0",
                 self.translation_noise
             ));
+        }
+        for (name, v) in [
+            ("scale_bias", self.scale_bias),
+            ("scale_walk_per_sqrt_m", self.scale_walk_per_sqrt_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("odometry.{name} = {v} must be >= 0"));
+            }
         }
         if !(self.rotation_noise_deg_per_m.is_finite() && self.rotation_noise_deg_per_m >= 0.0) {
             return Err(format!(
@@ -58,9 +74,12 @@ pub fn simulate_odometry(gt: &[Pose], cfg: &OdometryConfig, seed: u64) -> Vec<Po
     let mut out = Vec::with_capacity(gt.len());
     let mut odom = Isometry3::identity();
     out.push(odom);
+    let mut bias = cfg.scale_bias * standard_normal(&mut rng);
     for w in gt.windows(2) {
-        let step = w[0].inverse() * w[1];
+        let mut step = w[0].inverse() * w[1];
         let len = step.translation.vector.norm();
+        step.translation.vector *= 1.0 + bias;
+        bias += cfg.scale_walk_per_sqrt_m * len.sqrt() * standard_normal(&mut rng);
         let st = cfg.translation_noise * len;
         let sr = cfg.rotation_noise_deg_per_m.to_radians() * len;
         let mut n3 = || {
@@ -132,7 +151,11 @@ mod tests {
     #[test]
     fn step_errors_match_the_configured_statistics() {
         let gt = long_drive();
-        let cfg = OdometryConfig::default();
+        let cfg = OdometryConfig {
+            scale_bias: 0.0,
+            scale_walk_per_sqrt_m: 0.0,
+            ..OdometryConfig::default()
+        };
         let est = simulate_odometry(&gt, &cfg, 11);
         assert_eq!(est.len(), gt.len());
         assert!(est[0].translation.vector.norm() == 0.0);
@@ -168,12 +191,35 @@ mod tests {
             &OdometryConfig {
                 translation_noise: 0.0,
                 rotation_noise_deg_per_m: 0.0,
+                scale_bias: 0.0,
+                scale_walk_per_sqrt_m: 0.0,
             },
             1,
         );
         let last = gt[0].inverse() * gt[gt.len() - 1];
         assert!(
             (exact[exact.len() - 1].translation.vector - last.translation.vector).norm() < 1e-6
+        );
+    }
+
+    #[test]
+    fn default_drift_is_about_one_percent_of_the_distance() {
+        let gt = long_drive();
+        let cfg = OdometryConfig::default();
+        let drifts: Vec<f64> = (0..20)
+            .map(|seed| {
+                segment_drift(&gt, &simulate_odometry(&gt, &cfg, seed), 100.0).expect("drift")
+            })
+            .collect();
+        let mean = drifts.iter().sum::<f64>() / drifts.len() as f64;
+        // E|b| = 0.8 scale_bias from the bias alone, plus the random walk and the white noise.
+        assert!(
+            mean > 0.5 * cfg.scale_bias && mean < 1.6 * cfg.scale_bias,
+            "mean 100 m drift {mean}"
+        );
+        eprintln!(
+            "mean 100 m segment drift over 20 seeds: {:.2} %",
+            100.0 * mean
         );
     }
 }

@@ -49,6 +49,8 @@ pub fn odometry_info(scene: &LoadedScene) -> OdometryInfo {
         file: "sequences/<seq>/odometry.txt".into(),
         translation_noise: scene.config.odometry.translation_noise,
         rotation_noise_deg_per_m: scene.config.odometry.rotation_noise_deg_per_m,
+        scale_bias: scene.config.odometry.scale_bias,
+        scale_walk_per_sqrt_m: scene.config.odometry.scale_walk_per_sqrt_m,
     }
 }
 
