@@ -1,3 +1,8 @@
-//! relockit's alignment stage (to come): lidar accumulation along odometry, FPFH + RANSAC global
-//! registration, point-to-plane ICP, chained pair alignment, and pixel correspondences. It reads
-//! what `gen` wrote through `relockit_core::dataset`, never by calling `gen`.
+//! relockit's alignment stage: how ground truth between real sequences is made (lidar accumulated
+//! along odometry, FPFH + RANSAC global registration, point-to-plane ICP, chained along the route),
+//! and the pixel correspondences training needs. Reads what `gen` wrote through
+//! `relockit_core::dataset`, never by calling `gen`.
+
+pub mod correspondences;
+pub mod grid;
+pub mod normals;

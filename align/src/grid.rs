@@ -1,0 +1,117 @@
+//! A voxel hash grid: voxel downsampling and the spatial index for nearest-neighbour and radius
+//! queries (as KISS-ICP's voxel hash map: cells of one size, a query visits the cells its search
+//! ball touches).
+
+use std::collections::HashMap;
+
+use nalgebra::Vector3;
+
+type Key = (i64, i64, i64);
+
+fn key(p: &Vector3<f64>, size: f64) -> Key {
+    ((p.x / size).floor() as i64, (p.y / size).floor() as i64, (p.z / size).floor() as i64)
+}
+
+/// Voxel downsampling: one point per occupied voxel (the centroid), in a deterministic order.
+pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>> {
+    let mut cells: HashMap<Key, (Vector3<f64>, usize)> = HashMap::new();
+    for p in points {
+        let e = cells.entry(key(p, size)).or_insert((Vector3::zeros(), 0));
+        e.0 += p;
+        e.1 += 1;
+    }
+    let mut keyed: Vec<(Key, Vector3<f64>)> = cells.into_iter().map(|(k, (s, n))| (k, s / n as f64)).collect();
+    keyed.sort_by_key(|(k, _)| *k);
+    keyed.into_iter().map(|(_, p)| p).collect()
+}
+
+/// A spatial index over a point set.
+pub struct Grid<'a> {
+    points: &'a [Vector3<f64>],
+    size: f64,
+    cells: HashMap<Key, Vec<u32>>,
+}
+
+impl<'a> Grid<'a> {
+    /// Indexes `points` in cells of `size` metres (choose about the typical query radius).
+    pub fn new(points: &'a [Vector3<f64>], size: f64) -> Grid<'a> {
+        let mut cells: HashMap<Key, Vec<u32>> = HashMap::new();
+        for (i, p) in points.iter().enumerate() {
+            cells.entry(key(p, size)).or_default().push(i as u32);
+        }
+        Grid { points, size, cells }
+    }
+
+    pub fn points(&self) -> &'a [Vector3<f64>] {
+        self.points
+    }
+
+    fn visit(&self, q: &Vector3<f64>, radius: f64, mut f: impl FnMut(u32, f64)) {
+        let r = (radius / self.size).ceil() as i64;
+        let (cx, cy, cz) = key(q, self.size);
+        let r2 = radius * radius;
+        for dx in -r..=r {
+            for dy in -r..=r {
+                for dz in -r..=r {
+                    if let Some(ids) = self.cells.get(&(cx + dx, cy + dy, cz + dz)) {
+                        for &i in ids {
+                            let d2 = (self.points[i as usize] - q).norm_squared();
+                            if d2 <= r2 {
+                                f(i, d2);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The nearest point within `max_dist`: `(index, distance)`.
+    pub fn nearest(&self, q: &Vector3<f64>, max_dist: f64) -> Option<(usize, f64)> {
+        let mut best: Option<(u32, f64)> = None;
+        self.visit(q, max_dist, |i, d2| {
+            if best.is_none_or(|(bi, bd)| d2 < bd || (d2 == bd && i < bi)) {
+                best = Some((i, d2));
+            }
+        });
+        best.map(|(i, d2)| (i as usize, d2.sqrt()))
+    }
+
+    /// Indices of all points within `radius`, nearest first (ties by index).
+    pub fn within(&self, q: &Vector3<f64>, radius: f64) -> Vec<(usize, f64)> {
+        let mut out = Vec::new();
+        self.visit(q, radius, |i, d2| out.push((i as usize, d2)));
+        out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        out.into_iter().map(|(i, d2)| (i, d2.sqrt())).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_and_within_agree_with_brute_force() {
+        let pts: Vec<Vector3<f64>> = (0..500)
+            .map(|i| {
+                let f = i as f64;
+                Vector3::new((f * 0.37).sin() * 5.0, (f * 0.11).cos() * 5.0, (f * 0.07).sin() * 2.0)
+            })
+            .collect();
+        let grid = Grid::new(&pts, 0.7);
+        for k in 0..50 {
+            let q = Vector3::new(k as f64 * 0.2 - 5.0, 1.0, 0.3);
+            let brute = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (i, (p - q).norm()))
+                .filter(|(_, d)| *d <= 1.5)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            assert_eq!(grid.nearest(&q, 1.5).map(|x| x.0), brute.map(|x| x.0));
+            let n = pts.iter().filter(|p| (*p - q).norm() <= 1.2).count();
+            assert_eq!(grid.within(&q, 1.2).len(), n);
+        }
+        let down = voxel_downsample(&pts, 1.0);
+        assert!(down.len() < pts.len() && !down.is_empty());
+    }
+}
