@@ -6,3 +6,5 @@
 pub mod correspondences;
 pub mod grid;
 pub mod normals;
+pub mod icp;
+pub mod synthetic;

@@ -1,0 +1,183 @@
+//! Point-to-plane ICP, coarse to fine, with a robust kernel, on the shared solver of
+//! `relockit_core::solver`.
+//!
+//! Per iteration: every source point `p' = T p` is matched to its nearest target point `q` (within
+//! the stage's distance), residual `r = n_q . (p' - q)`, Jacobian `[n_q^T, (p' x n_q)^T]` for the
+//! left perturbation; one Gauss-Newton step of the Huber-weighted normal equations.
+
+use nalgebra::{Isometry3, Matrix3, Vector3};
+use rayon::prelude::*;
+use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_jacobian_along};
+use serde::{Deserialize, Serialize};
+
+use crate::grid::{Grid, voxel_downsample};
+use crate::normals::estimate_normals;
+
+/// One resolution of the coarse-to-fine schedule.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IcpStage {
+    /// Voxel size of both clouds at this stage (0 = as given).
+    pub voxel_m: f64,
+    /// Correspondences farther than this are ignored.
+    pub max_correspondence_m: f64,
+    pub iterations: usize,
+}
+
+/// The ICP schedule.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct IcpConfig {
+    pub stages: Vec<IcpStage>,
+    /// Huber threshold as a fraction of the stage's correspondence distance.
+    pub huber_fraction: f64,
+    /// Stop a stage when the update is below this (metres / radians).
+    pub min_update: f64,
+}
+
+impl Default for IcpConfig {
+    fn default() -> Self {
+        IcpConfig {
+            stages: vec![
+                IcpStage { voxel_m: 0.6, max_correspondence_m: 2.0, iterations: 30 },
+                IcpStage { voxel_m: 0.3, max_correspondence_m: 0.8, iterations: 30 },
+                IcpStage { voxel_m: 0.15, max_correspondence_m: 0.3, iterations: 40 },
+            ],
+            huber_fraction: 0.3,
+            min_update: 1e-7,
+        }
+    }
+}
+
+/// The outcome of ICP.
+#[derive(Clone, Debug)]
+pub struct IcpResult {
+    pub target_from_source: Isometry3<f64>,
+    /// Fraction of (last-stage) source points with a correspondence.
+    pub fitness: f64,
+    /// RMS point-to-plane residual of those correspondences, metres.
+    pub inlier_rmse: f64,
+    pub iterations: usize,
+    /// Smallest eigenvalue of the translational block of `J^T J` per correspondence: how well the
+    /// translation is constrained (near 0 for a bare corridor, which slides along itself).
+    pub translation_constraint: f64,
+}
+
+/// A target cloud with normals and its index, at one voxel size.
+struct Target {
+    points: Vec<Vector3<f64>>,
+    normals: Vec<Option<Vector3<f64>>>,
+}
+
+fn prepare(points: &[Vector3<f64>], voxel: f64) -> Vec<Vector3<f64>> {
+    if voxel > 0.0 { voxel_downsample(points, voxel) } else { points.to_vec() }
+}
+
+/// Registers `source` to `target` starting from `init` (`target_from_source`).
+pub fn icp(source: &[Vector3<f64>], target: &[Vector3<f64>], init: &Isometry3<f64>, cfg: &IcpConfig) -> IcpResult {
+    let mut t = *init;
+    let mut iterations = 0;
+    let mut last = (0.0, 0.0, 0.0);
+    for stage in &cfg.stages {
+        let src = prepare(source, stage.voxel_m);
+        let tgt_pts = prepare(target, stage.voxel_m);
+        let normal_radius = (2.5 * stage.voxel_m).max(0.3);
+        let tgt = {
+            let g = Grid::new(&tgt_pts, normal_radius);
+            let normals = estimate_normals(&g, normal_radius, 30, &Vector3::new(0.0, 0.0, 100.0));
+            Target { points: tgt_pts.clone(), normals }
+        };
+        let grid = Grid::new(&tgt.points, stage.max_correspondence_m);
+        let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
+        for _ in 0..stage.iterations {
+            iterations += 1;
+            let eq = build_system(&src, &tgt, &grid, &t, stage.max_correspondence_m, kernel);
+            if eq.count < 6 {
+                break;
+            }
+            let Some(delta) = lm_step(&eq, 1e-9) else { break };
+            t = apply_left(&delta, &t);
+            if delta.norm() < cfg.min_update {
+                break;
+            }
+        }
+        last = evaluate(&src, &tgt, &grid, &t, stage.max_correspondence_m);
+    }
+    IcpResult {
+        target_from_source: t,
+        fitness: last.0,
+        inlier_rmse: last.1,
+        iterations,
+        translation_constraint: last.2,
+    }
+}
+
+fn build_system(src: &[Vector3<f64>], tgt: &Target, grid: &Grid, t: &Isometry3<f64>, max_d: f64, kernel: Kernel) -> NormalEquations {
+    src.par_iter()
+        .fold(NormalEquations::default, |mut eq, p| {
+            let pt = t * nalgebra::Point3::from(*p);
+            if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
+                && let Some(n) = tgt.normals[j]
+            {
+                let r = n.dot(&(pt.coords - tgt.points[j]));
+                eq.add(&point_jacobian_along(&pt.coords, &n), r, kernel);
+            }
+            eq
+        })
+        .reduce(NormalEquations::default, |a, b| a.merge(&b))
+}
+
+/// (fitness, inlier RMSE, translation constraint) at `t`.
+fn evaluate(src: &[Vector3<f64>], tgt: &Target, grid: &Grid, t: &Isometry3<f64>, max_d: f64) -> (f64, f64, f64) {
+    let mut n = 0usize;
+    let mut se = 0.0;
+    let mut info = Matrix3::zeros();
+    for p in src {
+        let pt = t * nalgebra::Point3::from(*p);
+        if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
+            && let Some(nq) = tgt.normals[j]
+        {
+            let r = nq.dot(&(pt.coords - tgt.points[j]));
+            se += r * r;
+            info += nq * nq.transpose();
+            n += 1;
+        }
+    }
+    if n == 0 || src.is_empty() {
+        return (0.0, f64::INFINITY, 0.0);
+    }
+    let constraint = nalgebra::SymmetricEigen::new(info / n as f64).eigenvalues.min();
+    (n as f64 / src.len() as f64, (se / n as f64).sqrt(), constraint)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::street_cloud;
+    use nalgebra::{Translation3, UnitQuaternion};
+    use relockit_core::pose::{rotation_error_deg, translation_error};
+
+    #[test]
+    fn recovers_a_known_transform_from_one_metre_and_five_degrees() {
+        let target = street_cloud(60.0, 0.1, 3);
+        let truth = Isometry3::from_parts(
+            Translation3::new(1.2, -0.7, 0.05),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.004, -0.003, 0.12)),
+        );
+        // source = truth^-1 * target, so target_from_source = truth.
+        let source: Vec<Vector3<f64>> = target.iter().map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords).collect();
+        // Start 1 m and 5 degrees away from the truth.
+        let err = Isometry3::from_parts(
+            Translation3::new(0.6, 0.8, 0.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 5f64.to_radians())),
+        );
+        let init = err * truth;
+        let mut cfg = IcpConfig::default();
+        cfg.stages.push(IcpStage { voxel_m: 0.0, max_correspondence_m: 0.1, iterations: 30 });
+        let res = icp(&source, &target, &init, &cfg);
+        let (te, re) = (translation_error(&res.target_from_source, &truth), rotation_error_deg(&res.target_from_source, &truth));
+        assert!(te < 1e-3 && re < 0.01, "error {te} m, {re} deg after {} iterations", res.iterations);
+        assert!(res.fitness > 0.95 && res.inlier_rmse < 1e-3, "{res:?}");
+        assert!(res.translation_constraint > 0.01, "{res:?}");
+    }
+}
