@@ -40,17 +40,34 @@ impl Default for CorrespondenceConfig {
 /// Bilinear depth at `uv`, or `None` if a neighbour is invalid or the four disagree by more than
 /// `ratio` (a depth edge).
 pub fn depth_at(d: &DepthMap, uv: &Point2<f64>, ratio: f64) -> Option<f64> {
-    if uv.x < 0.0 || uv.y < 0.0 || uv.x > f64::from(d.width) - 1.001 || uv.y > f64::from(d.height) - 1.001 {
+    if uv.x < 0.0
+        || uv.y < 0.0
+        || uv.x > f64::from(d.width) - 1.001
+        || uv.y > f64::from(d.height) - 1.001
+    {
         return None;
     }
     let (x0, y0) = (uv.x.floor() as u32, uv.y.floor() as u32);
     let (fx, fy) = (uv.x - f64::from(x0), uv.y - f64::from(y0));
-    let c = [d.at(x0, y0), d.at(x0 + 1, y0), d.at(x0, y0 + 1), d.at(x0 + 1, y0 + 1)].map(f64::from);
-    let (lo, hi) = c.iter().fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    let c = [
+        d.at(x0, y0),
+        d.at(x0 + 1, y0),
+        d.at(x0, y0 + 1),
+        d.at(x0 + 1, y0 + 1),
+    ]
+    .map(f64::from);
+    let (lo, hi) = c
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
     if lo <= 0.0 || hi - lo > ratio * lo {
         return None;
     }
-    Some(c[0] * (1.0 - fx) * (1.0 - fy) + c[1] * fx * (1.0 - fy) + c[2] * (1.0 - fx) * fy + c[3] * fx * fy)
+    Some(
+        c[0] * (1.0 - fx) * (1.0 - fy)
+            + c[1] * fx * (1.0 - fy)
+            + c[2] * (1.0 - fx) * fy
+            + c[3] * fx * fy,
+    )
 }
 
 fn gradient(img: &GrayImage, u: u32, v: u32) -> f64 {
@@ -115,7 +132,12 @@ pub fn find_correspondences(
             let back = refcam_from_querycam * query_cam.unproject(&uv_q, zq);
             match ref_cam.project(&back) {
                 Some(uv_back) if (uv_back - uv_ref).norm() <= cfg.max_fb_px => {
-                    kept.push([uv_ref.x as f32, uv_ref.y as f32, uv_q.x as f32, uv_q.y as f32]);
+                    kept.push([
+                        uv_ref.x as f32,
+                        uv_ref.y as f32,
+                        uv_q.x as f32,
+                        uv_q.y as f32,
+                    ]);
                 }
                 _ => out.rejected_forward_backward += 1,
             }
@@ -124,7 +146,9 @@ pub fn find_correspondences(
     // An even, deterministic subsample.
     if kept.len() > cfg.max_per_pair && cfg.max_per_pair > 0 {
         let step = kept.len() as f64 / cfg.max_per_pair as f64;
-        kept = (0..cfg.max_per_pair).map(|i| kept[(i as f64 * step) as usize]).collect();
+        kept = (0..cfg.max_per_pair)
+            .map(|i| kept[(i as f64 * step) as usize])
+            .collect();
     }
     out.rows = kept;
     out
@@ -137,11 +161,16 @@ mod tests {
 
     /// Depth of a scene seen by `cam` at `world_from_cam`: a wall at world z = 10 (the cameras look
     /// along +z) and, optionally, an occluding square at z = 4 covering world x, y in [-1, 1].
-    fn render_depth(cam: &PinholeCamera, world_from_cam: &Isometry3<f64>, occluder: bool) -> DepthMap {
+    fn render_depth(
+        cam: &PinholeCamera,
+        world_from_cam: &Isometry3<f64>,
+        occluder: bool,
+    ) -> DepthMap {
         let mut data = Vec::new();
         for v in 0..cam.height {
             for u in 0..cam.width {
-                let ray = world_from_cam.rotation * cam.ray(&Point2::new(f64::from(u), f64::from(v)));
+                let ray =
+                    world_from_cam.rotation * cam.ray(&Point2::new(f64::from(u), f64::from(v)));
                 let o = world_from_cam.translation.vector;
                 let hit = |zw: f64| o + ray * ((zw - o.z) / ray.z);
                 let mut t_world = hit(10.0);
@@ -155,25 +184,44 @@ mod tests {
                 data.push(p_cam.z as f32);
             }
         }
-        DepthMap { width: cam.width, height: cam.height, data }
+        DepthMap {
+            width: cam.width,
+            height: cam.height,
+            data,
+        }
     }
 
     fn texture(cam: &PinholeCamera) -> GrayImage {
-        GrayImage::from_fn(cam.width, cam.height, |u, v| image::Luma([((u * 37 + v * 91) % 255) as u8]))
+        GrayImage::from_fn(cam.width, cam.height, |u, v| {
+            image::Luma([((u * 37 + v * 91) % 255) as u8])
+        })
     }
 
     #[test]
     fn occluded_points_are_rejected_and_visible_ones_kept_exactly() {
         let cam = PinholeCamera::from_hfov(80, 60, 70.0);
         let world_from_ref = Isometry3::identity();
-        let world_from_query =
-            Isometry3::from_parts(Translation3::new(1.5, 0.2, 0.0), UnitQuaternion::from_scaled_axis(Vector3::new(0.0, -0.05, 0.0)));
+        let world_from_query = Isometry3::from_parts(
+            Translation3::new(1.5, 0.2, 0.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, -0.05, 0.0)),
+        );
         // The occluder stands only in the query's view of the wall (the reference sees just the wall).
         let ref_depth = render_depth(&cam, &world_from_ref, false);
         let query_depth = render_depth(&cam, &world_from_query, true);
         let querycam_from_refcam = world_from_query.inverse() * world_from_ref;
-        let cfg = CorrespondenceConfig { max_per_pair: 0, ..CorrespondenceConfig::default() };
-        let c = find_correspondences(&texture(&cam), &ref_depth, &cam, &query_depth, &cam, &querycam_from_refcam, &cfg);
+        let cfg = CorrespondenceConfig {
+            max_per_pair: 0,
+            ..CorrespondenceConfig::default()
+        };
+        let c = find_correspondences(
+            &texture(&cam),
+            &ref_depth,
+            &cam,
+            &query_depth,
+            &cam,
+            &querycam_from_refcam,
+            &cfg,
+        );
         assert!(c.rejected_occluded > 100, "{c:?}");
         assert!(c.rows.len() > 500);
         for r in &c.rows {
@@ -183,13 +231,26 @@ mod tests {
             let seg = world_from_query.translation.vector - p_w.coords;
             let s = (4.0 - p_w.z) / seg.z;
             let at = p_w.coords + seg * s;
-            assert!(!(at.x.abs() < 0.99 && at.y.abs() < 0.99), "kept an occluded point {r:?}");
-            let uv = cam.project(&(world_from_query.inverse() * p_w)).expect("in front");
+            assert!(
+                !(at.x.abs() < 0.99 && at.y.abs() < 0.99),
+                "kept an occluded point {r:?}"
+            );
+            let uv = cam
+                .project(&(world_from_query.inverse() * p_w))
+                .expect("in front");
             assert!((uv.x - f64::from(r[2])).abs() < 1e-3 && (uv.y - f64::from(r[3])).abs() < 1e-3);
         }
         // Without the occluder nothing is rejected as occluded (away from the image edges).
         let clear = render_depth(&cam, &world_from_query, false);
-        let c2 = find_correspondences(&texture(&cam), &ref_depth, &cam, &clear, &cam, &querycam_from_refcam, &cfg);
+        let c2 = find_correspondences(
+            &texture(&cam),
+            &ref_depth,
+            &cam,
+            &clear,
+            &cam,
+            &querycam_from_refcam,
+            &cfg,
+        );
         assert!(c2.rejected_occluded < c.rejected_occluded / 10, "{c2:?}");
     }
 }

@@ -9,7 +9,11 @@ use nalgebra::Vector3;
 type Key = (i64, i64, i64);
 
 fn key(p: &Vector3<f64>, size: f64) -> Key {
-    ((p.x / size).floor() as i64, (p.y / size).floor() as i64, (p.z / size).floor() as i64)
+    (
+        (p.x / size).floor() as i64,
+        (p.y / size).floor() as i64,
+        (p.z / size).floor() as i64,
+    )
 }
 
 /// Voxel downsampling: one point per occupied voxel (the centroid), in a deterministic order.
@@ -20,7 +24,10 @@ pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>>
         e.0 += p;
         e.1 += 1;
     }
-    let mut keyed: Vec<(Key, Vector3<f64>)> = cells.into_iter().map(|(k, (s, n))| (k, s / n as f64)).collect();
+    let mut keyed: Vec<(Key, Vector3<f64>)> = cells
+        .into_iter()
+        .map(|(k, (s, n))| (k, s / n as f64))
+        .collect();
     keyed.sort_by_key(|(k, _)| *k);
     keyed.into_iter().map(|(_, p)| p).collect()
 }
@@ -39,7 +46,11 @@ impl<'a> Grid<'a> {
         for (i, p) in points.iter().enumerate() {
             cells.entry(key(p, size)).or_default().push(i as u32);
         }
-        Grid { points, size, cells }
+        Grid {
+            points,
+            size,
+            cells,
+        }
     }
 
     pub fn points(&self) -> &'a [Vector3<f64>] {
@@ -95,7 +106,11 @@ mod tests {
         let pts: Vec<Vector3<f64>> = (0..500)
             .map(|i| {
                 let f = i as f64;
-                Vector3::new((f * 0.37).sin() * 5.0, (f * 0.11).cos() * 5.0, (f * 0.07).sin() * 2.0)
+                Vector3::new(
+                    (f * 0.37).sin() * 5.0,
+                    (f * 0.11).cos() * 5.0,
+                    (f * 0.07).sin() * 2.0,
+                )
             })
             .collect();
         let grid = Grid::new(&pts, 0.7);

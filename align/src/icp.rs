@@ -39,9 +39,21 @@ impl Default for IcpConfig {
     fn default() -> Self {
         IcpConfig {
             stages: vec![
-                IcpStage { voxel_m: 0.6, max_correspondence_m: 2.0, iterations: 30 },
-                IcpStage { voxel_m: 0.3, max_correspondence_m: 0.8, iterations: 30 },
-                IcpStage { voxel_m: 0.15, max_correspondence_m: 0.3, iterations: 40 },
+                IcpStage {
+                    voxel_m: 0.6,
+                    max_correspondence_m: 2.0,
+                    iterations: 30,
+                },
+                IcpStage {
+                    voxel_m: 0.3,
+                    max_correspondence_m: 0.8,
+                    iterations: 30,
+                },
+                IcpStage {
+                    voxel_m: 0.15,
+                    max_correspondence_m: 0.3,
+                    iterations: 40,
+                },
             ],
             huber_fraction: 0.3,
             min_update: 1e-7,
@@ -70,11 +82,20 @@ struct Target {
 }
 
 fn prepare(points: &[Vector3<f64>], voxel: f64) -> Vec<Vector3<f64>> {
-    if voxel > 0.0 { voxel_downsample(points, voxel) } else { points.to_vec() }
+    if voxel > 0.0 {
+        voxel_downsample(points, voxel)
+    } else {
+        points.to_vec()
+    }
 }
 
 /// Registers `source` to `target` starting from `init` (`target_from_source`).
-pub fn icp(source: &[Vector3<f64>], target: &[Vector3<f64>], init: &Isometry3<f64>, cfg: &IcpConfig) -> IcpResult {
+pub fn icp(
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    init: &Isometry3<f64>,
+    cfg: &IcpConfig,
+) -> IcpResult {
     let mut t = *init;
     let mut iterations = 0;
     let mut last = (0.0, 0.0, 0.0);
@@ -85,7 +106,10 @@ pub fn icp(source: &[Vector3<f64>], target: &[Vector3<f64>], init: &Isometry3<f6
         let tgt = {
             let g = Grid::new(&tgt_pts, normal_radius);
             let normals = estimate_normals(&g, normal_radius, 30, &Vector3::new(0.0, 0.0, 100.0));
-            Target { points: tgt_pts.clone(), normals }
+            Target {
+                points: tgt_pts.clone(),
+                normals,
+            }
         };
         let grid = Grid::new(&tgt.points, stage.max_correspondence_m);
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
@@ -95,7 +119,9 @@ pub fn icp(source: &[Vector3<f64>], target: &[Vector3<f64>], init: &Isometry3<f6
             if eq.count < 6 {
                 break;
             }
-            let Some(delta) = lm_step(&eq, 1e-9) else { break };
+            let Some(delta) = lm_step(&eq, 1e-9) else {
+                break;
+            };
             t = apply_left(&delta, &t);
             if delta.norm() < cfg.min_update {
                 break;
@@ -112,7 +138,14 @@ pub fn icp(source: &[Vector3<f64>], target: &[Vector3<f64>], init: &Isometry3<f6
     }
 }
 
-fn build_system(src: &[Vector3<f64>], tgt: &Target, grid: &Grid, t: &Isometry3<f64>, max_d: f64, kernel: Kernel) -> NormalEquations {
+fn build_system(
+    src: &[Vector3<f64>],
+    tgt: &Target,
+    grid: &Grid,
+    t: &Isometry3<f64>,
+    max_d: f64,
+    kernel: Kernel,
+) -> NormalEquations {
     src.par_iter()
         .fold(NormalEquations::default, |mut eq, p| {
             let pt = t * nalgebra::Point3::from(*p);
@@ -128,7 +161,13 @@ fn build_system(src: &[Vector3<f64>], tgt: &Target, grid: &Grid, t: &Isometry3<f
 }
 
 /// (fitness, inlier RMSE, translation constraint) at `t`.
-fn evaluate(src: &[Vector3<f64>], tgt: &Target, grid: &Grid, t: &Isometry3<f64>, max_d: f64) -> (f64, f64, f64) {
+fn evaluate(
+    src: &[Vector3<f64>],
+    tgt: &Target,
+    grid: &Grid,
+    t: &Isometry3<f64>,
+    max_d: f64,
+) -> (f64, f64, f64) {
     let mut n = 0usize;
     let mut se = 0.0;
     let mut info = Matrix3::zeros();
@@ -146,8 +185,14 @@ fn evaluate(src: &[Vector3<f64>], tgt: &Target, grid: &Grid, t: &Isometry3<f64>,
     if n == 0 || src.is_empty() {
         return (0.0, f64::INFINITY, 0.0);
     }
-    let constraint = nalgebra::SymmetricEigen::new(info / n as f64).eigenvalues.min();
-    (n as f64 / src.len() as f64, (se / n as f64).sqrt(), constraint)
+    let constraint = nalgebra::SymmetricEigen::new(info / n as f64)
+        .eigenvalues
+        .min();
+    (
+        n as f64 / src.len() as f64,
+        (se / n as f64).sqrt(),
+        constraint,
+    )
 }
 
 #[cfg(test)]
@@ -159,13 +204,16 @@ mod tests {
 
     #[test]
     fn recovers_a_known_transform_from_one_metre_and_five_degrees() {
-        let target = street_cloud(60.0, 0.1, 3);
+        let target = street_cloud(60.0, 0.1, 3, 3);
         let truth = Isometry3::from_parts(
             Translation3::new(1.2, -0.7, 0.05),
             UnitQuaternion::from_scaled_axis(Vector3::new(0.004, -0.003, 0.12)),
         );
         // source = truth^-1 * target, so target_from_source = truth.
-        let source: Vec<Vector3<f64>> = target.iter().map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords).collect();
+        let source: Vec<Vector3<f64>> = target
+            .iter()
+            .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords)
+            .collect();
         // Start 1 m and 5 degrees away from the truth.
         let err = Isometry3::from_parts(
             Translation3::new(0.6, 0.8, 0.0),
@@ -173,10 +221,21 @@ mod tests {
         );
         let init = err * truth;
         let mut cfg = IcpConfig::default();
-        cfg.stages.push(IcpStage { voxel_m: 0.0, max_correspondence_m: 0.1, iterations: 30 });
+        cfg.stages.push(IcpStage {
+            voxel_m: 0.0,
+            max_correspondence_m: 0.1,
+            iterations: 30,
+        });
         let res = icp(&source, &target, &init, &cfg);
-        let (te, re) = (translation_error(&res.target_from_source, &truth), rotation_error_deg(&res.target_from_source, &truth));
-        assert!(te < 1e-3 && re < 0.01, "error {te} m, {re} deg after {} iterations", res.iterations);
+        let (te, re) = (
+            translation_error(&res.target_from_source, &truth),
+            rotation_error_deg(&res.target_from_source, &truth),
+        );
+        assert!(
+            te < 1e-3 && re < 0.01,
+            "error {te} m, {re} deg after {} iterations",
+            res.iterations
+        );
         assert!(res.fitness > 0.95 && res.inlier_rmse < 1e-3, "{res:?}");
         assert!(res.translation_constraint > 0.01, "{res:?}");
     }

@@ -4,7 +4,9 @@
 //! `relockit_core::dataset`, never by calling `gen`.
 
 pub mod correspondences;
+pub mod fpfh;
 pub mod grid;
-pub mod normals;
 pub mod icp;
+pub mod normals;
+pub mod ransac;
 pub mod synthetic;

@@ -8,7 +8,12 @@ use crate::grid::Grid;
 /// Unit normals (smallest-eigenvalue direction of the neighbourhood covariance within `radius`,
 /// at most `max_neighbours` nearest), oriented towards `viewpoint`. Points with fewer than 3
 /// neighbours get `None`.
-pub fn estimate_normals(grid: &Grid, radius: f64, max_neighbours: usize, viewpoint: &Vector3<f64>) -> Vec<Option<Vector3<f64>>> {
+pub fn estimate_normals(
+    grid: &Grid,
+    radius: f64,
+    max_neighbours: usize,
+    viewpoint: &Vector3<f64>,
+) -> Vec<Option<Vector3<f64>>> {
     let pts = grid.points();
     pts.par_iter()
         .map(|p| {
@@ -44,8 +49,9 @@ mod tests {
 
     #[test]
     fn plane_normals() {
-        let pts: Vec<Vector3<f64>> =
-            (0..400).map(|i| Vector3::new((i % 20) as f64 * 0.1, (i / 20) as f64 * 0.1, 2.0)).collect();
+        let pts: Vec<Vector3<f64>> = (0..400)
+            .map(|i| Vector3::new((i % 20) as f64 * 0.1, (i / 20) as f64 * 0.1, 2.0))
+            .collect();
         let grid = Grid::new(&pts, 0.3);
         let n = estimate_normals(&grid, 0.3, 30, &Vector3::new(0.0, 0.0, 10.0));
         for v in n.iter().flatten() {

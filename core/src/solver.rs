@@ -25,7 +25,11 @@ impl Kernel {
             Kernel::L2 => 0.5 * r * r,
             Kernel::Huber(k) => {
                 let a = r.abs();
-                if a <= k { 0.5 * r * r } else { k * (a - 0.5 * k) }
+                if a <= k {
+                    0.5 * r * r
+                } else {
+                    k * (a - 0.5 * k)
+                }
             }
             Kernel::Cauchy(k) => 0.5 * k * k * (1.0 + (r / k).powi(2)).ln(),
         }
@@ -138,7 +142,8 @@ mod tests {
         for i in 0..6 {
             let mut d = Vector6::zeros();
             d[i] = 1e-6;
-            let fd = (residual(&apply_left(&d, &pose)) - residual(&apply_left(&(-d), &pose))) / 2e-6;
+            let fd =
+                (residual(&apply_left(&d, &pose)) - residual(&apply_left(&(-d), &pose))) / 2e-6;
             assert!((fd - j[i]).abs() < 1e-6, "component {i}: {fd} vs {}", j[i]);
         }
     }
