@@ -39,6 +39,31 @@ enum Command {
         #[arg(long)]
         no_progress: bool,
     },
+    /// Align sequences with lidar (accumulation along odometry, global registration, ICP), write
+    /// the estimated inter-sequence poses, their error against the exact truth, and pixel
+    /// correspondences for training.
+    AlignSequences {
+        /// Benchmark folder.
+        benchmark: PathBuf,
+        /// Reference sequence.
+        #[arg(long, required_unless_present = "all")]
+        reference: Option<String>,
+        /// Query sequence.
+        #[arg(long, required_unless_present = "all")]
+        query: Option<String>,
+        /// Every query sequence against its route's reference sequence.
+        #[arg(long, conflicts_with_all = ["reference", "query"])]
+        all: bool,
+        /// Rough first pose `refvehicle_from_queryvehicle` as "tx ty tz yaw_deg" (else global registration).
+        #[arg(long)]
+        init: Option<String>,
+        /// Correspondences from the `aligned` poses or the benchmark's `ground_truth`.
+        #[arg(long, default_value = "aligned")]
+        correspondences_from: String,
+        /// Output folder (default: BENCHMARK/alignment).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 fn main() {
@@ -49,8 +74,122 @@ fn main() {
     }
 }
 
+fn parse_init(s: &str) -> Result<relockit_core::pose::Pose> {
+    let v: Vec<f64> = s
+        .split_whitespace()
+        .map(str::parse)
+        .collect::<std::result::Result<_, _>>()
+        .with_context(|| format!("--init {s:?}: expected four numbers \"tx ty tz yaw_deg\""))?;
+    if v.len() != 4 || v.iter().any(|x| !x.is_finite()) {
+        bail!("--init {s:?}: expected four finite numbers \"tx ty tz yaw_deg\"");
+    }
+    Ok(relockit_core::pose::from_translation_ypr(
+        nalgebra::Vector3::new(v[0], v[1], v[2]),
+        v[3].to_radians(),
+        0.0,
+        0.0,
+    ))
+}
+
+fn align(
+    benchmark: &std::path::Path,
+    pairs: &[(String, String)],
+    init: Option<&str>,
+    correspondences_from: &str,
+    out: Option<&std::path::Path>,
+) -> Result<()> {
+    use relockit_align::pipeline::{AlignConfig, align_sequences};
+    if !["aligned", "ground_truth"].contains(&correspondences_from) {
+        bail!("--correspondences-from {correspondences_from:?}: use aligned or ground_truth");
+    }
+    let ds = relockit_core::dataset::Dataset::open(benchmark)
+        .with_context(|| format!("opening {}", benchmark.display()))?;
+    let init = init.map(parse_init).transpose()?;
+    let cfg = AlignConfig {
+        correspondences_from: correspondences_from.to_string(),
+        ..AlignConfig::default()
+    };
+    let root = out
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_else(|| benchmark.join("alignment"));
+    let say = |m: &str| eprintln!("{m}");
+    for (r, q) in pairs {
+        let dir = root.join(format!("{r}__{q}"));
+        let s = align_sequences(&ds, r, q, init, &cfg, &dir, &say)
+            .with_context(|| format!("aligning {q} to {r}"))?;
+        println!(
+            "{q} -> {r}: {} frame pairs, {} could not be aligned; output in {}",
+            s.frame_pairs,
+            s.failed,
+            s.out.display()
+        );
+        if let Some(e) = &s.errors {
+            println!(
+                "  error against the exact truth ({} of {} camera pairs aligned): translation median {:.3} m, p95 {:.3} m, max {:.3} m; rotation median {:.3} deg, p95 {:.3}, max {:.3}",
+                e.aligned,
+                e.pairs,
+                e.translation_m.median,
+                e.translation_m.p95,
+                e.translation_m.max,
+                e.rotation_deg.median,
+                e.rotation_deg.p95,
+                e.rotation_deg.max
+            );
+        }
+        println!(
+            "  {} correspondence files, {} correspondences; view: rerun {}",
+            s.correspondence_files,
+            s.correspondences,
+            dir.join("recording.rrd").display()
+        );
+    }
+    Ok(())
+}
+
 fn run(cli: &Cli) -> Result<()> {
     match &cli.command {
+        Command::AlignSequences {
+            benchmark,
+            reference,
+            query,
+            all,
+            init,
+            correspondences_from,
+            out,
+        } => {
+            let pairs: Vec<(String, String)> = if *all {
+                let ds = relockit_core::dataset::Dataset::open(benchmark)
+                    .with_context(|| format!("opening {}", benchmark.display()))?;
+                let m = &ds.manifest;
+                let mut v = Vec::new();
+                for r in m
+                    .sequences
+                    .iter()
+                    .filter(|s| s.weather == m.reference_weather)
+                {
+                    for q in m
+                        .sequences
+                        .iter()
+                        .filter(|s| s.route == r.route && s.name != r.name)
+                    {
+                        v.push((r.name.clone(), q.name.clone()));
+                    }
+                }
+                v
+            } else {
+                match (reference, query) {
+                    (Some(r), Some(q)) => vec![(r.clone(), q.clone())],
+                    _ => bail!("give --reference and --query, or --all"),
+                }
+            };
+            align(
+                benchmark,
+                &pairs,
+                init.as_deref(),
+                correspondences_from,
+                out.as_deref(),
+            )
+        }
         Command::GenerateBenchmark {
             scene,
             out,

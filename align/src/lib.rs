@@ -2,11 +2,29 @@
 //! along odometry, FPFH + RANSAC global registration, point-to-plane ICP, chained along the route),
 //! and the pixel correspondences training needs. Reads what `gen` wrote through
 //! `relockit_core::dataset`, never by calling `gen`.
+//!
+//! Pieces: `grid` (voxel hash index), `normals`, `icp`, `fpfh`, `ransac` (global registration),
+//! `accumulate` (scans along odometry), `correspondences`, `pipeline` (`align-sequences`),
+//! `recording`, `synthetic` (a street cloud for tests and benchmarks).
 
+pub mod accumulate;
 pub mod correspondences;
 pub mod fpfh;
 pub mod grid;
 pub mod icp;
 pub mod normals;
+pub mod pipeline;
 pub mod ransac;
+pub mod recording;
 pub mod synthetic;
+
+/// Errors of the alignment stage; each names the file or the step.
+#[derive(Debug, thiserror::Error)]
+pub enum AlignError {
+    #[error("{0}")]
+    Input(String),
+    #[error(transparent)]
+    Core(#[from] relockit_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, AlignError>;

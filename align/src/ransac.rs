@@ -167,7 +167,7 @@ pub fn global_register(
         }
         hyps.push((count_inliers(&t), t));
     }
-    hyps.sort_by(|a, b| b.0.cmp(&a.0));
+    hyps.sort_by_key(|h| std::cmp::Reverse(h.0));
     let (best_n, best_t) = *hyps.first()?;
     // Refine with all inliers of the best hypothesis.
     let (s_in, d_in): (Vec<_>, Vec<_>) = corr

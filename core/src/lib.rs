@@ -17,6 +17,7 @@ pub mod dataset;
 pub mod depth;
 pub mod error;
 pub mod image_io;
+pub mod npy;
 pub mod pairs;
 pub mod ply;
 pub mod pointcloud;
