@@ -519,7 +519,22 @@ fn write_outputs(
                 .unwrap_or_default()
                 .as_bytes(),
         )?;
-        recorder.log_errors(results, &t_err)?;
+    }
+    let vehicle_errors: Vec<Option<f64>> = results
+        .iter()
+        .map(|r| match (&gt_ref, &gt_query, r.refveh_from_queryveh) {
+            (Some(a), Some(b), Some(t)) => Some(translation_error(
+                &t,
+                &(a[r.ref_frame].pose.inverse() * b[r.query_frame].pose),
+            )),
+            _ => None,
+        })
+        .collect();
+    recorder.log_series(results, &vehicle_errors)?;
+    if let (Some(a), Some(b)) = (&gt_ref, &gt_query) {
+        let pa: Vec<Pose> = a.iter().map(|s| s.pose).collect();
+        let pb: Vec<Pose> = b.iter().map(|s| s.pose).collect();
+        recorder.log_trajectories(reference, query, &pa, &pb)?;
     }
     recorder.finish()?;
     Ok(AlignSummary {

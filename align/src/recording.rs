@@ -4,6 +4,8 @@
 //! align/<ref>__<query>/query_before         Points3D, the query cloud at the initial guess
 //! align/<ref>__<query>/query_after          Points3D, the query cloud at the solution
 //! align/<ref>__<query>/translation_error_m  Scalars, per pair (timeline `frame` = query frame)
+//! align/<ref>__<query>/fitness              Scalars, per pair
+//! world/<seq>/trajectory                    LineStrips3D of both sequences (ground truth when known)
 //! align/<ref>__<query>/correspondences/{reference,query}  EncodedImage + Points2D (first pairs)
 //! ```
 
@@ -91,13 +93,45 @@ impl AlignRecorder {
         Ok(())
     }
 
-    pub fn log_errors(&mut self, results: &[FrameResult], _t_err: &[f64]) -> Result<()> {
-        for r in results {
+    /// Per pair: fitness, and the vehicle-level translation error against the truth when known.
+    pub fn log_series(&mut self, results: &[FrameResult], errors: &[Option<f64>]) -> Result<()> {
+        for (r, e) in results.iter().zip(errors) {
             viz::set_frame(&self.rec, r.query_frame, 0.0);
             self.rec
                 .log(format!("{}/fitness", self.base), &Scalars::new([r.fitness]))
                 .map_err(err)?;
+            if let Some(e) = e {
+                self.rec
+                    .log(
+                        format!("{}/translation_error_m", self.base),
+                        &Scalars::new([*e]),
+                    )
+                    .map_err(err)?;
+            }
         }
+        Ok(())
+    }
+
+    /// Trajectories (world frame) of both sequences.
+    pub fn log_trajectories(
+        &mut self,
+        reference: &str,
+        query: &str,
+        ref_poses: &[Pose],
+        query_poses: &[Pose],
+    ) -> Result<()> {
+        viz::log_trajectory_static(
+            &self.rec,
+            &viz::trajectory_entity(reference),
+            ref_poses,
+            [120, 120, 220],
+        )?;
+        viz::log_trajectory_static(
+            &self.rec,
+            &viz::trajectory_entity(query),
+            query_poses,
+            [230, 140, 40],
+        )?;
         Ok(())
     }
 
