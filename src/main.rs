@@ -64,6 +64,25 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Benchmarks that print figures.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Time each registration stage on a fixed synthetic street pair with a known transform; the
+    /// clouds are written as PLY for `bench/open3d_align.py`.
+    Align {
+        /// Where the clouds and the report go.
+        #[arg(long, default_value = "bench-out/align")]
+        out: PathBuf,
+        /// Repeats (the median time is reported).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+    },
 }
 
 fn main() {
@@ -72,6 +91,10 @@ fn main() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 fn parse_init(s: &str) -> Result<relockit_core::pose::Pose> {
@@ -148,6 +171,42 @@ fn align(
 
 fn run(cli: &Cli) -> Result<()> {
     match &cli.command {
+        Command::Bench {
+            what: BenchCommand::Align { out, repeat },
+        } => {
+            let r = relockit_align::bench::bench_align(out, *repeat).context("bench align")?;
+            println!(
+                "relockit align on {} source / {} target points (median of {repeat} runs, {} threads):",
+                r.source_points,
+                r.target_points,
+                rayon_threads()
+            );
+            println!(
+                "  voxel downsample {:.3} s, normals {:.3} s, FPFH {:.3} s (each: target at 1 m)",
+                r.downsample_s, r.normals_s, r.fpfh_s
+            );
+            println!(
+                "  global registration (both clouds: features, matching, RANSAC) {:.3} s, ICP {:.3} s, global + ICP {:.3} s",
+                r.global_s, r.icp_s, r.total_s
+            );
+            println!(
+                "  global error {:.3} m / {:.3} deg; after ICP {:.5} m / {:.4} deg (fitness {:.3})",
+                r.global_translation_error_m,
+                r.global_rotation_error_deg,
+                r.translation_error_m,
+                r.rotation_error_deg,
+                r.icp_fitness
+            );
+            let report = out.join("relockit.json");
+            std::fs::write(&report, serde_json::to_string_pretty(&r)?)
+                .with_context(|| report.display().to_string())?;
+            println!(
+                "  clouds and truth in {}; compare: python bench/open3d_align.py {}",
+                out.display(),
+                out.display()
+            );
+            Ok(())
+        }
         Command::AlignSequences {
             benchmark,
             reference,

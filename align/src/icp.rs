@@ -56,7 +56,7 @@ impl Default for IcpConfig {
                 },
             ],
             huber_fraction: 0.3,
-            min_update: 1e-7,
+            min_update: 1e-5,
         }
     }
 }

@@ -8,6 +8,7 @@
 //! `recording`, `synthetic` (a street cloud for tests and benchmarks).
 
 pub mod accumulate;
+pub mod bench;
 pub mod correspondences;
 pub mod fpfh;
 pub mod grid;

@@ -1,0 +1,138 @@
+//! `relockit bench align`: times every registration stage on a fixed pair of clouds with a known
+//! transform, and writes the clouds as PLY so other tools (`bench/open3d_align.py`) run on exactly
+//! the same input.
+
+use std::path::Path;
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use relockit_core::pointcloud::{PointCloud, write_ply_cloud};
+use relockit_core::pose::{rotation_error_deg, translation_error};
+use serde::Serialize;
+
+use crate::fpfh::compute_fpfh;
+use crate::grid::{Grid, voxel_downsample};
+use crate::icp::{IcpConfig, icp};
+use crate::normals::estimate_normals;
+use crate::ransac::{GlobalConfig, global_register};
+use crate::synthetic::street_cloud;
+use crate::{AlignError, Result};
+
+/// Seconds per stage (median over the repeats) and the errors of the result.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub source_points: usize,
+    pub target_points: usize,
+    pub downsample_s: f64,
+    pub normals_s: f64,
+    pub fpfh_s: f64,
+    /// Global registration as a whole (features, matching, RANSAC).
+    pub global_s: f64,
+    pub icp_s: f64,
+    pub total_s: f64,
+    pub global_translation_error_m: f64,
+    pub global_rotation_error_deg: f64,
+    pub translation_error_m: f64,
+    pub rotation_error_deg: f64,
+    pub icp_fitness: f64,
+}
+
+/// The fixed pair: a 90 m synthetic street and an independently sampled, partly overlapping scan of
+/// it under a known transform (`target_from_source`).
+pub fn fixed_pair() -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>, Isometry3<f64>) {
+    let target = street_cloud(90.0, 0.1, 7, 1);
+    let truth = Isometry3::new(
+        Vector3::new(3.0, -1.5, 0.1),
+        Vector3::new(0.0, 0.0, 25f64.to_radians()),
+    );
+    let source = street_cloud(90.0, 0.1, 7, 2)
+        .into_iter()
+        .filter(|p| p.x > -30.0)
+        .map(|p| (truth.inverse() * Point3::from(p)).coords)
+        .collect();
+    (source, target, truth)
+}
+
+fn write_cloud(path: &Path, pts: &[Vector3<f64>]) -> Result<()> {
+    let mut c = PointCloud::default();
+    for p in pts {
+        c.push([p.x as f32, p.y as f32, p.z as f32], 1.0, 0);
+    }
+    Ok(write_ply_cloud(path, &c)?)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Runs the benchmark `repeat` times; writes `source.ply`, `target.ply` and `truth.txt` to `out`.
+pub fn bench_align(out: &Path, repeat: usize) -> Result<BenchReport> {
+    let (source, target, truth) = fixed_pair();
+    write_cloud(&out.join("source.ply"), &source)?;
+    write_cloud(&out.join("target.ply"), &target)?;
+    let m = truth.to_homogeneous();
+    let rows: Vec<String> = (0..4)
+        .map(|r| {
+            (0..4)
+                .map(|c| format!("{:.12}", m[(r, c)]))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .collect();
+    relockit_core::atomic::write_bytes(
+        &out.join("truth.txt"),
+        format!("{}\n", rows.join("\n")).as_bytes(),
+    )?;
+    let gcfg = GlobalConfig::default();
+    let icfg = IcpConfig::default();
+    let mut t = [const { Vec::new() }; 6];
+    let mut last = None;
+    for _ in 0..repeat.max(1) {
+        let start = Instant::now();
+        let s0 = Instant::now();
+        let down = voxel_downsample(&target, gcfg.voxel_m);
+        let _fine = voxel_downsample(&target, 0.15);
+        t[0].push(s0.elapsed().as_secs_f64());
+        let s0 = Instant::now();
+        let g = Grid::new(&down, gcfg.normal_radius_m);
+        let normals =
+            estimate_normals(&g, gcfg.normal_radius_m, 30, &Vector3::new(0.0, 0.0, 100.0));
+        t[1].push(s0.elapsed().as_secs_f64());
+        let s0 = Instant::now();
+        let fg = Grid::new(&down, gcfg.feature_radius_m);
+        let _f = compute_fpfh(&fg, &normals, gcfg.feature_radius_m);
+        t[2].push(s0.elapsed().as_secs_f64());
+        let s0 = Instant::now();
+        let global = global_register(&source, &target, &gcfg).ok_or_else(|| {
+            AlignError::Input("bench: global registration found no matches".into())
+        })?;
+        t[3].push(s0.elapsed().as_secs_f64());
+        let s0 = Instant::now();
+        let res = icp(&source, &target, &global.target_from_source, &icfg);
+        t[4].push(s0.elapsed().as_secs_f64());
+        t[5].push(
+            start.elapsed().as_secs_f64()
+                - t[0].last().unwrap_or(&0.0)
+                - t[1].last().unwrap_or(&0.0)
+                - t[2].last().unwrap_or(&0.0),
+        );
+        last = Some((global, res));
+    }
+    let (global, res) = last.ok_or_else(|| AlignError::Input("bench: nothing ran".into()))?;
+    Ok(BenchReport {
+        source_points: source.len(),
+        target_points: target.len(),
+        downsample_s: median(t[0].clone()),
+        normals_s: median(t[1].clone()),
+        fpfh_s: median(t[2].clone()),
+        global_s: median(t[3].clone()),
+        icp_s: median(t[4].clone()),
+        total_s: median(t[5].clone()),
+        global_translation_error_m: translation_error(&global.target_from_source, &truth),
+        global_rotation_error_deg: rotation_error_deg(&global.target_from_source, &truth),
+        translation_error_m: translation_error(&res.target_from_source, &truth),
+        rotation_error_deg: rotation_error_deg(&res.target_from_source, &truth),
+        icp_fitness: res.fitness,
+    })
+}

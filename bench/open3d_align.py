@@ -1,0 +1,81 @@
+#!/usr/bin/env python3
+"""Open3D's standard registration pipeline on the clouds `relockit bench align` wrote.
+
+    python3 -m venv /tmp/o3d && /tmp/o3d/bin/pip install open3d-cpu numpy
+    relockit bench align --out bench-out/align
+    /tmp/o3d/bin/python bench/open3d_align.py bench-out/align
+
+The same schedule as relockit's defaults: 1 m voxels, normals within 2 m, FPFH within 5 m, mutual
+filter, RANSAC (edge-length 0.9 and distance 1.5 m checkers), then point-to-plane ICP at 0.6 / 0.3 /
+0.15 m voxels with 2.0 / 0.8 / 0.3 m correspondence distances. Prints times and errors against the
+known transform in truth.txt, and relockit's figures from relockit.json beside them.
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+
+def errors(t, truth):
+    d = np.linalg.inv(truth) @ t
+    te = float(np.linalg.norm(t[:3, 3] - truth[:3, 3]))
+    re = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    return te, re
+
+
+def main(folder):
+    folder = Path(folder)
+    src = o3d.io.read_point_cloud(str(folder / "source.ply"))
+    tgt = o3d.io.read_point_cloud(str(folder / "target.ply"))
+    truth = np.loadtxt(folder / "truth.txt")
+    o3d.utility.random.seed(1)
+    reg = o3d.pipelines.registration
+
+    t0 = time.perf_counter()
+
+    def features(pc):
+        down = pc.voxel_down_sample(1.0)
+        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0, max_nn=30))
+        f = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0, max_nn=100))
+        return down, f
+
+    sd, sf = features(src)
+    td, tf = features(tgt)
+    g = reg.registration_ransac_based_on_feature_matching(
+        sd, td, sf, tf, True, 1.5,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5)],
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+    t_global = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    t = g.transformation
+    for voxel, dist, iters in [(0.6, 2.0, 30), (0.3, 0.8, 30), (0.15, 0.3, 40)]:
+        s = src.voxel_down_sample(voxel)
+        d = tgt.voxel_down_sample(voxel)
+        d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(2.5 * voxel, 0.3), max_nn=30))
+        r = reg.registration_icp(
+            s, d, dist, t, reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=iters),
+        )
+        t = r.transformation
+    t_icp = time.perf_counter() - t1
+    ge, gr = errors(g.transformation, truth)
+    te, rerr = errors(t, truth)
+    print(f"open3d {o3d.__version__} on {len(src.points)} source / {len(tgt.points)} target points:")
+    print(f"  global registration {t_global:.3f} s, ICP {t_icp:.3f} s, global + ICP {t_global + t_icp:.3f} s")
+    print(f"  global error {ge:.3f} m / {gr:.3f} deg; after ICP {te:.5f} m / {rerr:.4f} deg (fitness {r.fitness:.3f})")
+    ours = folder / "relockit.json"
+    if ours.exists():
+        o = json.loads(ours.read_text())
+        print("relockit on the same clouds:")
+        print(f"  global registration {o['global_s']:.3f} s, ICP {o['icp_s']:.3f} s, global + ICP {o['total_s']:.3f} s")
+        print(f"  global error {o['global_translation_error_m']:.3f} m / {o['global_rotation_error_deg']:.3f} deg; "
+              f"after ICP {o['translation_error_m']:.5f} m / {o['rotation_error_deg']:.4f} deg (fitness {o['icp_fitness']:.3f})")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "bench-out/align")
