@@ -43,14 +43,24 @@ enum Command {
     /// the estimated inter-sequence poses, their error against the exact truth, and pixel
     /// correspondences for training.
     AlignSequences {
-        /// Benchmark folder.
-        benchmark: PathBuf,
+        /// Benchmark folder (or give --reference-dir and --query-dir for sequences in the generic format).
+        #[arg(required_unless_present = "reference_dir")]
+        benchmark: Option<PathBuf>,
         /// Reference sequence.
-        #[arg(long, required_unless_present = "all")]
+        #[arg(long, required_unless_present_any = ["all", "reference_dir"])]
         reference: Option<String>,
         /// Query sequence.
-        #[arg(long, required_unless_present = "all")]
+        #[arg(long, required_unless_present_any = ["all", "reference_dir"])]
         query: Option<String>,
+        /// A reference sequence in the generic format (scans/, timestamps.txt, odometry.txt, vehicle_from_lidar.txt).
+        #[arg(long, requires_all = ["query_dir", "out"], conflicts_with_all = ["benchmark", "all"])]
+        reference_dir: Option<PathBuf>,
+        /// A query sequence in the generic format.
+        #[arg(long, requires = "reference_dir")]
+        query_dir: Option<PathBuf>,
+        /// Generic format: a pair every this many metres of query travel.
+        #[arg(long, default_value_t = 5.0)]
+        step_m: f64,
         /// Every query sequence against its route's reference sequence.
         #[arg(long, conflicts_with_all = ["reference", "query"])]
         all: bool,
@@ -208,6 +218,30 @@ fn run(cli: &Cli) -> Result<()> {
             Ok(())
         }
         Command::AlignSequences {
+            reference_dir: Some(rdir),
+            query_dir: Some(qdir),
+            init,
+            out: Some(out),
+            step_m,
+            ..
+        } => {
+            let init = init.as_deref().map(parse_init).transpose()?;
+            let cfg = relockit_align::pipeline::AlignConfig::default();
+            let say = |m: &str| eprintln!("{m}");
+            let s =
+                relockit_align::pipeline::align_generic(rdir, qdir, init, *step_m, &cfg, out, &say)
+                    .with_context(|| {
+                        format!("aligning {} to {}", qdir.display(), rdir.display())
+                    })?;
+            println!(
+                "{} frame pairs, {} could not be aligned; output in {}",
+                s.frame_pairs,
+                s.failed,
+                s.out.display()
+            );
+            Ok(())
+        }
+        Command::AlignSequences {
             benchmark,
             reference,
             query,
@@ -215,7 +249,11 @@ fn run(cli: &Cli) -> Result<()> {
             init,
             correspondences_from,
             out,
+            ..
         } => {
+            let Some(benchmark) = benchmark else {
+                bail!("give a benchmark folder, or --reference-dir, --query-dir and --out")
+            };
             let pairs: Vec<(String, String)> = if *all {
                 let ds = relockit_core::dataset::Dataset::open(benchmark)
                     .with_context(|| format!("opening {}", benchmark.display()))?;

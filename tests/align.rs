@@ -74,6 +74,87 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     assert!(files > 0 && index.contains(",intra,") && index.contains(",inter,"));
     common::rrd_verify(&adir.join("recording.rrd"));
 
+    // The same two sequences in the generic format (scans, timestamps, odometry, extrinsic), as a
+    // user's own drives would come: aligned from a rough first guess.
+    let ds = Dataset::open(&bench).expect("dataset");
+    let lidar = ds
+        .manifest
+        .lidars
+        .iter()
+        .find(|l| l.name == "pushbroom")
+        .expect("pushbroom");
+    for seq in ["r__clear_noon", "r__wet_noon"] {
+        let g = dir.path().join("generic").join(seq);
+        std::fs::create_dir_all(g.join("scans")).expect("mkdir");
+        for e in std::fs::read_dir(ds.layout.lidar_dir(seq, "pushbroom"))
+            .expect("ls")
+            .flatten()
+        {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.ends_with(".ply") {
+                std::fs::copy(e.path(), g.join("scans").join(&name)).expect("copy");
+            }
+        }
+        std::fs::copy(
+            ds.layout.lidar_timestamps(seq, "pushbroom"),
+            g.join("timestamps.txt"),
+        )
+        .expect("copy");
+        std::fs::copy(ds.layout.odometry(seq), g.join("odometry.txt")).expect("copy");
+        let t = lidar.vehicle_from_lidar.translation.vector;
+        let q = lidar.vehicle_from_lidar.rotation.coords;
+        std::fs::write(
+            g.join("vehicle_from_lidar.txt"),
+            format!("{} {} {} {} {} {} {}\n", t.x, t.y, t.z, q.x, q.y, q.z, q.w),
+        )
+        .expect("write");
+    }
+    let gt_r = ds.poses("r__clear_noon").expect("gt");
+    let gt_q = ds.poses("r__wet_noon").expect("gt");
+    let t0 = gt_r[0].pose.inverse() * gt_q[0].pose;
+    let init = format!(
+        "{} {} {} {}",
+        t0.translation.x + 0.3,
+        t0.translation.y - 0.2,
+        t0.translation.z,
+        t0.rotation.euler_angles().2.to_degrees() + 2.0
+    );
+    let gout = dir.path().join("generic_out");
+    let out = common::relockit()
+        .arg("align-sequences")
+        .arg("--reference-dir")
+        .arg(dir.path().join("generic/r__clear_noon"))
+        .arg("--query-dir")
+        .arg(dir.path().join("generic/r__wet_noon"))
+        .args(["--init", &init, "--step-m", "4"])
+        .arg("--out")
+        .arg(&gout)
+        .output()
+        .expect("run");
+    common::assert_ok(&out);
+    let csv = std::fs::read_to_string(gout.join("poses.csv")).expect("poses.csv");
+    let (mut ok, mut rows) = (0, 0);
+    for line in csv.lines().skip(1) {
+        rows += 1;
+        let f: Vec<&str> = line.split(',').collect();
+        if f[2] == "failed" {
+            continue;
+        }
+        let (rf, qf): (usize, usize) = (f[0].parse().expect("frame"), f[1].parse().expect("frame"));
+        let v: Vec<f64> = f[6..18]
+            .iter()
+            .map(|x| x.parse().expect("number"))
+            .collect();
+        let gt = gt_r[rf].pose.inverse() * gt_q[qf].pose;
+        let err = (nalgebra::Vector3::new(v[3], v[7], v[11]) - gt.translation.vector).norm();
+        assert!(err < 0.6, "generic pair {rf}/{qf}: {err} m off");
+        ok += 1;
+    }
+    assert!(
+        rows >= 3 && ok == rows,
+        "{ok} of {rows} generic pairs aligned:\n{csv}"
+    );
+
     // Sequences that do not share a route: a clear error, nothing aligned.
     let out = align(
         &bench,
@@ -84,7 +165,6 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     assert!(err.contains("do not share a route"), "{err}");
 
     // A corrupt scan is named.
-    let ds = Dataset::open(&bench).expect("dataset");
     let scan = ds.layout.lidar_scan("r__wet_noon", "pushbroom", 3);
     let bytes = std::fs::read(&scan).expect("scan");
     std::fs::write(&scan, &bytes[..bytes.len() / 2]).expect("truncate");

@@ -60,14 +60,15 @@ fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
     Ok(out)
 }
 
-/// Loads every scan of `lidar` in `seq` and places it with the sequence's odometry.
+/// Loads every scan of `lidar` in `seq` of a relockit benchmark and places it with the sequence's
+/// odometry.
 pub fn load_scans(ds: &Dataset, seq: &str, lidar: &str) -> Result<SequenceScans> {
-    let info = ds.manifest.sequence(seq).ok_or_else(|| {
-        AlignError::Input(format!(
+    if ds.manifest.sequence(seq).is_none() {
+        return Err(AlignError::Input(format!(
             "{}: no sequence {seq:?}",
             ds.layout.manifest().display()
-        ))
-    })?;
+        )));
+    }
     let lidar_info = ds
         .manifest
         .lidars
@@ -80,28 +81,100 @@ pub fn load_scans(ds: &Dataset, seq: &str, lidar: &str) -> Result<SequenceScans>
             ))
         })?;
     let odom_path = ds.layout.odometry(seq);
-    let odom: Vec<Isometry3<f64>> = read_tum(&odom_path)?.into_iter().map(|s| s.pose).collect();
+    let odom = read_tum(&odom_path)?;
+    let times = read_timestamps(&ds.layout.lidar_timestamps(seq, lidar))?;
+    place_scans(
+        seq,
+        &odom_path,
+        &odom,
+        &times,
+        &lidar_info.vehicle_from_lidar,
+        &|k| ds.layout.lidar_scan(seq, lidar, k),
+    )
+}
+
+/// Loads a sequence given in the generic format (see README): `DIR/scans/NNNNNN.ply` (lidar frame),
+/// `DIR/timestamps.txt` (`index timestamp_s`), `DIR/odometry.txt` (TUM `odom_from_vehicle`, any
+/// timestamps covering the scans) and `DIR/vehicle_from_lidar.txt` (`tx ty tz qx qy qz qw`).
+pub fn load_generic(dir: &Path) -> Result<SequenceScans> {
+    let name = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    let extr = dir.join("vehicle_from_lidar.txt");
+    let text = std::fs::read_to_string(&extr)
+        .map_err(|e| AlignError::Input(format!("{}: {e}", extr.display())))?;
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .filter(|w| !w.starts_with('#'))
+        .map(str::parse)
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| AlignError::Input(format!("{}: {e}", extr.display())))?;
+    if v.len() != 7 || v.iter().any(|x| !x.is_finite()) {
+        return Err(AlignError::Input(format!(
+            "{}: expected 'tx ty tz qx qy qz qw'",
+            extr.display()
+        )));
+    }
+    let q = nalgebra::Quaternion::new(v[6], v[3], v[4], v[5]);
+    if q.norm() < 1e-9 {
+        return Err(AlignError::Input(format!(
+            "{}: zero quaternion",
+            extr.display()
+        )));
+    }
+    let vehicle_from_lidar = Isometry3::from_parts(
+        Translation3::new(v[0], v[1], v[2]),
+        nalgebra::UnitQuaternion::from_quaternion(q),
+    );
+    let odom_path = dir.join("odometry.txt");
+    let odom = read_tum(&odom_path)?;
+    let times = read_timestamps(&dir.join("timestamps.txt"))?;
+    place_scans(
+        &name,
+        &odom_path,
+        &odom,
+        &times,
+        &vehicle_from_lidar,
+        &|k| dir.join("scans").join(format!("{k:06}.ply")),
+    )
+}
+
+/// Places scans (taken at `times`) with odometry interpolated at their timestamps.
+fn place_scans(
+    seq: &str,
+    odom_path: &Path,
+    odom: &[relockit_core::pose_io::StampedPose],
+    times: &[f64],
+    vehicle_from_lidar: &Isometry3<f64>,
+    scan_path: &dyn Fn(usize) -> std::path::PathBuf,
+) -> Result<SequenceScans> {
     if odom.len() < 2 {
         return Err(AlignError::Input(format!(
             "{}: fewer than two odometry poses",
             odom_path.display()
         )));
     }
-    let fps = ds.manifest.fps;
-    let times = read_timestamps(&ds.layout.lidar_timestamps(seq, lidar))?;
-    let covered = (odom.len() - 1) as f64 / fps;
-    if let Some(last) = times.last()
-        && *last > covered + 1e-6
-    {
+    if odom.windows(2).any(|w| w[1].timestamp <= w[0].timestamp) {
         return Err(AlignError::Input(format!(
-            "{}: {} odometry poses cover {covered:.2} s, but lidar {lidar} has scans until {last:.2} s ({} frames in the manifest): the odometry is shorter than the scans",
-            odom_path.display(),
-            odom.len(),
-            info.num_frames
+            "{}: timestamps must increase",
+            odom_path.display()
         )));
     }
+    let (first, last_t) = (odom[0].timestamp, odom[odom.len() - 1].timestamp);
+    if let Some(t) = times
+        .iter()
+        .find(|t| **t < first - 1e-6 || **t > last_t + 1e-6)
+    {
+        return Err(AlignError::Input(format!(
+            "{}: {} odometry poses cover {first:.2}..{last_t:.2} s, but a scan is at {t:.2} s: the odometry is shorter than the scans",
+            odom_path.display(),
+            odom.len()
+        )));
+    }
+    let frame_odom: Vec<Isometry3<f64>> = odom.iter().map(|s| s.pose).collect();
     let mut frame_distance = vec![0.0];
-    for w in odom.windows(2) {
+    for w in frame_odom.windows(2) {
         let d = frame_distance[frame_distance.len() - 1]
             + (w[1].translation.vector - w[0].translation.vector).norm();
         frame_distance.push(d);
@@ -110,12 +183,15 @@ pub fn load_scans(ds: &Dataset, seq: &str, lidar: &str) -> Result<SequenceScans>
     let mut scan_distance = Vec::with_capacity(times.len());
     let mut total = 0;
     for (k, &t) in times.iter().enumerate() {
-        let x = t * fps;
-        let f = (x.floor() as usize).min(odom.len() - 2);
-        let s = (x - f as f64).clamp(0.0, 1.0);
+        let f = odom
+            .partition_point(|s| s.timestamp <= t)
+            .clamp(1, odom.len() - 1)
+            - 1;
+        let span = odom[f + 1].timestamp - odom[f].timestamp;
+        let s = ((t - odom[f].timestamp) / span).clamp(0.0, 1.0);
         let odom_from_lidar =
-            interpolate(&odom[f], &odom[f + 1], s) * lidar_info.vehicle_from_lidar;
-        let cloud = read_ply_cloud(&ds.layout.lidar_scan(seq, lidar, k))?;
+            interpolate(&frame_odom[f], &frame_odom[f + 1], s) * vehicle_from_lidar;
+        let cloud = read_ply_cloud(&scan_path(k))?;
         total += cloud.len();
         scans.push(
             cloud
@@ -132,12 +208,12 @@ pub fn load_scans(ds: &Dataset, seq: &str, lidar: &str) -> Result<SequenceScans>
     }
     if total == 0 {
         return Err(AlignError::Input(format!(
-            "{seq}: lidar {lidar} has no points in any scan"
+            "{seq}: no lidar points in any scan"
         )));
     }
     Ok(SequenceScans {
         sequence: seq.to_string(),
-        frame_odom: odom,
+        frame_odom,
         frame_distance,
         scan_distance,
         scans,

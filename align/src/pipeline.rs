@@ -582,6 +582,147 @@ fn write_correspondences(
     Ok(c.rows.len())
 }
 
+/// Aligns two sequences given in the generic format (`accumulate::load_generic`), e.g. a user's own
+/// drives: a pair every `step_m` metres of query travel; `init` is `refvehicle_from_queryvehicle`
+/// at the first frames of both (else global registration). Each query frame is paired with the
+/// reference frame nearest to where the current solution puts it. Writes `poses.csv`
+/// (vehicle level), `config.json` and `recording.rrd` to `out`.
+pub fn align_generic(
+    reference_dir: &Path,
+    query_dir: &Path,
+    init: Option<Pose>,
+    step_m: f64,
+    cfg: &AlignConfig,
+    out: &Path,
+    say: &dyn Fn(&str),
+) -> Result<AlignSummary> {
+    let rs = crate::accumulate::load_generic(reference_dir)?;
+    let qs = crate::accumulate::load_generic(query_dir)?;
+    let mut recorder = crate::recording::AlignRecorder::new(out, &rs.sequence, &qs.sequence)?;
+    // Query frames every step_m of travel.
+    let mut qframes = vec![0];
+    for (i, d) in qs.frame_distance.iter().enumerate() {
+        if d - qs.frame_distance[qframes[qframes.len() - 1]] >= step_m {
+            qframes.push(i);
+        }
+    }
+    let mut results = Vec::new();
+    // (ref frame, query frame, solution) of the last success; before any: frames 0, 0 and `init`.
+    let mut anchor: Option<(usize, usize, Pose)> = init.map(|t| (0, 0, t));
+    let mut solved = false;
+    for (k, &qf) in qframes.iter().enumerate() {
+        // Where the current solution puts this query frame, in the reference odometry frame.
+        let (rf, guess) = match &anchor {
+            Some((arf, aqf, t)) => {
+                let refodom_from_q =
+                    rs.frame_odom[*arf] * t * (qs.frame_odom[*aqf].inverse() * qs.frame_odom[qf]);
+                let rf = (0..rs.frame_odom.len())
+                    .min_by(|&a, &b| {
+                        let da = (rs.frame_odom[a].translation.vector
+                            - refodom_from_q.translation.vector)
+                            .norm();
+                        let db = (rs.frame_odom[b].translation.vector
+                            - refodom_from_q.translation.vector)
+                            .norm();
+                        da.total_cmp(&db)
+                    })
+                    .unwrap_or(0);
+                let path = if solved {
+                    AlignPath::Chained
+                } else {
+                    AlignPath::Init
+                };
+                (
+                    rf,
+                    Some((rs.frame_odom[rf].inverse() * refodom_from_q, path)),
+                )
+            }
+            None => (0, None),
+        };
+        let rc = rs.accumulate(rf, cfg.window_m, cfg.accumulate_voxel_m);
+        let qc = qs.accumulate(qf, cfg.window_m, cfg.accumulate_voxel_m);
+        let (path, res, reason) = register_pair(&rc, &qc, guess, cfg);
+        let pose = (path != AlignPath::Failed)
+            .then(|| res.as_ref().map(|r| r.target_from_source))
+            .flatten();
+        if let Some(p) = pose {
+            anchor = Some((rf, qf, p));
+            solved = true;
+        }
+        recorder.log_pair(qf, &rc, &qc, guess.map(|g| g.0), pose)?;
+        say(&format!(
+            "pair {}/{}: reference frame {rf}, query frame {qf}: {} {reason}",
+            k + 1,
+            qframes.len(),
+            path.name()
+        ));
+        results.push(FrameResult {
+            ref_frame: rf,
+            query_frame: qf,
+            path,
+            refveh_from_queryveh: pose,
+            fitness: res.as_ref().map_or(0.0, |r| r.fitness),
+            inlier_rmse: res.as_ref().map_or(f64::NAN, |r| r.inlier_rmse),
+            iterations: res.as_ref().map_or(0, |r| r.iterations),
+            reason,
+        });
+    }
+    let mut csv = String::from(
+        "ref_frame,query_frame,path,fitness,inlier_rmse_m,iterations,r00,r01,r02,tx,r10,r11,r12,ty,r20,r21,r22,tz,reason\n",
+    );
+    for r in &results {
+        let _ = write!(
+            csv,
+            "{},{},{},{:.4},{:.5},{}",
+            r.ref_frame,
+            r.query_frame,
+            r.path.name(),
+            r.fitness,
+            r.inlier_rmse,
+            r.iterations
+        );
+        match r.refveh_from_queryveh {
+            Some(t) => {
+                let m = t.to_homogeneous();
+                for row in 0..3 {
+                    for c in 0..4 {
+                        let _ = write!(csv, ",{:.9}", m[(row, c)]);
+                    }
+                }
+            }
+            None => csv.push_str(&",".repeat(12)),
+        }
+        let _ = writeln!(csv, ",{}", r.reason.replace(',', ";"));
+    }
+    atomic::write_bytes(&out.join("poses.csv"), csv.as_bytes())?;
+    let resolved = serde_json::json!({
+        "tool": {"name": "relockit", "version": relockit_core::TOOL_VERSION},
+        "reference_dir": reference_dir.display().to_string(),
+        "query_dir": query_dir.display().to_string(),
+        "step_m": step_m,
+        "config": cfg,
+    });
+    atomic::write_bytes(
+        &out.join("config.json"),
+        serde_json::to_string_pretty(&resolved)
+            .unwrap_or_default()
+            .as_bytes(),
+    )?;
+    recorder.log_series(&results, &vec![None; results.len()])?;
+    recorder.finish()?;
+    Ok(AlignSummary {
+        out: out.to_path_buf(),
+        frame_pairs: results.len(),
+        failed: results
+            .iter()
+            .filter(|r| r.path == AlignPath::Failed)
+            .count(),
+        errors: None,
+        correspondence_files: 0,
+        correspondences: 0,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
