@@ -26,14 +26,8 @@ def errors(t, truth):
     return te, re
 
 
-def main(folder):
-    folder = Path(folder)
-    src = o3d.io.read_point_cloud(str(folder / "source.ply"))
-    tgt = o3d.io.read_point_cloud(str(folder / "target.ply"))
-    truth = np.loadtxt(folder / "truth.txt")
-    o3d.utility.random.seed(1)
+def register(src, tgt):
     reg = o3d.pipelines.registration
-
     t0 = time.perf_counter()
 
     def features(pc):
@@ -53,6 +47,7 @@ def main(folder):
     t_global = time.perf_counter() - t0
     t1 = time.perf_counter()
     t = g.transformation
+    fitness = 0.0
     for voxel, dist, iters in [(0.6, 2.0, 30), (0.3, 0.8, 30), (0.15, 0.3, 40)]:
         s = src.voxel_down_sample(voxel)
         d = tgt.voxel_down_sample(voxel)
@@ -62,19 +57,40 @@ def main(folder):
             reg.ICPConvergenceCriteria(max_iteration=iters),
         )
         t = r.transformation
-    t_icp = time.perf_counter() - t1
-    ge, gr = errors(g.transformation, truth)
-    te, rerr = errors(t, truth)
-    print(f"open3d {o3d.__version__} on {len(src.points)} source / {len(tgt.points)} target points:")
-    print(f"  global registration {t_global:.3f} s, ICP {t_icp:.3f} s, global + ICP {t_global + t_icp:.3f} s")
-    print(f"  global error {ge:.3f} m / {gr:.3f} deg; after ICP {te:.5f} m / {rerr:.4f} deg (fitness {r.fitness:.3f})")
+        fitness = r.fitness
+    return g.transformation, t, t_global, time.perf_counter() - t1, fitness
+
+
+def main(folder):
+    folder = Path(folder)
+    tgt = o3d.io.read_point_cloud(str(folder / "target.ply"))
+    o3d.utility.random.seed(1)
+    trials = sorted(folder.glob("source_*.ply"))
+    tg, ti, ok = [], [], 0
+    for k in range(len(trials)):
+        src = o3d.io.read_point_cloud(str(folder / f"source_{k}.ply"))
+        truth = np.loadtxt(folder / f"truth_{k}.txt")
+        g, t, t_global, t_icp, fitness = register(src, tgt)
+        tg.append(t_global)
+        ti.append(t_icp)
+        ge, gr = errors(g, truth)
+        te, rerr = errors(t, truth)
+        ok += te < 0.1 and rerr < 1.0
+        if k == 0:
+            first = (ge, gr, te, rerr, fitness, len(src.points))
+    ge, gr, te, rerr, fitness, n = first
+    print(f"open3d {o3d.__version__} on {n} source / {len(tgt.points)} target points (median of {len(trials)} trials):")
+    print(f"  global registration {np.median(tg):.3f} s, ICP {np.median(ti):.3f} s, global + ICP {np.median(np.add(tg, ti)):.3f} s")
+    print(f"  trial 0: global error {ge:.3f} m / {gr:.3f} deg; after ICP {te:.5f} m / {rerr:.4f} deg (fitness {fitness:.3f})")
+    print(f"  right (< 0.1 m and 1 deg after ICP) in {ok} of {len(trials)} trials")
     ours = folder / "relockit.json"
     if ours.exists():
         o = json.loads(ours.read_text())
         print("relockit on the same clouds:")
         print(f"  global registration {o['global_s']:.3f} s, ICP {o['icp_s']:.3f} s, global + ICP {o['total_s']:.3f} s")
-        print(f"  global error {o['global_translation_error_m']:.3f} m / {o['global_rotation_error_deg']:.3f} deg; "
+        print(f"  trial 0: global error {o['global_translation_error_m']:.3f} m / {o['global_rotation_error_deg']:.3f} deg; "
               f"after ICP {o['translation_error_m']:.5f} m / {o['rotation_error_deg']:.4f} deg (fitness {o['icp_fitness']:.3f})")
+        print(f"  right in {o['successes']} of {o['trials']} trials")
 
 
 if __name__ == "__main__":

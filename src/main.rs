@@ -89,9 +89,9 @@ enum BenchCommand {
         /// Where the clouds and the report go.
         #[arg(long, default_value = "bench-out/align")]
         out: PathBuf,
-        /// Repeats (the median time is reported).
-        #[arg(long, default_value_t = 3)]
-        repeat: usize,
+        /// Trials: different known transforms of the same street, up to 5 (median times are reported).
+        #[arg(long, default_value_t = 5)]
+        trials: usize,
     },
 }
 
@@ -182,13 +182,14 @@ fn align(
 fn run(cli: &Cli) -> Result<()> {
     match &cli.command {
         Command::Bench {
-            what: BenchCommand::Align { out, repeat },
+            what: BenchCommand::Align { out, trials },
         } => {
-            let r = relockit_align::bench::bench_align(out, *repeat).context("bench align")?;
+            let r = relockit_align::bench::bench_align(out, *trials).context("bench align")?;
             println!(
-                "relockit align on {} source / {} target points (median of {repeat} runs, {} threads):",
+                "relockit align on {} source / {} target points (median of {} trials, {} threads):",
                 r.source_points,
                 r.target_points,
+                r.trials,
                 rayon_threads()
             );
             println!(
@@ -200,12 +201,16 @@ fn run(cli: &Cli) -> Result<()> {
                 r.global_s, r.icp_s, r.total_s
             );
             println!(
-                "  global error {:.3} m / {:.3} deg; after ICP {:.5} m / {:.4} deg (fitness {:.3})",
+                "  trial 0: global error {:.3} m / {:.3} deg; after ICP {:.5} m / {:.4} deg (fitness {:.3})",
                 r.global_translation_error_m,
                 r.global_rotation_error_deg,
                 r.translation_error_m,
                 r.rotation_error_deg,
                 r.icp_fitness
+            );
+            println!(
+                "  right (< 0.1 m and 1 deg after ICP) in {} of {} trials",
+                r.successes, r.trials
             );
             let report = out.join("relockit.json");
             std::fs::write(&report, serde_json::to_string_pretty(&r)?)

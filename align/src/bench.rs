@@ -18,7 +18,8 @@ use crate::ransac::{GlobalConfig, global_register};
 use crate::synthetic::street_cloud;
 use crate::{AlignError, Result};
 
-/// Seconds per stage (median over the repeats) and the errors of the result.
+/// Seconds per stage (median over the trials) and the errors of the result of the first trial;
+/// `successes` counts trials ending within 0.1 m and 1 degree of the truth.
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
     pub source_points: usize,
@@ -35,17 +36,26 @@ pub struct BenchReport {
     pub translation_error_m: f64,
     pub rotation_error_deg: f64,
     pub icp_fitness: f64,
+    pub trials: usize,
+    pub successes: usize,
 }
 
-/// The fixed pair: a 90 m synthetic street and an independently sampled, partly overlapping scan of
-/// it under a known transform (`target_from_source`).
-pub fn fixed_pair() -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>, Isometry3<f64>) {
+/// The known transforms of the trials: yaw and offset vary, including near-flips.
+const TRIALS: [([f64; 3], f64); 5] = [
+    ([3.0, -1.5, 0.1], 25.0),
+    ([-4.0, 2.0, 0.0], 100.0),
+    ([1.0, 3.0, -0.2], 170.0),
+    ([6.0, -2.5, 0.1], -60.0),
+    ([-2.0, -4.0, 0.3], -140.0),
+];
+
+/// Trial `k`'s pair: a 90 m synthetic street and an independently sampled, partly overlapping scan
+/// of it under a known transform (`target_from_source`).
+pub fn fixed_pair(k: usize) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>, Isometry3<f64>) {
     let target = street_cloud(90.0, 0.1, 7, 1);
-    let truth = Isometry3::new(
-        Vector3::new(3.0, -1.5, 0.1),
-        Vector3::new(0.0, 0.0, 25f64.to_radians()),
-    );
-    let source = street_cloud(90.0, 0.1, 7, 2)
+    let (t, yaw) = TRIALS[k % TRIALS.len()];
+    let truth = Isometry3::new(Vector3::from(t), Vector3::new(0.0, 0.0, yaw.to_radians()));
+    let source = street_cloud(90.0, 0.1, 7, 2 + k as u64)
         .into_iter()
         .filter(|p| p.x > -30.0)
         .map(|p| (truth.inverse() * Point3::from(p)).coords)
@@ -66,11 +76,17 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Runs the benchmark `repeat` times; writes `source.ply`, `target.ply` and `truth.txt` to `out`.
-pub fn bench_align(out: &Path, repeat: usize) -> Result<BenchReport> {
-    let (source, target, truth) = fixed_pair();
-    write_cloud(&out.join("source.ply"), &source)?;
-    write_cloud(&out.join("target.ply"), &target)?;
+fn write_trial(
+    out: &Path,
+    k: usize,
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    truth: &Isometry3<f64>,
+) -> Result<()> {
+    if k == 0 {
+        write_cloud(&out.join("target.ply"), target)?;
+    }
+    write_cloud(&out.join(format!("source_{k}.ply")), source)?;
     let m = truth.to_homogeneous();
     let rows: Vec<String> = (0..4)
         .map(|r| {
@@ -81,15 +97,26 @@ pub fn bench_align(out: &Path, repeat: usize) -> Result<BenchReport> {
         })
         .collect();
     relockit_core::atomic::write_bytes(
-        &out.join("truth.txt"),
+        &out.join(format!("truth_{k}.txt")),
         format!("{}\n", rows.join("\n")).as_bytes(),
     )?;
+    Ok(())
+}
+
+/// Runs `trials` trials (different known transforms of the same street); writes `target.ply`,
+/// `source_K.ply` and `truth_K.txt` to `out` for other tools.
+pub fn bench_align(out: &Path, trials: usize) -> Result<BenchReport> {
     let gcfg = GlobalConfig::default();
     let icfg = IcpConfig::default();
     let mut t = [const { Vec::new() }; 6];
-    let mut last = None;
-    for _ in 0..repeat.max(1) {
-        let start = Instant::now();
+    let mut first = None;
+    let mut successes = 0;
+    let trials = trials.clamp(1, TRIALS.len());
+    let mut counts = (0, 0);
+    for k in 0..trials {
+        let (source, target, truth) = fixed_pair(k);
+        write_trial(out, k, &source, &target, &truth)?;
+        counts = (source.len(), target.len());
         let s0 = Instant::now();
         let down = voxel_downsample(&target, gcfg.voxel_m);
         let _fine = voxel_downsample(&target, 0.15);
@@ -104,35 +131,43 @@ pub fn bench_align(out: &Path, repeat: usize) -> Result<BenchReport> {
         let _f = compute_fpfh(&fg, &normals, gcfg.feature_radius_m);
         t[2].push(s0.elapsed().as_secs_f64());
         let s0 = Instant::now();
-        let global = global_register(&source, &target, &gcfg).ok_or_else(|| {
-            AlignError::Input("bench: global registration found no matches".into())
-        })?;
+        let global = global_register(&source, &target, &gcfg);
         t[3].push(s0.elapsed().as_secs_f64());
         let s0 = Instant::now();
-        let res = icp(&source, &target, &global.target_from_source, &icfg);
+        let start = global
+            .as_ref()
+            .map_or(Isometry3::identity(), |g| g.target_from_source);
+        let res = icp(&source, &target, &start, &icfg);
         t[4].push(s0.elapsed().as_secs_f64());
-        t[5].push(
-            start.elapsed().as_secs_f64()
-                - t[0].last().unwrap_or(&0.0)
-                - t[1].last().unwrap_or(&0.0)
-                - t[2].last().unwrap_or(&0.0),
+        t[5].push(t[3][k] + t[4][k]);
+        let (te, re) = (
+            translation_error(&res.target_from_source, &truth),
+            rotation_error_deg(&res.target_from_source, &truth),
         );
-        last = Some((global, res));
+        if te < 0.1 && re < 1.0 {
+            successes += 1;
+        }
+        if first.is_none() {
+            first = Some((start, res, truth));
+        }
     }
-    let (global, res) = last.ok_or_else(|| AlignError::Input("bench: nothing ran".into()))?;
+    let (global, res, truth) =
+        first.ok_or_else(|| AlignError::Input("bench: nothing ran".into()))?;
     Ok(BenchReport {
-        source_points: source.len(),
-        target_points: target.len(),
+        source_points: counts.0,
+        target_points: counts.1,
         downsample_s: median(t[0].clone()),
         normals_s: median(t[1].clone()),
         fpfh_s: median(t[2].clone()),
         global_s: median(t[3].clone()),
         icp_s: median(t[4].clone()),
         total_s: median(t[5].clone()),
-        global_translation_error_m: translation_error(&global.target_from_source, &truth),
-        global_rotation_error_deg: rotation_error_deg(&global.target_from_source, &truth),
+        global_translation_error_m: translation_error(&global, &truth),
+        global_rotation_error_deg: rotation_error_deg(&global, &truth),
         translation_error_m: translation_error(&res.target_from_source, &truth),
         rotation_error_deg: rotation_error_deg(&res.target_from_source, &truth),
         icp_fitness: res.fitness,
+        trials,
+        successes,
     })
 }
