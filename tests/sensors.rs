@@ -164,25 +164,9 @@ fn lidar_points_lie_on_the_surfaces_and_pairs_are_consistent() {
                     continue;
                 }
                 // Bilinear query depth where its four neighbours lie on one smooth surface.
-                let (x0, y0) = (uv.x.floor() as u32, uv.y.floor() as u32);
-                let (fx, fy) = (uv.x - f64::from(x0), uv.y - f64::from(y0));
-                let c = [
-                    q_depth.at(x0, y0),
-                    q_depth.at(x0 + 1, y0),
-                    q_depth.at(x0, y0 + 1),
-                    q_depth.at(x0 + 1, y0 + 1),
-                ]
-                .map(f64::from);
-                let (lo, hi) = c
-                    .iter()
-                    .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
-                if lo == 0.0 || hi - lo > 0.1 * lo {
+                let Some(zq) = relockit_align::correspondences::depth_at(&q_depth, &uv, 0.1) else {
                     continue;
-                }
-                let zq = c[0] * (1.0 - fx) * (1.0 - fy)
-                    + c[1] * fx * (1.0 - fy)
-                    + c[2] * (1.0 - fx) * fy
-                    + c[3] * fx * fy;
+                };
                 tried += 1;
                 if (zq - p.z).abs() < 0.01 + 0.01 * p.z {
                     agree += 1;

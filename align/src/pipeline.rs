@@ -103,6 +103,40 @@ pub struct FrameResult {
     pub reason: String,
 }
 
+impl FrameResult {
+    fn new(
+        ref_frame: usize,
+        query_frame: usize,
+        path: AlignPath,
+        pose: Option<Pose>,
+        res: Option<&IcpResult>,
+        reason: String,
+    ) -> Self {
+        FrameResult {
+            ref_frame,
+            query_frame,
+            path,
+            refveh_from_queryveh: pose,
+            fitness: res.map_or(0.0, |r| r.fitness),
+            inlier_rmse: res.map_or(f64::NAN, |r| r.inlier_rmse),
+            iterations: res.map_or(0, |r| r.iterations),
+            reason,
+        }
+    }
+}
+
+/// Appends `,r00,...,tz` (12 columns, empty when there is no pose).
+fn push_pose_columns(csv: &mut String, pose: Option<&Pose>) {
+    match pose {
+        Some(t) => {
+            for v in relockit_core::pose::to_3x4_row_major(t) {
+                let _ = write!(csv, ",{v:.9}");
+            }
+        }
+        None => csv.push_str(&",".repeat(12)),
+    }
+}
+
 /// Error statistics against the exact truth.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct ErrorReport {
@@ -311,16 +345,7 @@ pub fn align_sequences(
                 format!(" ({reason})")
             }
         ));
-        results.push(FrameResult {
-            ref_frame: rf,
-            query_frame: qf,
-            path,
-            refveh_from_queryveh: pose,
-            fitness: res.as_ref().map_or(0.0, |r| r.fitness),
-            inlier_rmse: res.as_ref().map_or(f64::NAN, |r| r.inlier_rmse),
-            iterations: res.as_ref().map_or(0, |r| r.iterations),
-            reason,
-        });
+        results.push(FrameResult::new(rf, qf, path, pose, res.as_ref(), reason));
     }
     write_outputs(ds, reference, query, cfg, out, &pairs, &results, recorder)
 }
@@ -397,17 +422,7 @@ fn write_outputs(
             r.inlier_rmse,
             r.iterations
         );
-        match est {
-            Some(t) => {
-                let m = t.to_homogeneous();
-                for row in 0..3 {
-                    for c in 0..4 {
-                        let _ = write!(csv, ",{:.9}", m[(row, c)]);
-                    }
-                }
-            }
-            None => csv.push_str(&",".repeat(12)),
-        }
+        push_pose_columns(&mut csv, est.as_ref());
         match (est, gt) {
             (Some(e), Some(g)) => {
                 let (te, re) = (translation_error(&e, &g), rotation_error_deg(&e, &g));
@@ -656,16 +671,7 @@ pub fn align_generic(
             qframes.len(),
             path.name()
         ));
-        results.push(FrameResult {
-            ref_frame: rf,
-            query_frame: qf,
-            path,
-            refveh_from_queryveh: pose,
-            fitness: res.as_ref().map_or(0.0, |r| r.fitness),
-            inlier_rmse: res.as_ref().map_or(f64::NAN, |r| r.inlier_rmse),
-            iterations: res.as_ref().map_or(0, |r| r.iterations),
-            reason,
-        });
+        results.push(FrameResult::new(rf, qf, path, pose, res.as_ref(), reason));
     }
     let mut csv = String::from(
         "ref_frame,query_frame,path,fitness,inlier_rmse_m,iterations,r00,r01,r02,tx,r10,r11,r12,ty,r20,r21,r22,tz,reason\n",
@@ -681,17 +687,7 @@ pub fn align_generic(
             r.inlier_rmse,
             r.iterations
         );
-        match r.refveh_from_queryveh {
-            Some(t) => {
-                let m = t.to_homogeneous();
-                for row in 0..3 {
-                    for c in 0..4 {
-                        let _ = write!(csv, ",{:.9}", m[(row, c)]);
-                    }
-                }
-            }
-            None => csv.push_str(&",".repeat(12)),
-        }
+        push_pose_columns(&mut csv, r.refveh_from_queryveh.as_ref());
         let _ = writeln!(csv, ",{}", r.reason.replace(',', ";"));
     }
     atomic::write_bytes(&out.join("poses.csv"), csv.as_bytes())?;

@@ -55,17 +55,14 @@ pub fn write_pairs(path: &Path, pairs: &[Pair], with_truth: bool) -> Result<()> 
                     "a pair without ground truth in a file with ground truth",
                 )
             })?;
-            let m = t.to_homogeneous();
             let _ = write!(
                 s,
                 ",{:.6},{:.6}",
                 t.translation.vector.norm(),
                 t.rotation.angle().to_degrees()
             );
-            for r in 0..3 {
-                for c in 0..4 {
-                    let _ = write!(s, ",{:.9}", m[(r, c)]);
-                }
+            for v in crate::pose::to_3x4_row_major(&t) {
+                let _ = write!(s, ",{v:.9}");
             }
         }
         s.push('\n');

@@ -56,6 +56,12 @@ pub fn to_row_major(pose: &Pose) -> [f64; 16] {
     out
 }
 
+/// The top three rows of the 4x4 matrix, row-major (KITTI order: r00 r01 r02 tx r10 ... tz).
+pub fn to_3x4_row_major(pose: &Pose) -> [f64; 12] {
+    let m = to_row_major(pose);
+    std::array::from_fn(|i| m[i])
+}
+
 /// Translation distance between two poses of the same frame, metres.
 pub fn translation_error(a: &Pose, b: &Pose) -> f64 {
     (a.translation.vector - b.translation.vector).norm()

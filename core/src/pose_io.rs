@@ -94,10 +94,9 @@ pub fn read_tum(path: &Path) -> Result<Vec<StampedPose>> {
 pub fn write_kitti(path: &Path, poses: &[Pose]) -> Result<()> {
     let mut s = String::new();
     for p in poses {
-        let m = p.to_homogeneous();
-        let row: Vec<String> = (0..3)
-            .flat_map(|r| (0..4).map(move |c| (r, c)))
-            .map(|(r, c)| format!("{:.9e}", m[(r, c)]))
+        let row: Vec<String> = crate::pose::to_3x4_row_major(p)
+            .iter()
+            .map(|v| format!("{v:.9e}"))
             .collect();
         let _ = writeln!(s, "{}", row.join(" "));
     }
