@@ -3,10 +3,35 @@
 //! ball touches).
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 
 use nalgebra::Vector3;
 
 type Key = (i64, i64, i64);
+
+/// A multiply-xor hasher for voxel keys: the std SipHash costs more than the rest of a
+/// nearest-neighbour query (27 cell lookups per query).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.write_u64(u64::from(*b));
+        }
+    }
+    fn write_i64(&mut self, v: i64) {
+        self.write_u64(v as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+
+type CellMap<V> = HashMap<Key, V, BuildHasherDefault<KeyHasher>>;
 
 fn key(p: &Vector3<f64>, size: f64) -> Key {
     (
@@ -18,7 +43,7 @@ fn key(p: &Vector3<f64>, size: f64) -> Key {
 
 /// Voxel downsampling: one point per occupied voxel (the centroid), in a deterministic order.
 pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>> {
-    let mut cells: HashMap<Key, (Vector3<f64>, usize)> = HashMap::new();
+    let mut cells: CellMap<(Vector3<f64>, usize)> = CellMap::default();
     for p in points {
         let e = cells.entry(key(p, size)).or_insert((Vector3::zeros(), 0));
         e.0 += p;
@@ -36,13 +61,13 @@ pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>>
 pub struct Grid<'a> {
     points: &'a [Vector3<f64>],
     size: f64,
-    cells: HashMap<Key, Vec<u32>>,
+    cells: CellMap<Vec<u32>>,
 }
 
 impl<'a> Grid<'a> {
     /// Indexes `points` in cells of `size` metres (choose about the typical query radius).
     pub fn new(points: &'a [Vector3<f64>], size: f64) -> Grid<'a> {
-        let mut cells: HashMap<Key, Vec<u32>> = HashMap::new();
+        let mut cells: CellMap<Vec<u32>> = CellMap::default();
         for (i, p) in points.iter().enumerate() {
             cells.entry(key(p, size)).or_default().push(i as u32);
         }
