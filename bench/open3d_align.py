@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Open3D's standard registration pipeline on the clouds `relockit bench align` wrote.
 
+    apt-get install libusb-1.0-0    # Debian: open3d's module imports it
     python3 -m venv /tmp/o3d && /tmp/o3d/bin/pip install open3d-cpu numpy
     relockit bench align --out bench-out/align
     /tmp/o3d/bin/python bench/open3d_align.py bench-out/align
