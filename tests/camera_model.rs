@@ -6,10 +6,8 @@ mod common;
 
 use nalgebra::Point2;
 use relockit_core::dataset::Dataset;
-use relockit_core::ply::read_ply_mesh;
 use relockit_gen::config::load_scene;
 use relockit_gen::plan::build_plan;
-use relockit_gen::raycast::Raycaster;
 
 /// Where the markers go: (camera index, target pixel, z-depth in metres).
 const TARGETS: [(usize, [f64; 2], f64); 5] = [
@@ -157,14 +155,7 @@ fn markers_land_on_projected_pixels_and_depth_matches_ray_casting() {
     eprintln!("{checked} markers, worst distance to the projected pixel {worst_px:.3} px");
 
     // Depth: the rendered exact pass against parry3d on the exported PLY meshes.
-    let meshes: Vec<_> = ds
-        .manifest
-        .scene
-        .meshes
-        .values()
-        .map(|rel| read_ply_mesh(&out.join(rel)).expect("mesh"))
-        .collect();
-    let caster = Raycaster::new(meshes.iter()).expect("bvh");
+    let caster = common::scene_raycaster(&ds);
     let quant = 0.5 / ds.manifest.depth_scale;
     for cam in &ds.manifest.rig().cameras {
         let k = cam.intrinsics;

@@ -7,10 +7,8 @@ mod common;
 use nalgebra::{Point2, Vector3};
 use relockit_core::dataset::Dataset;
 use relockit_core::pairs::read_pairs;
-use relockit_core::ply::read_ply_mesh;
 use relockit_core::pointcloud::read_ply_cloud;
 use relockit_core::pose_io::read_tum;
-use relockit_gen::raycast::Raycaster;
 
 /// Two weathers (reference + query) on one route, noise-free lidars.
 fn scene() -> String {
@@ -52,14 +50,7 @@ fn generate() -> (tempfile::TempDir, std::path::PathBuf) {
 fn lidar_points_lie_on_the_surfaces_and_pairs_are_consistent() {
     let (_dir, out) = generate();
     let ds = Dataset::open(&out).expect("dataset");
-    let meshes: Vec<_> = ds
-        .manifest
-        .scene
-        .meshes
-        .values()
-        .map(|rel| read_ply_mesh(&out.join(rel)).expect("mesh"))
-        .collect();
-    let caster = Raycaster::new(meshes.iter()).expect("bvh");
+    let caster = common::scene_raycaster(&ds);
     assert_eq!(ds.manifest.lidars.len(), 2);
 
     for seq in &ds.manifest.sequences {

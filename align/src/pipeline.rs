@@ -125,6 +125,13 @@ impl FrameResult {
     }
 }
 
+/// Writes pretty JSON atomically (the resolved configuration beside every output).
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| AlignError::Input(format!("{}: {e}", path.display())))?;
+    Ok(atomic::write_bytes(path, text.as_bytes())?)
+}
+
 /// Appends `,r00,...,tz` (12 columns, empty when there is no pose).
 fn push_pose_columns(csv: &mut String, pose: Option<&Pose>) {
     match pose {
@@ -515,12 +522,7 @@ fn write_outputs(
         "query": query,
         "config": cfg,
     });
-    atomic::write_bytes(
-        &out.join("config.json"),
-        serde_json::to_string_pretty(&resolved)
-            .unwrap_or_default()
-            .as_bytes(),
-    )?;
+    write_json(&out.join("config.json"), &resolved)?;
     let errors = (!t_err.is_empty() || gt_ref.is_some()).then(|| ErrorReport {
         pairs: pairs.len(),
         aligned: t_err.len(),
@@ -528,12 +530,7 @@ fn write_outputs(
         rotation_deg: stats(r_err.clone()),
     });
     if let Some(e) = &errors {
-        atomic::write_bytes(
-            &out.join("errors.json"),
-            serde_json::to_string_pretty(e)
-                .unwrap_or_default()
-                .as_bytes(),
-        )?;
+        write_json(&out.join("errors.json"), e)?;
     }
     let vehicle_errors: Vec<Option<f64>> = results
         .iter()
@@ -698,12 +695,7 @@ pub fn align_generic(
         "step_m": step_m,
         "config": cfg,
     });
-    atomic::write_bytes(
-        &out.join("config.json"),
-        serde_json::to_string_pretty(&resolved)
-            .unwrap_or_default()
-            .as_bytes(),
-    )?;
+    write_json(&out.join("config.json"), &resolved)?;
     recorder.log_series(&results, &vec![None; results.len()])?;
     recorder.finish()?;
     Ok(AlignSummary {

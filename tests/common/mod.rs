@@ -176,3 +176,15 @@ pub fn rrd_verify(file: &Path) {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// A parry3d ray caster over the scene meshes a benchmark exported (independent of Mitsuba).
+pub fn scene_raycaster(ds: &relockit_core::dataset::Dataset) -> relockit_gen::raycast::Raycaster {
+    let meshes: Vec<_> = ds
+        .manifest
+        .scene
+        .meshes
+        .values()
+        .map(|rel| relockit_core::ply::read_ply_mesh(&ds.layout.root.join(rel)).expect("mesh"))
+        .collect();
+    relockit_gen::raycast::Raycaster::new(meshes.iter()).expect("bvh")
+}
