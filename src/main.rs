@@ -6,6 +6,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use relockit_gen::pipeline::{GenerateOptions, Shard, generate};
 
+mod train;
+
 #[derive(Parser, Debug)]
 #[command(
     name = "relockit",
@@ -74,6 +76,61 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Train a GN-Net feature network (Siamese U-Net, Gauss-Newton + contrastive loss) on the
+    /// benchmark's training split, using the correspondences of `align-sequences`.
+    ///
+    /// Checkpoints go to OUT/checkpoints, the best one (on the validation split) to OUT/best;
+    /// `--resume` continues a killed run exactly.
+    Train {
+        /// Benchmark folder.
+        #[arg(default_value = "benchmark")]
+        benchmark: PathBuf,
+        /// Alignment folder with the correspondences (default: BENCHMARK/alignment).
+        #[arg(long)]
+        alignment: Option<PathBuf>,
+        /// Run folder (default: BENCHMARK/training/gn, .../contrastive or .../gn-only by loss).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Training config (TOML; only the values to change), instead of --preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// `default` (2-core CPU, minutes) or `paper` (GPU).
+        #[arg(long, default_value = "default")]
+        preset: String,
+        /// Loss: both (GN-Net), contrastive (the paper's ablation) or gn.
+        #[arg(long)]
+        loss: Option<String>,
+        /// Optimizer steps (overrides the config).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Random seed (overrides the config).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Continue the run in OUT from its newest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Compute device: cpu, or cuda in a build with `--features cuda`.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Do not write OUT/recording.rrd.
+        #[arg(long)]
+        no_recording: bool,
+        /// No progress bar.
+        #[arg(long)]
+        no_progress: bool,
+    },
+    /// Write the feature pyramid of an image (level_L.npy, shape (H, W, D)) and a PCA picture.
+    Features {
+        /// Checkpoint folder (RUN/best or RUN/checkpoints/step-N).
+        checkpoint: PathBuf,
+        /// An RGB PNG.
+        image: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "features")]
+        out: PathBuf,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
@@ -83,6 +140,23 @@ enum Command {
 
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
+    /// Time training steps (forward + backward + Adam) on synthetic images of a preset's size.
+    Train {
+        /// `default` or `paper`.
+        #[arg(long, default_value = "default")]
+        preset: String,
+        /// A training config file instead of the preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Image side in pixels (default: 128 for `default`, 512 for `paper`).
+        #[arg(long)]
+        size: Option<u32>,
+        /// Timed steps (after one warm-up step).
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
     /// Time each registration stage on a fixed synthetic street pair with a known transform; the
     /// clouds are written as PLY for `bench/open3d_align.py`.
     Align {
@@ -181,6 +255,53 @@ fn align(
 
 fn run(cli: &Cli) -> Result<()> {
     match &cli.command {
+        Command::Train {
+            benchmark,
+            alignment,
+            out,
+            config,
+            preset,
+            loss,
+            steps,
+            seed,
+            resume,
+            device,
+            no_recording,
+            no_progress,
+        } => {
+            let cfg =
+                train::resolve_config(preset, config.as_deref(), loss.as_deref(), *steps, *seed)?;
+            train::train(
+                benchmark,
+                alignment.as_deref(),
+                out.as_deref(),
+                cfg,
+                *resume,
+                device,
+                !no_recording,
+                !no_progress,
+            )
+        }
+        Command::Features {
+            checkpoint,
+            image,
+            out,
+            device,
+        } => train::features(checkpoint, image, out, device),
+        Command::Bench {
+            what:
+                BenchCommand::Train {
+                    preset,
+                    config,
+                    size,
+                    steps,
+                    device,
+                },
+        } => {
+            let cfg = train::resolve_config(preset, config.as_deref(), None, None, None)?;
+            let size = size.unwrap_or(if preset == "paper" { 512 } else { 128 });
+            train::bench(&cfg, size, *steps, device)
+        }
         Command::Bench {
             what: BenchCommand::Align { out, trials },
         } => {

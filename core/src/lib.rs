@@ -23,6 +23,7 @@ pub mod ply;
 pub mod pointcloud;
 pub mod pose;
 pub mod pose_io;
+pub mod progress;
 pub mod rig;
 pub mod solver;
 pub mod viz;

@@ -6,30 +6,60 @@ use crate::{Error, Result, atomic};
 
 /// Writes an `(rows.len(), N)` float32 array, atomically.
 pub fn write_npy_f32<const N: usize>(path: &Path, rows: &[[f32; N]]) -> Result<()> {
-    let mut header = format!(
-        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {N}), }}",
-        rows.len()
-    );
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    write_npy_f32_array(path, &[rows.len(), N], &flat)
+}
+
+/// Writes a C-order float32 array of any `shape`, atomically.
+pub fn write_npy_f32_array(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
+    let expected: usize = shape.iter().product();
+    if expected != data.len() {
+        return Err(Error::format(
+            path,
+            format!("{} values do not fill shape {shape:?}", data.len()),
+        ));
+    }
+    let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
+    let shape_text = if dims.len() == 1 {
+        format!("{},", dims[0])
+    } else {
+        dims.join(", ")
+    };
+    let mut header =
+        format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({shape_text}), }}");
     // Magic (6) + version (2) + length (2) + header + '\n' must be a multiple of 64.
     let pad = (64 - (10 + header.len() + 1) % 64) % 64;
     header.push_str(&" ".repeat(pad));
     header.push('\n');
-    let mut bytes = Vec::with_capacity(10 + header.len() + rows.len() * N * 4);
+    let mut bytes = Vec::with_capacity(10 + header.len() + data.len() * 4);
     bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
     bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
     bytes.extend_from_slice(header.as_bytes());
-    for r in rows {
-        for v in r {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
+    for v in data {
+        bytes.extend_from_slice(&v.to_le_bytes());
     }
     atomic::write_bytes(path, &bytes)
 }
 
 /// Reads a float32 `.npy` of shape `(rows, N)` as written by [`write_npy_f32`].
 pub fn read_npy_f32<const N: usize>(path: &Path) -> Result<Vec<[f32; N]>> {
+    let (shape, data) = read_npy_f32_array(path)?;
+    if shape.len() != 2 || shape[1] != N {
+        return Err(Error::format(
+            path,
+            format!("not a float32 .npy of {N} columns: shape {shape:?}"),
+        ));
+    }
+    Ok(data
+        .chunks_exact(N)
+        .map(|c| std::array::from_fn(|i| c[i]))
+        .collect())
+}
+
+/// Reads a C-order float32 `.npy` of any shape: `(shape, values)`.
+pub fn read_npy_f32_array(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let bad = |m: &str| Error::format(path, format!("not a float32 .npy of {N} columns: {m}"));
+    let bad = |m: &str| Error::format(path, format!("not a float32 .npy: {m}"));
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("no NUMPY magic"));
     }
@@ -50,23 +80,24 @@ pub fn read_npy_f32<const N: usize>(path: &Path) -> Result<Vec<[f32; N]>> {
         .ok_or_else(|| bad("shape"))?;
     let dims: Vec<usize> = shape
         .split(',')
-        .filter_map(|d| d.trim().parse().ok())
-        .collect();
-    if dims.len() != 2 || dims[1] != N {
-        return Err(bad(&format!("shape ({shape})")));
-    }
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.parse().map_err(|_| bad(&format!("shape ({shape})"))))
+        .collect::<Result<_>>()?;
+    let count: usize = dims.iter().product();
     let data = &bytes[10 + hlen..];
-    if data.len() != dims[0] * N * 4 {
-        return Err(bad("truncated"));
+    if data.len() != count * 4 {
+        return Err(bad(&format!(
+            "truncated: {} data bytes for shape ({shape}), expected {}",
+            data.len(),
+            count * 4
+        )));
     }
-    Ok(data
-        .chunks_exact(4 * N)
-        .map(|c| {
-            std::array::from_fn(|i| {
-                f32::from_le_bytes([c[4 * i], c[4 * i + 1], c[4 * i + 2], c[4 * i + 3]])
-            })
-        })
-        .collect())
+    let values = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Ok((dims, values))
 }
 
 #[cfg(test)]
@@ -84,5 +115,15 @@ mod tests {
         assert_eq!((10 + hlen) % 64, 0);
         assert_eq!(read_npy_f32::<4>(&p).expect("read"), rows);
         assert!(read_npy_f32::<3>(&p).is_err());
+        let q = dir.path().join("f.npy");
+        let cube: Vec<f32> = (0..24).map(|i| i as f32).collect();
+        write_npy_f32_array(&q, &[2, 3, 4], &cube).expect("write");
+        assert_eq!(read_npy_f32_array(&q).expect("read"), (vec![2, 3, 4], cube));
+        assert!(write_npy_f32_array(&q, &[5], &[1.0]).is_err());
+        // A truncated file is named as such.
+        let bytes = std::fs::read(&p).expect("read");
+        std::fs::write(&p, &bytes[..bytes.len() - 3]).expect("write");
+        let e = read_npy_f32::<4>(&p).unwrap_err().to_string();
+        assert!(e.contains("truncated") && e.contains("c.npy"), "{e}");
     }
 }

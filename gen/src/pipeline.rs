@@ -217,7 +217,8 @@ pub fn generate(
 
     let tmp_dir = out.join(".tmp");
     std::fs::create_dir_all(&tmp_dir).map_err(|e| relockit_core::Error::io(&tmp_dir, e))?;
-    let progress = Progress::new(jobs.len(), opts.progress);
+    let progress =
+        relockit_core::progress::Progress::new(jobs.len(), 0, opts.progress, "rendered", "images");
     let mut renderer = Renderer {
         worker: &mut worker,
         plan: &plan,
@@ -485,7 +486,11 @@ impl Renderer<'_> {
 
     /// Renders `jobs` keeping two requests in flight, so relockit's post-processing and PNG
     /// writing overlap with Mitsuba's rendering of the next image.
-    fn render_all(&mut self, jobs: &[Job], progress: &Progress) -> Result<()> {
+    fn render_all(
+        &mut self,
+        jobs: &[Job],
+        progress: &relockit_core::progress::Progress,
+    ) -> Result<()> {
         let mut loaded: Option<String> = None;
         let mut inflight: VecDeque<(Job, RenderRequest)> = VecDeque::new();
         let mut t_loop = Instant::now();
@@ -633,58 +638,4 @@ fn read_f32(path: &Path, n: usize) -> Result<Vec<f32>> {
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect())
-}
-
-/// A progress bar with ETA on a terminal; a line per 10 % otherwise.
-struct Progress {
-    bar: Option<indicatif::ProgressBar>,
-    total: usize,
-    done: std::cell::Cell<usize>,
-    start: Instant,
-}
-
-impl Progress {
-    fn new(total: usize, show: bool) -> Progress {
-        use std::io::IsTerminal;
-        let bar = (show && std::io::stderr().is_terminal() && total > 0).then(|| {
-            let b = indicatif::ProgressBar::new(total as u64);
-            if let Ok(style) = indicatif::ProgressStyle::with_template(
-                "{spinner} rendering [{bar:40}] {pos}/{len} images  {per_sec}  elapsed {elapsed}  ETA {eta}",
-            ) {
-                b.set_style(style.progress_chars("=> "));
-            }
-            b
-        });
-        Progress {
-            bar,
-            total,
-            done: std::cell::Cell::new(0),
-            start: Instant::now(),
-        }
-    }
-
-    fn inc(&self) {
-        let d = self.done.get() + 1;
-        self.done.set(d);
-        match &self.bar {
-            Some(b) => b.inc(1),
-            None => {
-                let step = (self.total / 10).max(1);
-                if d.is_multiple_of(step) || d == self.total {
-                    let el = self.start.elapsed().as_secs_f64();
-                    let eta = el / d as f64 * (self.total - d) as f64;
-                    eprintln!(
-                        "rendered {d}/{} images ({el:.0} s elapsed, ETA {eta:.0} s)",
-                        self.total
-                    );
-                }
-            }
-        }
-    }
-
-    fn finish(&self) {
-        if let Some(b) = &self.bar {
-            b.finish();
-        }
-    }
 }

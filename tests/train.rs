@@ -1,0 +1,354 @@
+//! `relockit train` and `relockit features` end to end on a tiny generated and aligned benchmark:
+//! the loss falls on the real data path, a killed run resumes to the same weights, and bad input
+//! (another config, corrupt weights, correspondences outside the image, an empty split) fails
+//! with an error naming what to fix.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::sync::OnceLock;
+
+/// A tiny benchmark with a train, a val and a test route, two weathers, aligned with `--all`.
+fn fixture() -> &'static Path {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    &DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let body = common::tiny_scene("weathers = [\"clear_noon\", \"soft_rain_noon\"]", 48, 40, 2, 6.0);
+        let body = format!(
+            "{body}\n[[routes]]\nname = \"t\"\nsplit = \"train\"\nwaypoints = [[0, 0], [0, 1]]\nstart_m = 12.0\nlength_m = 20.0\n\
+             \n[[routes]]\nname = \"v\"\nsplit = \"val\"\nwaypoints = [[2, 0], [2, 1]]\nstart_m = 12.0\nlength_m = 10.0\n"
+        );
+        let scene = common::write_scene(dir.path(), &body);
+        let bench = dir.path().join("bench");
+        common::assert_ok(&common::generate(&scene, &bench, &[]));
+        let out = common::relockit()
+            .arg("align-sequences")
+            .arg(&bench)
+            .arg("--all")
+            .output()
+            .expect("align");
+        common::assert_ok(&out);
+        (dir, bench)
+    })
+    .1
+}
+
+/// A small model and short schedule for the tests.
+const SMALL: &str = r#"
+[model]
+widths = [8, 16, 16]
+feature_dim = 8
+
+[loss]
+gn_start_radius = [2.0, 2.0, 2.0]
+
+[data]
+batch_pairs = 2
+positives = 128
+negatives = 128
+val_pairs = 4
+
+[optim]
+lr = 3e-3
+warmup_steps = 0
+schedule = "constant"
+
+[run]
+steps = 8
+checkpoint_every = 2
+"#;
+
+fn write_config(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("config");
+    p
+}
+
+fn train(bench: &Path, out: &Path, config: &Path, extra: &[&str]) -> Output {
+    common::relockit()
+        .arg("train")
+        .arg(bench)
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(config)
+        .arg("--no-progress")
+        .args(extra)
+        .output()
+        .expect("train")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+/// Total loss per step from `metrics.csv`.
+fn losses(run: &Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(run.join("metrics.csv")).expect("metrics.csv");
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).expect("total").parse().expect("number"))
+        .collect()
+}
+
+#[test]
+fn a_few_steps_reduce_the_loss_and_features_are_written() {
+    let bench = fixture();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = write_config(dir.path(), "small.toml", SMALL);
+    let run = dir.path().join("run");
+    let out = train(bench, &run, &cfg, &["--steps", "40"]);
+    common::assert_ok(&out);
+    let l = losses(&run);
+    assert_eq!(l.len(), 40);
+    let first: f64 = l[..5].iter().sum::<f64>() / 5.0;
+    let last: f64 = l[35..].iter().sum::<f64>() / 5.0;
+    assert!(
+        last < 0.8 * first,
+        "loss did not fall: first 5 steps {first:.4}, last 5 {last:.4}"
+    );
+    // Validation rows at every checkpoint, a best checkpoint, a valid recording.
+    let val = std::fs::read_to_string(run.join("validation.csv")).expect("validation.csv");
+    assert_eq!(val.lines().count(), 1 + 20);
+    assert!(run.join("best/model.bpk").is_file());
+    common::rrd_verify(&run.join("recording.rrd"));
+
+    // `features` on a benchmark image: numpy-shaped pyramid and a PCA picture.
+    let img = bench.join("sequences/v__clear_noon/front/rgb/000000.png");
+    let fdir = dir.path().join("features");
+    let out = common::relockit()
+        .arg("features")
+        .arg(run.join("best"))
+        .arg(&img)
+        .arg("--out")
+        .arg(&fdir)
+        .output()
+        .expect("features");
+    common::assert_ok(&out);
+    for (l, (h, w)) in [(40, 48), (20, 24), (10, 12)].iter().enumerate() {
+        let (shape, values) =
+            relockit_core::npy::read_npy_f32_array(&fdir.join(format!("level_{l}.npy")))
+                .expect("npy");
+        assert_eq!(shape, vec![*h, *w, 8]);
+        assert!(values.iter().all(|v| v.is_finite()));
+    }
+    let pca = image::open(fdir.join("pca.png")).expect("pca.png");
+    assert_eq!((pca.width(), pca.height()), (96, 40));
+}
+
+#[test]
+fn resume_after_a_kill_gives_the_weights_of_an_uninterrupted_run() {
+    let bench = fixture();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = write_config(dir.path(), "small.toml", SMALL);
+    let whole = dir.path().join("whole");
+    common::assert_ok(&train(bench, &whole, &cfg, &["--no-recording"]));
+
+    // Kill a second run once its step-4 checkpoint exists.
+    let cut = dir.path().join("cut");
+    let mut child = common::relockit()
+        .arg("train")
+        .arg(bench)
+        .arg("--out")
+        .arg(&cut)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--no-progress", "--no-recording"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let ck4 = cut.join("checkpoints/step-000004/state.json");
+    let t0 = std::time::Instant::now();
+    while !ck4.exists() && t0.elapsed().as_secs() < 300 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().expect("kill");
+    let _ = child.wait();
+    assert!(ck4.exists(), "no step-4 checkpoint");
+    // Whatever the run got past step 4 before the kill is removed, as if it had died right there.
+    for (step, p) in relockit_train::checkpoint::list(&cut) {
+        if step > 4 {
+            std::fs::remove_dir_all(p).expect("rm");
+        }
+    }
+    // Without --resume the folder is refused; with it the run continues from step 4.
+    let refused = train(bench, &cut, &cfg, &["--no-recording"]);
+    assert!(!refused.status.success());
+    assert!(
+        stderr(&refused).contains("--resume"),
+        "{}",
+        stderr(&refused)
+    );
+    let resumed = train(bench, &cut, &cfg, &["--no-recording", "--resume"]);
+    common::assert_ok(&resumed);
+    assert!(
+        stderr(&resumed).contains("resuming from step 4"),
+        "{}",
+        stderr(&resumed)
+    );
+    let a = std::fs::read(whole.join("checkpoints/step-000008/model.bpk")).expect("a");
+    let b = std::fs::read(cut.join("checkpoints/step-000008/model.bpk")).expect("b");
+    assert!(
+        a == b,
+        "the resumed run's weights differ from the uninterrupted run's"
+    );
+    assert_eq!(losses(&whole), losses(&cut));
+
+    // Resuming with another config is refused, naming the run's config.json.
+    let other = write_config(
+        dir.path(),
+        "other.toml",
+        &SMALL.replace("feature_dim = 8", "feature_dim = 4"),
+    );
+    let out = train(bench, &cut, &other, &["--no-recording", "--resume"]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("config.json") && stderr(&out).contains("another training config"),
+        "{}",
+        stderr(&out)
+    );
+
+    // A checkpoint whose weights are of another model, or truncated, is named.
+    let small = dir.path().join("small4");
+    common::assert_ok(&train(
+        bench,
+        &small,
+        &other,
+        &["--no-recording", "--steps", "2"],
+    ));
+    let victim = cut.join("checkpoints/step-000002");
+    std::fs::copy(
+        small.join("checkpoints/step-000002/model.bpk"),
+        victim.join("model.bpk"),
+    )
+    .expect("copy");
+    let feat = |ck: &Path| {
+        common::relockit()
+            .arg("features")
+            .arg(ck)
+            .arg(bench.join("sequences/v__clear_noon/front/rgb/000000.png"))
+            .arg("--out")
+            .arg(dir.path().join("f"))
+            .output()
+            .expect("features")
+    };
+    let out = feat(&victim);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("model.bpk") && stderr(&out).contains("do not fit"),
+        "{}",
+        stderr(&out)
+    );
+    let bytes = std::fs::read(cut.join("checkpoints/step-000006/model.bpk")).expect("read");
+    std::fs::write(
+        cut.join("checkpoints/step-000006/model.bpk"),
+        &bytes[..bytes.len() / 2],
+    )
+    .expect("truncate");
+    let out = feat(&cut.join("checkpoints/step-000006"));
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("step-000006/model.bpk"),
+        "{}",
+        stderr(&out)
+    );
+    // Not a checkpoint folder at all.
+    let out = feat(dir.path());
+    assert!(stderr(&out).contains("config.json"), "{}", stderr(&out));
+}
+
+/// Copies the alignment folder of the fixture into `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for e in std::fs::read_dir(from).expect("read_dir") {
+        let e = e.expect("entry");
+        let p = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_tree(&e.path(), &p);
+        } else {
+            std::fs::copy(e.path(), p).expect("copy");
+        }
+    }
+}
+
+#[test]
+fn bad_data_is_named() {
+    let bench = fixture();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = write_config(dir.path(), "small.toml", SMALL);
+
+    // Correspondences outside the image.
+    let align = dir.path().join("alignment");
+    copy_tree(&bench.join("alignment"), &align);
+    let vdir = std::fs::read_dir(&align)
+        .expect("read_dir")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("v__"))
+        })
+        .expect("val alignment");
+    let index = std::fs::read_to_string(vdir.join("correspondences/index.csv")).expect("index");
+    for line in index.lines().skip(1) {
+        let file = vdir.join(line.split(',').next().expect("file"));
+        relockit_core::npy::write_npy_f32(&file, &[[10.0f32, 10.0, 300.0, 12.0]]).expect("write");
+    }
+    let out = common::relockit()
+        .args(["train", "--no-progress", "--no-recording", "--config"])
+        .arg(&cfg)
+        .arg(bench)
+        .arg("--alignment")
+        .arg(&align)
+        .arg("--out")
+        .arg(dir.path().join("r1"))
+        .output()
+        .expect("train");
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(
+        e.contains("outside the 48x40 images") && e.contains(".npy"),
+        "{e}"
+    );
+
+    // An empty split: an alignment folder with nothing in it, and a split the benchmark lacks.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).expect("mkdir");
+    let out = common::relockit()
+        .args(["train", "--no-progress", "--config"])
+        .arg(&cfg)
+        .arg(bench)
+        .arg("--alignment")
+        .arg(&empty)
+        .arg("--out")
+        .arg(dir.path().join("r2"))
+        .output()
+        .expect("train");
+    let e = stderr(&out);
+    assert!(
+        !out.status.success()
+            && e.contains("split 'train' has no pairs")
+            && e.contains("align-sequences"),
+        "{e}"
+    );
+    let nosplit = write_config(
+        dir.path(),
+        "nosplit.toml",
+        &format!("{SMALL}val_split = \"validation\"\n"),
+    );
+    let out = train(bench, &dir.path().join("r3"), &nosplit, &[]);
+    let e = stderr(&out);
+    assert!(
+        !out.status.success() && e.contains("no split 'validation'"),
+        "{e}"
+    );
+    // A typo in the config file.
+    let typo = write_config(dir.path(), "typo.toml", "[model]\nwidth = [8]\n");
+    let out = train(bench, &dir.path().join("r4"), &typo, &[]);
+    let e = stderr(&out);
+    assert!(
+        !out.status.success() && e.contains("typo.toml") && e.contains("width"),
+        "{e}"
+    );
+}

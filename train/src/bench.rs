@@ -1,0 +1,93 @@
+//! Timing of one training step (forward, backward, Adam) on a synthetic batch of the configured
+//! shape: figures for `relockit bench train`, independent of any benchmark on disk.
+
+use std::time::Instant;
+
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+
+use crate::data::{HostBatch, HostLevel};
+use crate::model::UNet;
+use crate::{Result, TrainConfig};
+
+/// Median seconds per step and of its forward part.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchResult {
+    pub step_s: f64,
+    pub forward_s: f64,
+}
+
+/// A batch of random images and random sample positions with the config's sizes.
+pub fn synthetic_batch(cfg: &TrainConfig, size: u32, seed: u64) -> HostBatch {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (b, c, s) = (cfg.data.batch_pairs, cfg.model.in_channels, size as usize);
+    let (n, m) = (cfg.data.positives, cfg.data.negatives);
+    let mut img = || {
+        (0..b * c * s * s)
+            .map(|_| rng.random::<f32>())
+            .collect::<Vec<f32>>()
+    };
+    let (images_a, images_b) = (img(), img());
+    let mut grid = |k: usize| {
+        (0..k)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<f32>>()
+    };
+    let levels = (0..cfg.model.levels())
+        .map(|_| HostLevel {
+            a_pos: grid(b * n * 2),
+            b_pts: grid(b * 6 * n * 2),
+            start_to_true: grid(b * n * 2),
+            a_neg: grid(b * m * 2),
+            b_neg: grid(b * m * 2),
+        })
+        .collect();
+    HostBatch {
+        images_a,
+        images_b,
+        shape: [b, c, s, s],
+        positives: n,
+        negatives: m,
+        levels,
+        pairs: (0..b).collect(),
+    }
+}
+
+/// Runs `steps` training steps (after one warm-up step) and reports the medians.
+pub fn time_steps(
+    cfg: &TrainConfig,
+    size: u32,
+    steps: usize,
+    device: &Device,
+) -> Result<BenchResult> {
+    crate::model::check_input_size(size, size, cfg.model.levels()).map_err(crate::Error::Data)?;
+    let ad = device.clone().autodiff();
+    ad.seed(cfg.run.seed);
+    let mut model = UNet::new(&cfg.model, &ad);
+    let mut optim = burn::optim::AdamConfig::new().init();
+    let batch = synthetic_batch(cfg, size, 1);
+    let (mut step_t, mut fwd_t) = (Vec::new(), Vec::new());
+    for i in 0..steps + 1 {
+        let t0 = Instant::now();
+        let terms = crate::training::forward(&model, &batch, cfg, &ad);
+        let t1 = t0.elapsed().as_secs_f64();
+        let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+        model = optim.step(1e-4, model, grads);
+        // Wait for the device (a no-op on the CPU, a sync on a GPU).
+        let _ = model.clone().valid().num_params();
+        let _ = Tensor::<1>::zeros([1], &ad).into_data();
+        if i > 0 {
+            step_t.push(t0.elapsed().as_secs_f64());
+            fwd_t.push(t1);
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    Ok(BenchResult {
+        step_s: median(step_t),
+        forward_s: median(fwd_t),
+    })
+}

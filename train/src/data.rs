@@ -1,0 +1,448 @@
+//! Training data: image pairs of a split with their pixel correspondences (written by
+//! `relockit align-sequences` to `alignment/<ref>__<query>/correspondences/`), turned into batches.
+//!
+//! A batch is a pure function of `(seed, step)`: the pairs, the matches, the Gauss-Newton starts
+//! and the negatives all come from a ChaCha stream numbered by the step, so a resumed run sees
+//! exactly the batches an uninterrupted one would.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use relockit_core::dataset::Dataset;
+
+use crate::config::{DataConfig, LossConfig};
+use crate::loss::LevelTargets;
+use crate::{Error, Result};
+
+/// Where a pair comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PairKind {
+    /// Different sequences (weathers) of the same route.
+    Inter,
+    /// Two frames of one sequence.
+    Intra,
+}
+
+/// One image pair and its correspondence file.
+#[derive(Clone, Debug)]
+pub struct PairEntry {
+    pub kind: PairKind,
+    /// `(sequence, frame, camera)` of image a (the reference) and b (the query).
+    pub a: (String, usize, String),
+    pub b: (String, usize, String),
+    /// `.npy` of `(u_a, v_a, u_b, v_b)` rows, level-0 pixels.
+    pub file: PathBuf,
+    pub count: usize,
+}
+
+/// The usable pairs of one split.
+#[derive(Clone, Debug)]
+pub struct PairSet {
+    pub split: String,
+    pub entries: Vec<PairEntry>,
+    pub inter: Vec<usize>,
+    pub intra: Vec<usize>,
+}
+
+/// Reads every `correspondences/index.csv` under `alignment_dir` and keeps the pairs whose two
+/// sequences belong to `split`.
+pub fn load_split(
+    ds: &Dataset,
+    alignment_dir: &Path,
+    split: &str,
+    cfg: &DataConfig,
+) -> Result<PairSet> {
+    let seqs: BTreeSet<&String> = ds
+        .manifest
+        .splits
+        .get(split)
+        .ok_or_else(|| {
+            Error::Data(format!(
+                "the benchmark {} has no split '{split}' (it has: {})",
+                ds.layout.root.display(),
+                ds.manifest
+                    .splits
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?
+        .iter()
+        .collect();
+    let mut entries = Vec::new();
+    let dirs = std::fs::read_dir(alignment_dir).map_err(|e| {
+        Error::Data(format!(
+            "cannot read the alignment folder {}: {e} (run `relockit align-sequences` first)",
+            alignment_dir.display()
+        ))
+    })?;
+    let mut dirs: Vec<PathBuf> = dirs.filter_map(|d| d.ok().map(|d| d.path())).collect();
+    dirs.sort();
+    for dir in dirs {
+        let index = dir.join("correspondences").join("index.csv");
+        if !index.is_file() {
+            continue;
+        }
+        let text =
+            std::fs::read_to_string(&index).map_err(|e| relockit_core::Error::io(&index, e))?;
+        for (i, line) in text.lines().enumerate().skip(1) {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let f: Vec<&str> = line.split(',').collect();
+            let bad = |m: &str| Error::Data(format!("{} line {}: {m}", index.display(), i + 1));
+            if f.len() != 9 {
+                return Err(bad(&format!("{} columns, expected 9", f.len())));
+            }
+            let num = |s: &str| {
+                s.trim()
+                    .parse::<usize>()
+                    .map_err(|_| bad(&format!("'{s}' is not a count")))
+            };
+            let kind = match f[1] {
+                "inter" => PairKind::Inter,
+                "intra" => PairKind::Intra,
+                other => return Err(bad(&format!("kind '{other}' (inter or intra)"))),
+            };
+            let a = (f[2].to_string(), num(f[3])?, f[4].to_string());
+            let b = (f[5].to_string(), num(f[6])?, f[7].to_string());
+            let count = num(f[8])?;
+            if !seqs.contains(&a.0) || !seqs.contains(&b.0) || count < cfg.min_matches {
+                continue;
+            }
+            if kind == PairKind::Intra && a.1.abs_diff(b.1) > cfg.max_intra_offset {
+                continue;
+            }
+            entries.push(PairEntry {
+                kind,
+                a,
+                b,
+                file: dir.join(f[0]),
+                count,
+            });
+        }
+    }
+    if entries.is_empty() {
+        return Err(Error::Data(format!(
+            "split '{split}' has no pairs with at least {} correspondences under {} \
+             (run `relockit align-sequences --all` for this benchmark, or lower data.min_matches)",
+            cfg.min_matches,
+            alignment_dir.display()
+        )));
+    }
+    let inter = (0..entries.len())
+        .filter(|&i| entries[i].kind == PairKind::Inter)
+        .collect();
+    let intra = (0..entries.len())
+        .filter(|&i| entries[i].kind == PairKind::Intra)
+        .collect();
+    Ok(PairSet {
+        split: split.to_string(),
+        entries,
+        inter,
+        intra,
+    })
+}
+
+/// The random stream of training step `step` (and of validation batch `step` with `val`).
+pub fn step_rng(seed: u64, step: usize, val: bool) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ if val { 0x5641_4c49_4441_5445 } else { 0 });
+    rng.set_stream(step as u64);
+    rng
+}
+
+/// One level's sample positions on the host (layouts as in [`LevelTargets`]).
+#[derive(Clone, Debug, Default)]
+pub struct HostLevel {
+    pub a_pos: Vec<f32>,
+    pub b_pts: Vec<f32>,
+    pub start_to_true: Vec<f32>,
+    pub a_neg: Vec<f32>,
+    pub b_neg: Vec<f32>,
+}
+
+/// A batch prepared on the host, ready to be moved to the device.
+#[derive(Clone, Debug)]
+pub struct HostBatch {
+    /// `[B, C, H, W]`, values in [0, 1].
+    pub images_a: Vec<f32>,
+    pub images_b: Vec<f32>,
+    pub shape: [usize; 4],
+    pub positives: usize,
+    pub negatives: usize,
+    pub levels: Vec<HostLevel>,
+    /// Indices into the pair set.
+    pub pairs: Vec<usize>,
+}
+
+impl HostBatch {
+    pub fn images(&self, device: &Device) -> (Tensor<4>, Tensor<4>) {
+        let t = |v: &Vec<f32>| Tensor::from_data(TensorData::new(v.clone(), self.shape), device);
+        (t(&self.images_a), t(&self.images_b))
+    }
+
+    pub fn targets(&self, level: usize, device: &Device) -> LevelTargets {
+        let (b, n, m) = (self.shape[0], self.positives, self.negatives);
+        let l = &self.levels[level];
+        let t = |v: &Vec<f32>, k: usize, c: usize| {
+            Tensor::from_data(TensorData::new(v.clone(), [b, k, c, 2]), device)
+        };
+        LevelTargets {
+            a_pos: t(&l.a_pos, 1, n),
+            b_pts: t(&l.b_pts, 6, n),
+            start_to_true: t(&l.start_to_true, 1, n),
+            a_neg: t(&l.a_neg, 1, m),
+            b_neg: t(&l.b_neg, 1, m),
+        }
+    }
+}
+
+/// Reads and checks a correspondence file against the image size.
+pub fn read_matches(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 4]>> {
+    let rows = relockit_core::npy::read_npy_f32::<4>(path)?;
+    let (w, h) = (width as f32 - 0.5, height as f32 - 0.5);
+    for (i, r) in rows.iter().enumerate() {
+        let inside = |u: f32, v: f32| {
+            u.is_finite() && v.is_finite() && u >= -0.5 && v >= -0.5 && u <= w && v <= h
+        };
+        if !inside(r[0], r[1]) || !inside(r[2], r[3]) {
+            return Err(Error::Data(format!(
+                "{} row {i}: correspondence ({}, {}) -> ({}, {}) lies outside the {width}x{height} images",
+                path.display(),
+                r[0],
+                r[1],
+                r[2],
+                r[3]
+            )));
+        }
+    }
+    if rows.is_empty() {
+        return Err(Error::Data(format!(
+            "{}: no correspondences",
+            path.display()
+        )));
+    }
+    Ok(rows)
+}
+
+/// An image as `[C, H, W]` values in [0, 1] (RGB, or gray when `channels == 1`).
+pub fn read_image(
+    ds: &Dataset,
+    id: &(String, usize, String),
+    channels: usize,
+) -> Result<(Vec<f32>, u32, u32)> {
+    let rgb = ds.rgb(&id.0, &id.2, id.1)?;
+    let (w, h) = rgb.dimensions();
+    Ok((image_to_chw(&rgb, channels), w, h))
+}
+
+/// `[C, H, W]` in [0, 1] from an 8-bit RGB image.
+pub fn image_to_chw(rgb: &image::RgbImage, channels: usize) -> Vec<f32> {
+    let (w, h) = rgb.dimensions();
+    let n = (w * h) as usize;
+    let mut out = vec![0.0f32; channels * n];
+    for (i, p) in rgb.pixels().enumerate() {
+        if channels == 1 {
+            out[i] = (0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
+                / 255.0;
+        } else {
+            for c in 0..3 {
+                out[c * n + i] = f32::from(p[c]) / 255.0;
+            }
+        }
+    }
+    out
+}
+
+/// Level-`l` pixel position of a level-0 one (pixel centres at integers).
+fn to_level(u: f32, level: usize) -> f32 {
+    (u + 0.5) / (1u32 << level) as f32 - 0.5
+}
+
+/// Everything a batch needs to know about the data and the loss.
+#[derive(Clone, Debug)]
+pub struct BatchSpec {
+    pub data: DataConfig,
+    pub loss: LossConfig,
+    pub levels: usize,
+    pub channels: usize,
+}
+
+/// Builds the batch of `pairs` (indices into `set`), drawing matches, starts and negatives from
+/// `rng`. Which image of a pair is `a` is drawn too, so the network sees both directions.
+pub fn make_batch(
+    ds: &Dataset,
+    set: &PairSet,
+    pairs: &[usize],
+    spec: &BatchSpec,
+    rng: &mut ChaCha8Rng,
+) -> Result<HostBatch> {
+    let (n, m) = (spec.data.positives, spec.data.negatives);
+    let mut images_a = Vec::new();
+    let mut images_b = Vec::new();
+    let mut size: Option<(u32, u32)> = None;
+    let mut levels = vec![HostLevel::default(); spec.levels];
+    for &pi in pairs {
+        let e = &set.entries[pi];
+        let (ia, wa, ha) = read_image(ds, &e.a, spec.channels)?;
+        let (ib, wb, hb) = read_image(ds, &e.b, spec.channels)?;
+        let (w, h) = *size.get_or_insert((wa, ha));
+        if (wa, ha) != (w, h) || (wb, hb) != (w, h) {
+            return Err(Error::Data(format!(
+                "pair {:?} / {:?}: images of {wa}x{ha} and {wb}x{hb} in a batch of {w}x{h} images \
+                 (all cameras must have one image size)",
+                e.a, e.b
+            )));
+        }
+        crate::model::check_input_size(w, h, spec.levels).map_err(Error::Data)?;
+        let mut rows = read_matches(&e.file, w, h)?;
+        let swap = rng.random_bool(0.5);
+        if swap {
+            for r in &mut rows {
+                *r = [r[2], r[3], r[0], r[1]];
+            }
+            images_a.extend(ib);
+            images_b.extend(ia);
+        } else {
+            images_a.extend(ia);
+            images_b.extend(ib);
+        }
+        let chosen: Vec<[f32; 4]> = (0..n)
+            .map(|_| rows[rng.random_range(0..rows.len())])
+            .collect();
+        for (l, out) in levels.iter_mut().enumerate() {
+            let (wl, hl) = ((w >> l) as f32, (h >> l) as f32);
+            let norm = |x: f32, y: f32| [2.0 * x / (wl - 1.0) - 1.0, 2.0 * y / (hl - 1.0) - 1.0];
+            let radius = spec.loss.gn_start_radius[l];
+            let step = spec.loss.derivative_step;
+            let mut b_rows: [Vec<f32>; 6] = Default::default();
+            let mut level_b = Vec::with_capacity(n);
+            for r in &chosen {
+                let (ua, va) = (to_level(r[0], l), to_level(r[1], l));
+                let (ub, vb) = (to_level(r[2], l), to_level(r[3], l));
+                level_b.push((ua, va, ub, vb));
+                out.a_pos.extend(norm(ua, va));
+                // x_s uniform in the disc of `radius` around u_b.
+                let rad = radius * rng.random::<f32>().sqrt();
+                let ang = rng.random::<f32>() * std::f32::consts::TAU;
+                let (xs, ys) = (ub + rad * ang.cos(), vb + rad * ang.sin());
+                out.start_to_true.extend([ub - xs, vb - ys]);
+                let pts = [
+                    (ub, vb),
+                    (xs, ys),
+                    (xs + step, ys),
+                    (xs - step, ys),
+                    (xs, ys + step),
+                    (xs, ys - step),
+                ];
+                for (k, (x, y)) in pts.into_iter().enumerate() {
+                    b_rows[k].extend(norm(x, y));
+                }
+            }
+            for row in &b_rows {
+                out.b_pts.extend(row);
+            }
+            // Non-matches: u_a of a random match, v uniform over image b, away from the true u_b.
+            for _ in 0..m {
+                let (ua, va, ub, vb) = level_b[rng.random_range(0..level_b.len())];
+                let mut v = (0.0, 0.0);
+                for _ in 0..16 {
+                    v = (
+                        rng.random::<f32>() * (wl - 1.0),
+                        rng.random::<f32>() * (hl - 1.0),
+                    );
+                    if (v.0 - ub).hypot(v.1 - vb) >= spec.loss.negative_min_distance {
+                        break;
+                    }
+                }
+                out.a_neg.extend(norm(ua, va));
+                out.b_neg.extend(norm(v.0, v.1));
+            }
+        }
+    }
+    let (w, h) = size.ok_or_else(|| Error::Data("an empty batch".into()))?;
+    Ok(HostBatch {
+        images_a,
+        images_b,
+        shape: [pairs.len(), spec.channels, h as usize, w as usize],
+        positives: n,
+        negatives: m,
+        levels,
+        pairs: pairs.to_vec(),
+    })
+}
+
+/// The pairs of training step `step`: intra pairs with probability `intra_fraction` (when there
+/// are any), inter pairs otherwise.
+pub fn choose_pairs(set: &PairSet, cfg: &DataConfig, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    (0..cfg.batch_pairs)
+        .map(|_| {
+            let intra = !set.intra.is_empty()
+                && (set.inter.is_empty() || rng.random::<f32>() < cfg.intra_fraction);
+            let pool = if intra { &set.intra } else { &set.inter };
+            pool[rng.random_range(0..pool.len())]
+        })
+        .collect()
+}
+
+/// The training batch of `step`.
+pub fn training_batch(
+    ds: &Dataset,
+    set: &PairSet,
+    spec: &BatchSpec,
+    seed: u64,
+    step: usize,
+) -> Result<HostBatch> {
+    let mut rng = step_rng(seed, step, false);
+    let pairs = choose_pairs(set, &spec.data, &mut rng);
+    make_batch(ds, set, &pairs, spec, &mut rng)
+}
+
+/// The fixed validation batches: `val_pairs` inter pairs (all if fewer), spread evenly over the
+/// split, in batches of `batch_pairs`.
+pub fn validation_batches(
+    ds: &Dataset,
+    set: &PairSet,
+    spec: &BatchSpec,
+    seed: u64,
+) -> Result<Vec<HostBatch>> {
+    let pool = if set.inter.is_empty() {
+        &set.intra
+    } else {
+        &set.inter
+    };
+    let k = spec.data.val_pairs.min(pool.len()).max(1);
+    let picked: Vec<usize> = (0..k).map(|i| pool[i * pool.len() / k]).collect();
+    picked
+        .chunks(spec.data.batch_pairs)
+        .enumerate()
+        .map(|(i, chunk)| make_batch(ds, set, chunk, spec, &mut step_rng(seed, i, true)))
+        .collect()
+}
+
+/// Produces the training batches of steps `start..end` on a thread of its own, `prefetch` ahead,
+/// so that reading and decoding images overlaps the optimizer step.
+pub fn spawn_loader(
+    ds: Dataset,
+    set: PairSet,
+    spec: BatchSpec,
+    seed: u64,
+    start: usize,
+    end: usize,
+) -> std::sync::mpsc::Receiver<Result<HostBatch>> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(spec.data.prefetch.max(1));
+    std::thread::spawn(move || {
+        for step in start..end {
+            let batch = training_batch(&ds, &set, &spec, seed, step);
+            let failed = batch.is_err();
+            if tx.send(batch).is_err() || failed {
+                break;
+            }
+        }
+    });
+    rx
+}

@@ -1,0 +1,475 @@
+//! The training loop: Adam on the summed per-level losses, checkpoints, validation, resume.
+//!
+//! Best checkpoint: at every checkpoint the model is validated on a fixed sample of the
+//! validation split; the metric is the mean distance |mu - u_b| (level pixels, averaged over the
+//! levels) after one Gauss-Newton step from the perturbed starts x_s (the same starts every time).
+//! Lower is better; features that carry no information leave it at about the start distance
+//! (2/3 of the start radius), exact features drive it to 0.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use relockit_core::dataset::Dataset;
+use relockit_core::progress::Progress;
+
+use crate::checkpoint::{self, CheckpointState};
+use crate::config::TrainConfig;
+use crate::data::{self, BatchSpec, HostBatch, PairSet};
+use crate::loss::level_loss;
+use crate::model::UNet;
+use crate::recording::{TrainRecorder, png_bytes};
+use crate::{Error, Result};
+
+/// What `relockit train` was asked to do.
+pub struct TrainOptions<'a> {
+    pub benchmark: PathBuf,
+    /// Folder with the `<ref>__<query>/correspondences` of `align-sequences`.
+    pub alignment: PathBuf,
+    pub out: PathBuf,
+    pub config: TrainConfig,
+    pub resume: bool,
+    /// The plain (non-autodiff) device.
+    pub device: Device,
+    pub record: bool,
+    pub progress: bool,
+    pub say: &'a dyn Fn(&str),
+}
+
+/// What a run did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainSummary {
+    pub out: PathBuf,
+    pub started_at_step: usize,
+    pub steps: usize,
+    pub train_pairs: usize,
+    pub val_pairs: usize,
+    pub first_loss: Option<f64>,
+    pub last_loss: Option<f64>,
+    pub best_step: Option<usize>,
+    pub best_metric: Option<f64>,
+    pub pairs_per_s: f64,
+    pub recording: Option<PathBuf>,
+}
+
+/// The loss terms of one forward pass, summed over levels with the level weights.
+pub struct Terms {
+    pub total: Tensor<1>,
+    pub positive: f64,
+    pub negative: f64,
+    pub gn: f64,
+    /// Mean over levels of mean |mu - u_b|, level pixels.
+    pub gn_distance: f64,
+}
+
+fn value(t: Tensor<1>) -> f64 {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .ok()
+        .and_then(|v| v.first().copied())
+        .map_or(f64::NAN, f64::from)
+}
+
+/// Forward pass of both images of every pair (one network call) and the loss of every level.
+pub fn forward(model: &UNet, batch: &HostBatch, cfg: &TrainConfig, device: &Device) -> Terms {
+    let b = batch.shape[0];
+    let (ia, ib) = batch.images(device);
+    let pyramid = model.forward(Tensor::cat(vec![ia, ib], 0));
+    let mut total: Option<Tensor<1>> = None;
+    let (mut pos, mut neg, mut gn, mut dist) = (0.0, 0.0, 0.0, 0.0);
+    let levels = pyramid.len();
+    for (l, f) in pyramid.into_iter().enumerate() {
+        let fa = f.clone().slice(s![0..b, .., .., ..]);
+        let fb = f.slice(s![b..2 * b, .., .., ..]);
+        let t = batch.targets(l, device);
+        let terms = level_loss(fa, fb, &t, &cfg.loss);
+        let w = cfg.level_weight(l);
+        let level_total = terms.total(&cfg.loss) * w;
+        total = Some(match total {
+            Some(acc) => acc + level_total,
+            None => level_total,
+        });
+        pos += value(terms.positive.detach());
+        neg += value(terms.negative.detach());
+        gn += value(terms.gn.detach());
+        dist += value(terms.gn_distance);
+    }
+    let n = levels.max(1) as f64;
+    Terms {
+        total: total.unwrap_or_else(|| Tensor::zeros([1], device)),
+        positive: pos / n,
+        negative: neg / n,
+        gn: gn / n,
+        gn_distance: dist / n,
+    }
+}
+
+/// The validation metric (and mean total loss) of `model` on the fixed validation batches.
+pub fn validate(
+    model: &UNet,
+    batches: &[HostBatch],
+    cfg: &TrainConfig,
+    device: &Device,
+) -> (f64, f64) {
+    let (mut metric, mut loss) = (0.0, 0.0);
+    for b in batches {
+        let t = forward(model, b, cfg, device);
+        metric += t.gn_distance;
+        loss += value(t.total);
+    }
+    let n = batches.len().max(1) as f64;
+    (metric / n, loss / n)
+}
+
+/// A picture of the first validation pair: RGB a | RGB b above, PCA of level-0 features below.
+pub fn feature_picture(model: &UNet, batch: &HostBatch, device: &Device) -> image::RgbImage {
+    let [_, c, h, w] = batch.shape;
+    let n = c * h * w;
+    let one =
+        |v: &[f32]| Tensor::<4>::from_data(TensorData::new(v[..n].to_vec(), [1, c, h, w]), device);
+    let pa = model.forward(one(&batch.images_a));
+    let pb = model.forward(one(&batch.images_b));
+    let host = |t: &Tensor<4>| {
+        t.clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default()
+    };
+    let (fa, fb) = (host(&pa[0]), host(&pb[0]));
+    let d = pa[0].dims()[1];
+    let maps = [
+        crate::pca::FeatureMap {
+            data: &fa,
+            channels: d,
+            width: w,
+            height: h,
+        },
+        crate::pca::FeatureMap {
+            data: &fb,
+            channels: d,
+            width: w,
+            height: h,
+        },
+    ];
+    let pcas = crate::pca::pca_rgb(&maps);
+    let rgb = |v: &[f32]| {
+        image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let i = y as usize * w + x as usize;
+            image::Rgb(std::array::from_fn(|k| {
+                let ch = if c == 1 { 0 } else { k };
+                (v[ch * h * w + i] * 255.0).round().clamp(0.0, 255.0) as u8
+            }))
+        })
+    };
+    let top = crate::pca::side_by_side(&[rgb(&batch.images_a), rgb(&batch.images_b)]);
+    let bottom = crate::pca::side_by_side(&pcas);
+    let mut out = image::RgbImage::new(top.width(), top.height() + bottom.height());
+    image::imageops::replace(&mut out, &top, 0, 0);
+    image::imageops::replace(&mut out, &bottom, 0, i64::from(top.height()));
+    out
+}
+
+fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
+    let o = &cfg.optim;
+    let mut a = AdamConfig::new()
+        .with_beta_1(o.beta_1)
+        .with_beta_2(o.beta_2)
+        .with_epsilon(o.epsilon);
+    if o.grad_clip_norm > 0.0 {
+        a = a.with_grad_clipping(Some(GradientClippingConfig::Norm(o.grad_clip_norm)));
+    }
+    a.init()
+}
+
+/// `config.json` of the run (also copied into each checkpoint).
+fn resolved_config(opts: &TrainOptions) -> Result<Vec<u8>> {
+    let v = checkpoint::CheckpointConfig {
+        tool: serde_json::json!({"name": "relockit", "version": relockit_core::TOOL_VERSION}),
+        benchmark: opts.benchmark.display().to_string(),
+        config: opts.config.clone(),
+    };
+    serde_json::to_vec_pretty(&v).map_err(|e| Error::Other(format!("config.json: {e}")))
+}
+
+/// Checks an existing run folder against this run: same config, and `--resume` when it has
+/// checkpoints. Returns the checkpoint to resume from, if any.
+fn check_run_folder(opts: &TrainOptions) -> Result<Option<(usize, PathBuf)>> {
+    let cfg_path = opts.out.join("config.json");
+    if cfg_path.is_file() {
+        let saved = checkpoint::read_config(&opts.out)?;
+        if saved.config != opts.config {
+            return Err(Error::Config {
+                file: cfg_path.display().to_string(),
+                message: "this run folder was started with another training config; resume with \
+                          the same config (see its config.json) or choose another --out"
+                    .into(),
+            });
+        }
+    }
+    let found = checkpoint::list(&opts.out);
+    if found.is_empty() {
+        return Ok(None);
+    }
+    if !opts.resume {
+        return Err(Error::Other(format!(
+            "{} already holds checkpoints (up to step {}): pass --resume to continue it, or choose \
+             another --out",
+            opts.out.display(),
+            found.last().map_or(0, |c| c.0)
+        )));
+    }
+    Ok(found.last().cloned())
+}
+
+/// Reads `metrics.csv` rows of steps before `before`.
+fn kept_rows(path: &Path, before: usize) -> Vec<String> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    text.lines()
+        .skip(1)
+        .filter(|l| {
+            l.split(',')
+                .next()
+                .and_then(|s| s.parse::<usize>().ok())
+                .is_some_and(|s| s < before)
+        })
+        .map(str::to_string)
+        .collect()
+}
+
+fn write_csv(path: &Path, header: &str, rows: &[String]) -> Result<()> {
+    let mut text = String::from(header);
+    text.push('\n');
+    for r in rows {
+        text.push_str(r);
+        text.push('\n');
+    }
+    Ok(relockit_core::atomic::write_bytes(path, text.as_bytes())?)
+}
+
+const METRICS_HEADER: &str = "step,lr,total,positive,negative,gn,gn_distance_px,pairs_per_s";
+const VAL_HEADER: &str = "step,gn_distance_px,total";
+
+/// Trains (or continues) a run; see the module docs.
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let cfg = &opts.config;
+    cfg.validate().map_err(|message| Error::Config {
+        file: "training config".into(),
+        message,
+    })?;
+    let ds = Dataset::open(&opts.benchmark)?;
+    let train_set = data::load_split(&ds, &opts.alignment, &cfg.run.train_split, &cfg.data)?;
+    let val_set = data::load_split(&ds, &opts.alignment, &cfg.run.val_split, &cfg.data)?;
+    let spec = BatchSpec {
+        data: cfg.data.clone(),
+        loss: cfg.loss.clone(),
+        levels: cfg.model.levels(),
+        channels: cfg.model.in_channels,
+    };
+    let resume_from = check_run_folder(opts)?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| relockit_core::Error::io(&opts.out, e))?;
+    let config_json = resolved_config(opts)?;
+    relockit_core::atomic::write_bytes(&opts.out.join("config.json"), &config_json)?;
+
+    let ad = opts.device.clone().autodiff();
+    ad.seed(cfg.run.seed);
+    let mut model = UNet::new(&cfg.model, &ad);
+    let mut optim = optimizer(cfg);
+    let (mut start, mut elapsed0) = (0usize, 0.0f64);
+    let mut best: Option<(usize, f64)> = None;
+    let mut resumed_from = None;
+    if let Some((_, _)) = resume_from {
+        // Newest first; a checkpoint that does not load is named and skipped (it is redone).
+        for (step, dir) in checkpoint::list(&opts.out).into_iter().rev() {
+            let loaded = checkpoint::read_state(&dir).and_then(|st| {
+                let m = checkpoint::load_model(&dir, &cfg.model, &ad)?;
+                let o = checkpoint::load_optimizer(&dir, optimizer(cfg))?;
+                Ok((st, m, o))
+            });
+            match loaded {
+                Ok((st, m, o)) => {
+                    model = m;
+                    optim = o;
+                    start = step;
+                    elapsed0 = st.elapsed_s;
+                    resumed_from = Some(dir);
+                    break;
+                }
+                Err(e) => (opts.say)(&format!(
+                    "warning: skipping checkpoint {}: {e}",
+                    dir.display()
+                )),
+            }
+        }
+        if let Ok(st) = checkpoint::read_state(&checkpoint::best_dir(&opts.out))
+            && st.step <= start
+        {
+            best = st.val_metric.map(|m| (st.step, m));
+        }
+    }
+    match &resumed_from {
+        Some(dir) => (opts.say)(&format!("resuming from step {start} ({})", dir.display())),
+        None => (opts.say)(&format!(
+            "training from scratch: {} training pairs ({} inter, {} intra), {} validation pairs",
+            train_set.entries.len(),
+            train_set.inter.len(),
+            train_set.intra.len(),
+            val_set.entries.len()
+        )),
+    }
+    let steps = cfg.run.steps;
+    let val_batches = data::validation_batches(&ds, &val_set, &spec, cfg.run.seed)?;
+    let metrics_path = opts.out.join("metrics.csv");
+    let val_path = opts.out.join("validation.csv");
+    let mut metrics = kept_rows(&metrics_path, start);
+    let mut val_rows = kept_rows(&val_path, start + 1);
+    let recorder = TrainRecorder::new(&opts.out, opts.record)?;
+    for row in metrics.iter() {
+        let v: Vec<f64> = row.split(',').filter_map(|x| x.parse().ok()).collect();
+        if v.len() == 8 {
+            recorder.scalars(v[0] as usize, &[("loss/total", v[2]), ("lr", v[1])])?;
+        }
+    }
+
+    let rx = data::spawn_loader(
+        ds.clone(),
+        train_set.clone(),
+        spec.clone(),
+        cfg.run.seed,
+        start,
+        steps,
+    );
+    let progress = Progress::new(steps, start, opts.progress, "trained", "steps");
+    let t0 = Instant::now();
+    let mut window = (0.0f64, 0usize);
+    let (mut first_loss, mut last_loss) = (None, None);
+    let mut rate = 0.0f64;
+    let plain = opts.device.clone();
+    let mut check = |model: &UNet,
+                     step: usize,
+                     optim: &ModuleOptimizer,
+                     metrics: &[String],
+                     window: &mut (f64, usize),
+                     best: &mut Option<(usize, f64)>|
+     -> Result<()> {
+        let valid = model.valid();
+        let (metric, vloss) = validate(&valid, &val_batches, cfg, &plain);
+        val_rows.push(format!("{step},{metric:.6},{vloss:.6}"));
+        recorder.scalars(
+            step,
+            &[("val/gn_distance_px", metric), ("val/total", vloss)],
+        )?;
+        let vis = cfg.run.visualize_every;
+        if (step == steps || (vis > 0 && step.is_multiple_of(vis)))
+            && let Some(b) = val_batches.first()
+        {
+            let png = png_bytes(&feature_picture(&valid, b, &plain))?;
+            recorder.picture(step, "val_pair_0", png)?;
+        }
+        let state = CheckpointState {
+            step,
+            train_loss: if window.1 > 0 {
+                window.0 / window.1 as f64
+            } else {
+                f64::NAN
+            },
+            val_metric: Some(metric),
+            elapsed_s: elapsed0 + t0.elapsed().as_secs_f64(),
+        };
+        *window = (0.0, 0);
+        write_csv(&metrics_path, METRICS_HEADER, metrics)?;
+        write_csv(&val_path, VAL_HEADER, &val_rows)?;
+        let dir = checkpoint::save(&opts.out, model, optim, &config_json, &state)?;
+        if best.is_none_or(|(_, m)| metric < m) {
+            *best = Some((step, metric));
+            checkpoint::mark_best(&opts.out, &dir)?;
+        }
+        Ok(())
+    };
+    for step in start..steps {
+        let ts = Instant::now();
+        let batch = rx
+            .recv()
+            .map_err(|_| Error::Other("the data loader stopped".into()))??;
+        let lr = cfg.optim.lr_at(step, steps);
+        let terms = forward(&model, &batch, cfg, &ad);
+        let total = value(terms.total.clone().detach());
+        if !total.is_finite() {
+            return Err(Error::Other(format!(
+                "step {step}: the loss is {total} (pairs {:?}); lower optim.lr or raise loss.gn_eps",
+                batch
+                    .pairs
+                    .iter()
+                    .map(|&i| &train_set.entries[i].file)
+                    .collect::<Vec<_>>()
+            )));
+        }
+        let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+        model = optim.step(lr, model, grads);
+        let dt = ts.elapsed().as_secs_f64();
+        let pairs_per_s = batch.shape[0] as f64 / dt.max(1e-9);
+        rate = if rate == 0.0 {
+            pairs_per_s
+        } else {
+            0.9 * rate + 0.1 * pairs_per_s
+        };
+        first_loss.get_or_insert(total);
+        last_loss = Some(total);
+        window.0 += total;
+        window.1 += 1;
+        metrics.push(format!(
+            "{step},{lr:.6e},{total:.6},{:.6},{:.6},{:.6},{:.4},{pairs_per_s:.3}",
+            terms.positive, terms.negative, terms.gn, terms.gn_distance
+        ));
+        recorder.scalars(
+            step,
+            &[
+                ("loss/total", total),
+                ("loss/positive", terms.positive),
+                ("loss/negative", terms.negative),
+                ("loss/gn", terms.gn),
+                ("lr", lr),
+            ],
+        )?;
+        progress.set_message(format!(
+            "loss {total:.3} (pos {:.3} neg {:.3} gn {:.3})  {rate:.2} pairs/s",
+            terms.positive, terms.negative, terms.gn
+        ));
+        progress.inc();
+        let done = step + 1;
+        if done.is_multiple_of(cfg.run.checkpoint_every) || done == steps {
+            check(&model, done, &optim, &metrics, &mut window, &mut best)?;
+        }
+    }
+    progress.finish();
+    let recording = recorder.finish()?;
+    let summary = TrainSummary {
+        out: opts.out.clone(),
+        started_at_step: start,
+        steps,
+        train_pairs: train_set.entries.len(),
+        val_pairs: val_set.entries.len(),
+        first_loss,
+        last_loss,
+        best_step: best.map(|b| b.0),
+        best_metric: best.map(|b| b.1),
+        pairs_per_s: rate,
+        recording,
+    };
+    Ok(summary)
+}
+
+/// The pair set of a split (for tools that inspect the data).
+pub fn split_pairs(
+    benchmark: &Path,
+    alignment: &Path,
+    split: &str,
+    cfg: &TrainConfig,
+) -> Result<PairSet> {
+    let ds = Dataset::open(benchmark)?;
+    data::load_split(&ds, alignment, split, &cfg.data)
+}
