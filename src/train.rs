@@ -133,10 +133,11 @@ pub fn bench(cfg: &TrainConfig, size: u32, steps: usize, device: &str) -> Result
     let dev = relockit_train::device(device)?;
     let r: BenchResult = time_steps(cfg, size, steps, &dev)?;
     println!(
-        "train step ({} pairs of {size}x{size}, widths {:?}, D = {}, {} matches + {} non-matches per pair, device {device}, {} threads):",
+        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {} threads):",
         cfg.data.batch_pairs,
         cfg.model.widths,
         cfg.model.feature_dim,
+        cfg.model.feature_dims,
         cfg.data.positives,
         cfg.data.negatives,
         std::thread::available_parallelism().map_or(1, |n| n.get())

@@ -188,8 +188,14 @@ fn resume_after_a_kill_gives_the_weights_of_an_uninterrupted_run() {
         "{}",
         stderr(&resumed)
     );
-    let a = std::fs::read(whole.join("checkpoints/step-000008/model.bpk")).expect("a");
-    let b = std::fs::read(cut.join("checkpoints/step-000008/model.bpk")).expect("b");
+    // Compared as weights: the .bpk files also hold random parameter ids.
+    let dev = burn::tensor::Device::flex();
+    let weights = |run: &Path| {
+        relockit_train::checkpoint::weights(&run.join("checkpoints/step-000008"), &dev)
+            .expect("weights")
+    };
+    let (a, b) = (weights(&whole), weights(&cut));
+    assert!(a.len() > 1000);
     assert!(
         a == b,
         "the resumed run's weights differ from the uninterrupted run's"

@@ -208,3 +208,22 @@ pub fn load_any(dir: &Path, device: &Device) -> Result<(UNet, TrainConfig)> {
     let model = load_model(dir, &saved.config.model, device)?;
     Ok((model, saved.config))
 }
+
+/// All weights of a checkpoint's model as one vector, in module order (for comparing runs: the
+/// `.bpk` bytes also hold random parameter ids, so equal weights do not mean equal files).
+pub fn weights(dir: &Path, device: &Device) -> Result<Vec<f32>> {
+    use burn::module::{ModuleVisitor, Param};
+    use burn::tensor::Tensor;
+    struct Collect(Vec<f32>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Ok(v) = param.val().into_data().try_to_vec::<f32>() {
+                self.0.extend(v);
+            }
+        }
+    }
+    let (model, _) = load_any(dir, device)?;
+    let mut c = Collect(Vec::new());
+    model.visit(&mut c);
+    Ok(c.0)
+}

@@ -28,8 +28,10 @@ pub struct ModelConfig {
     /// Channels of the encoder (and decoder) block at each level, fine to coarse; the number of
     /// entries is the number of pyramid levels.
     pub widths: Vec<usize>,
-    /// Feature channels D of every output level.
+    /// Feature channels D of every output level ...
     pub feature_dim: usize,
+    /// ... unless given per level here (fine to coarse; missing levels use `feature_dim`).
+    pub feature_dims: Vec<usize>,
 }
 
 impl Default for ModelConfig {
@@ -38,6 +40,7 @@ impl Default for ModelConfig {
             in_channels: 3,
             widths: vec![8, 16, 32, 64],
             feature_dim: 16,
+            feature_dims: vec![],
         }
     }
 }
@@ -45,6 +48,14 @@ impl Default for ModelConfig {
 impl ModelConfig {
     pub fn levels(&self) -> usize {
         self.widths.len()
+    }
+
+    /// D of level `level`.
+    pub fn dim(&self, level: usize) -> usize {
+        self.feature_dims
+            .get(level)
+            .copied()
+            .unwrap_or(self.feature_dim)
     }
 }
 
@@ -118,6 +129,9 @@ pub struct DataConfig {
     pub val_pairs: usize,
     /// Batches prepared ahead by the loader thread.
     pub prefetch: usize,
+    /// Train on random `crop` x `crop` windows of the images (0 = whole images): a window in
+    /// image a, and the window of image b centred on where its matches land.
+    pub crop: u32,
 }
 
 impl Default for DataConfig {
@@ -131,6 +145,7 @@ impl Default for DataConfig {
             min_matches: 32,
             val_pairs: 24,
             prefetch: 4,
+            crop: 0,
         }
     }
 }
@@ -255,7 +270,10 @@ impl TrainConfig {
         if m.widths.is_empty() || m.widths.contains(&0) {
             return Err("model.widths must list at least one positive width".into());
         }
-        if m.feature_dim == 0 || !(m.in_channels == 1 || m.in_channels == 3) {
+        if m.feature_dim == 0
+            || m.feature_dims.contains(&0)
+            || !(m.in_channels == 1 || m.in_channels == 3)
+        {
             return Err("model.feature_dim must be > 0 and model.in_channels 1 or 3".into());
         }
         let l = &self.loss;
@@ -272,6 +290,14 @@ impl TrainConfig {
         let d = &self.data;
         if d.batch_pairs == 0 || d.positives == 0 || d.negatives == 0 {
             return Err("data.batch_pairs, data.positives and data.negatives must be > 0".into());
+        }
+        if d.crop > 0 && !d.crop.is_multiple_of(1 << (m.levels() - 1)) {
+            return Err(format!(
+                "data.crop = {} must be divisible by {} for a {}-level model",
+                d.crop,
+                1 << (m.levels() - 1),
+                m.levels()
+            ));
         }
         if !(0.0..=1.0).contains(&d.intra_fraction) {
             return Err("data.intra_fraction must lie in [0, 1]".into());

@@ -290,27 +290,44 @@ pub fn make_batch(
         let e = &set.entries[pi];
         let (ia, wa, ha) = read_image(ds, &e.a, spec.channels)?;
         let (ib, wb, hb) = read_image(ds, &e.b, spec.channels)?;
-        let (w, h) = *size.get_or_insert((wa, ha));
-        if (wa, ha) != (w, h) || (wb, hb) != (w, h) {
+        if (wa, ha) != (wb, hb) {
             return Err(Error::Data(format!(
-                "pair {:?} / {:?}: images of {wa}x{ha} and {wb}x{hb} in a batch of {w}x{h} images \
-                 (all cameras must have one image size)",
+                "pair {:?} / {:?}: images of {wa}x{ha} and {wb}x{hb} (all cameras must have one image size)",
+                e.a, e.b
+            )));
+        }
+        let mut rows = read_matches(&e.file, wa, ha)?;
+        let (mut ia, mut ib) = (ia, ib);
+        if rng.random_bool(0.5) {
+            for r in &mut rows {
+                *r = [r[2], r[3], r[0], r[1]];
+            }
+            std::mem::swap(&mut ia, &mut ib);
+        }
+        let crop = spec.data.crop;
+        let (ia, ib, rows, w, h) = if crop > 0 && (crop < wa || crop < ha) {
+            if crop > wa || crop > ha {
+                return Err(Error::Data(format!(
+                    "data.crop = {crop} is larger than the {wa}x{ha} images of {}",
+                    e.file.display()
+                )));
+            }
+            let (ca, cb, rows) = crop_pair(&ia, &ib, spec.channels, (wa, ha), &rows, crop, rng);
+            (ca, cb, rows, crop, crop)
+        } else {
+            (ia, ib, rows, wa, ha)
+        };
+        let (w0, h0) = *size.get_or_insert((w, h));
+        if (w, h) != (w0, h0) {
+            return Err(Error::Data(format!(
+                "pair {:?} / {:?}: images of {w}x{h} in a batch of {w0}x{h0} images \
+                 (all cameras must have one image size, or set data.crop)",
                 e.a, e.b
             )));
         }
         crate::model::check_input_size(w, h, spec.levels).map_err(Error::Data)?;
-        let mut rows = read_matches(&e.file, w, h)?;
-        let swap = rng.random_bool(0.5);
-        if swap {
-            for r in &mut rows {
-                *r = [r[2], r[3], r[0], r[1]];
-            }
-            images_a.extend(ib);
-            images_b.extend(ia);
-        } else {
-            images_a.extend(ia);
-            images_b.extend(ib);
-        }
+        images_a.extend(ia);
+        images_b.extend(ib);
         let chosen: Vec<[f32; 4]> = (0..n)
             .map(|_| rows[rng.random_range(0..rows.len())])
             .collect();
@@ -374,6 +391,56 @@ pub fn make_batch(
         levels,
         pairs: pairs.to_vec(),
     })
+}
+
+/// `crop` x `crop` windows of both images around a random match (jittered by up to a quarter of
+/// the window, clamped to the image), and the matches inside both windows in window pixels.
+fn crop_pair(
+    a: &[f32],
+    b: &[f32],
+    channels: usize,
+    (w, h): (u32, u32),
+    rows: &[[f32; 4]],
+    crop: u32,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<f32>, Vec<f32>, Vec<[f32; 4]>) {
+    let anchor = rows[rng.random_range(0..rows.len())];
+    let jitter = crop as f32 / 4.0;
+    let origin = |u: f32, v: f32, rng: &mut ChaCha8Rng| {
+        let x = (u + rng.random_range(-jitter..=jitter) - crop as f32 / 2.0).round();
+        let y = (v + rng.random_range(-jitter..=jitter) - crop as f32 / 2.0).round();
+        (
+            x.clamp(0.0, (w - crop) as f32) as u32,
+            y.clamp(0.0, (h - crop) as f32) as u32,
+        )
+    };
+    let oa = origin(anchor[0], anchor[1], rng);
+    let ob = origin(anchor[2], anchor[3], rng);
+    let cut = |img: &[f32], (x0, y0): (u32, u32)| {
+        let (w, h, c) = (w as usize, h as usize, crop as usize);
+        let mut out = Vec::with_capacity(channels * c * c);
+        for ch in 0..channels {
+            for y in y0 as usize..y0 as usize + c {
+                let row = ch * w * h + y * w + x0 as usize;
+                out.extend_from_slice(&img[row..row + c]);
+            }
+        }
+        out
+    };
+    let inside = |u: f32, v: f32, (x0, y0): (u32, u32)| {
+        let (u, v) = (u - x0 as f32, v - y0 as f32);
+        let hi = crop as f32 - 0.5;
+        (u >= -0.5 && v >= -0.5 && u <= hi && v <= hi).then_some((u, v))
+    };
+    let kept: Vec<[f32; 4]> = rows
+        .iter()
+        .filter_map(|r| {
+            let (ua, va) = inside(r[0], r[1], oa)?;
+            let (ub, vb) = inside(r[2], r[3], ob)?;
+            Some([ua, va, ub, vb])
+        })
+        .collect();
+    (cut(a, oa), cut(b, ob), kept)
 }
 
 /// The pairs of training step `step`: intra pairs with probability `intra_fraction` (when there
@@ -445,4 +512,38 @@ pub fn spawn_loader(
         }
     });
     rx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Crops keep exactly the matches inside both windows, shifted by the windows' origins.
+    #[test]
+    fn crops_shift_matches_with_their_windows() {
+        let (w, h, crop) = (40u32, 30u32, 16u32);
+        let img: Vec<f32> = (0..h)
+            .flat_map(|y| (0..w).map(move |x| (x + 1000 * y) as f32))
+            .collect();
+        let rows: Vec<[f32; 4]> = (0..200)
+            .map(|i| {
+                let (u, v) = ((i % 35) as f32, (i / 7 % 28) as f32);
+                [u, v, (u + 3.0).min(39.0), (v + 1.0).min(29.0)]
+            })
+            .collect();
+        let mut rng = step_rng(1, 0, false);
+        for _ in 0..20 {
+            let (ca, cb, kept) = crop_pair(&img, &img, 1, (w, h), &rows, crop, &mut rng);
+            assert_eq!((ca.len(), cb.len()), (256, 256));
+            assert!(!kept.is_empty());
+            let origin = |c: &[f32]| ((c[0] as u32 % 1000) as f32, (c[0] as u32 / 1000) as f32);
+            let (oa, ob) = (origin(&ca), origin(&cb));
+            let expected: Vec<[f32; 4]> = rows
+                .iter()
+                .map(|r| [r[0] - oa.0, r[1] - oa.1, r[2] - ob.0, r[3] - ob.1])
+                .filter(|r| r.iter().all(|v| *v >= -0.5 && *v <= crop as f32 - 0.5))
+                .collect();
+            assert_eq!(kept, expected);
+        }
+    }
 }

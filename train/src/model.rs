@@ -65,7 +65,7 @@ impl UNet {
             .map(|l| ConvBlock::new(w[l + 1] + w[l], w[l], device))
             .collect();
         let heads = (0..w.len())
-            .map(|l| Conv2dConfig::new([w[l], cfg.feature_dim], [1, 1]).init(device))
+            .map(|l| Conv2dConfig::new([w[l], cfg.dim(l)], [1, 1]).init(device))
             .collect();
         UNet {
             encoder,
@@ -130,11 +130,12 @@ mod tests {
             in_channels: 3,
             widths: vec![4, 8, 8],
             feature_dim: 5,
+            feature_dims: vec![5, 6],
         };
         let net = UNet::new(&cfg, &device);
         let out = net.forward(Tensor::zeros([2, 3, 16, 24], &device));
         let dims: Vec<[usize; 4]> = out.iter().map(|t| t.dims()).collect();
-        assert_eq!(dims, vec![[2, 5, 16, 24], [2, 5, 8, 12], [2, 5, 4, 6]]);
+        assert_eq!(dims, vec![[2, 5, 16, 24], [2, 6, 8, 12], [2, 5, 4, 6]]);
         assert!(check_input_size(24, 16, 3).is_ok());
         assert!(
             check_input_size(30, 16, 3)
