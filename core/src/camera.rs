@@ -3,7 +3,7 @@
 //! Pixel `(0, 0)` is the centre of the top-left pixel; the camera frame is x right, y down, z forward.
 //! `u = fx * x / z + cx`, `v = fy * y / z + cy`.
 
-use nalgebra::{Point2, Point3, Vector3};
+use nalgebra::{Matrix2x3, Point2, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Intrinsics of an undistorted pinhole camera, in pixels.
@@ -46,6 +46,19 @@ impl PinholeCamera {
             self.fx * p_cam.x / p_cam.z + self.cx,
             self.fy * p_cam.y / p_cam.z + self.cy,
         ))
+    }
+
+    /// `d project / d p_cam` (2x3) at `p_cam` (in front of the camera).
+    pub fn project_jacobian(&self, p_cam: &Point3<f64>) -> Matrix2x3<f64> {
+        let iz = 1.0 / p_cam.z;
+        Matrix2x3::new(
+            self.fx * iz,
+            0.0,
+            -self.fx * p_cam.x * iz * iz,
+            0.0,
+            self.fy * iz,
+            -self.fy * p_cam.y * iz * iz,
+        )
     }
 
     /// The 3D point in the camera frame at pixel `uv` with z-depth `z`.

@@ -34,3 +34,10 @@ pub use rig::{Rig, RigCamera};
 
 /// The relockit version written into every output folder.
 pub const TOOL_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// A standard normal sample (Box-Muller) from `rng`.
+pub fn standard_normal(rng: &mut impl rand::Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}

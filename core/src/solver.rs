@@ -5,7 +5,9 @@
 //! Parameterisation: a left perturbation `T <- exp(delta) * T` with `delta = [v; w]` (translation
 //! first, then rotation as a scaled axis), applied with [`apply_left`].
 
-use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix3x6, SMatrix, SVector, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 
 /// A robust kernel: `weight(r)` is the IRLS weight `rho'(r) / r` of residual `r`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -48,41 +50,51 @@ impl Kernel {
     }
 }
 
-/// The normal equations `H delta = -g` of a 6-DoF problem, accumulated residual by residual.
+/// The normal equations `H delta = -g` of an `N`-parameter problem (6 for a pose; 8 for a pose and
+/// an affine brightness change), accumulated residual by residual.
 #[derive(Clone, Copy, Debug)]
-pub struct NormalEquations {
+pub struct NormalEquationsN<const N: usize> {
     /// `sum w J^T J`.
-    pub h: Matrix6<f64>,
+    pub h: SMatrix<f64, N, N>,
     /// `sum w J^T r`.
-    pub g: Vector6<f64>,
+    pub g: SVector<f64, N>,
     /// `sum rho(r)`.
     pub cost: f64,
     pub count: usize,
 }
 
-impl Default for NormalEquations {
+/// The 6-DoF normal equations of a pose.
+pub type NormalEquations = NormalEquationsN<6>;
+
+impl<const N: usize> Default for NormalEquationsN<N> {
     fn default() -> Self {
-        NormalEquations {
-            h: Matrix6::zeros(),
-            g: Vector6::zeros(),
+        NormalEquationsN {
+            h: SMatrix::zeros(),
+            g: SVector::zeros(),
             cost: 0.0,
             count: 0,
         }
     }
 }
 
-impl NormalEquations {
-    /// Adds one scalar residual `r` with Jacobian row `j` (1x6) under `kernel`.
-    pub fn add(&mut self, j: &Vector6<f64>, r: f64, kernel: Kernel) {
+impl<const N: usize> NormalEquationsN<N> {
+    /// Adds one scalar residual `r` with Jacobian row `j` (1xN) under `kernel`.
+    pub fn add(&mut self, j: &SVector<f64, N>, r: f64, kernel: Kernel) {
         let w = kernel.weight(r);
+        self.add_weighted(j, r, w);
+        self.cost += kernel.cost(r);
+    }
+
+    /// Adds `w j j^T` and `w j r` with a weight chosen by the caller (e.g. one robust weight for all
+    /// channels of a multi-channel residual); the cost is the caller's to add.
+    pub fn add_weighted(&mut self, j: &SVector<f64, N>, r: f64, w: f64) {
         self.h += j * j.transpose() * w;
         self.g += j * (w * r);
-        self.cost += kernel.cost(r);
         self.count += 1;
     }
 
     /// Sums two systems (for parallel accumulation).
-    pub fn merge(mut self, other: &NormalEquations) -> NormalEquations {
+    pub fn merge(mut self, other: &NormalEquationsN<N>) -> NormalEquationsN<N> {
         self.h += other.h;
         self.g += other.g;
         self.cost += other.cost;
@@ -92,9 +104,9 @@ impl NormalEquations {
 }
 
 /// One Levenberg-Marquardt step: solves `(H + lambda diag(H)) delta = -g`; `None` if singular.
-pub fn lm_step(eq: &NormalEquations, lambda: f64) -> Option<Vector6<f64>> {
+pub fn lm_step<const N: usize>(eq: &NormalEquationsN<N>, lambda: f64) -> Option<SVector<f64, N>> {
     let mut a = eq.h;
-    for i in 0..6 {
+    for i in 0..N {
         a[(i, i)] += lambda * eq.h[(i, i)].max(1e-12);
     }
     a.cholesky().map(|c| -c.solve(&eq.g))
@@ -106,6 +118,16 @@ pub fn apply_left(delta: &Vector6<f64>, pose: &Isometry3<f64>) -> Isometry3<f64>
     let w = Vector3::new(delta[3], delta[4], delta[5]);
     let inc = Isometry3::from_parts(Translation3::from(v), UnitQuaternion::from_scaled_axis(w));
     inc * pose
+}
+
+/// The Jacobian `d p' / d delta` (3x6) of `p' = exp(delta) * p` at `delta = 0`: `[I | -[p']_x]`.
+pub fn point_jacobian(p_transformed: &Vector3<f64>) -> Matrix3x6<f64> {
+    let p = p_transformed;
+    Matrix3x6::new(
+        1.0, 0.0, 0.0, 0.0, p.z, -p.y, //
+        0.0, 1.0, 0.0, -p.z, 0.0, p.x, //
+        0.0, 0.0, 1.0, p.y, -p.x, 0.0,
+    )
 }
 
 /// The Jacobian of `p' = exp(delta) * p` at `delta = 0` with respect to `delta`, as the three
@@ -146,6 +168,9 @@ mod tests {
                 (residual(&apply_left(&d, &pose)) - residual(&apply_left(&(-d), &pose))) / 2e-6;
             assert!((fd - j[i]).abs() < 1e-6, "component {i}: {fd} vs {}", j[i]);
         }
+        // The full 3x6 point Jacobian contracted with n is the same row.
+        let full = n.transpose() * point_jacobian(&(pose * p).coords);
+        assert!((full.transpose() - j).norm() < 1e-12);
     }
 
     #[test]

@@ -55,9 +55,4 @@ pub fn stable_hash(parts: &[&[u8]]) -> u64 {
     h
 }
 
-/// A standard normal sample (Box-Muller) from `rng`.
-pub fn standard_normal(rng: &mut impl rand::Rng) -> f64 {
-    let u1: f64 = 1.0 - rng.random::<f64>();
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-}
+pub use relockit_core::standard_normal;

@@ -1,2 +1,12 @@
-//! relockit's tracking stage (to come): direct image alignment on gray and feature pyramids, an
-//! indirect baseline, and the relocalization-tracking benchmark.
+//! relockit's tracking stage: direct image alignment (DSO's coarse tracker) on gray images or on
+//! GN-Net feature pyramids, and the relocalization-tracking evaluation.
+//!
+//! | file | question it answers |
+//! | --- | --- |
+//! | `planes.rs` | multi-channel images, pyramids, bilinear lookups with gradients |
+//! | `points.rs` | which reference pixels are tracked, with which depth |
+//! | `direct.rs` | the tracker: LM on SE(3) (+ affine brightness) per level, coarse to fine |
+
+pub mod direct;
+pub mod planes;
+pub mod points;

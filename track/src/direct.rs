@@ -1,0 +1,506 @@
+//! Direct image alignment of a query image to a reference image with known depth, as DSO's coarse
+//! tracker, on gray images or D-channel feature maps.
+//!
+//! Unknowns: `T = querycam_from_refcam` (left perturbation on SE(3), `core::solver`) and, for gray
+//! images, an affine brightness change `(a, b)`. For a reference point `p` at pixel `u` with depth
+//! `z`: `P = z K^-1 u`, `P' = T P`, `u' = pi(P')`, and the residual per channel is
+//!
+//! * gray: `r = I_q(u') - (e^a I_r(u) + b)`,
+//! * features: `r_c = F_q,c(u') - F_r,c(u)`.
+//!
+//! `d r_c / d delta = g_c^T (d pi / d P') [I | -[P']_x]` with `g_c` the bilinear image gradient at
+//! `u'`. A point's robust weight is the Huber weight of its residual norm `|r|` (one weight for all
+//! channels); points with `|r|` above the outlier cutoff, or outside the image, cost the cutoff's
+//! Huber cost and add nothing to the normal equations. Without the affine terms the D channels
+//! reduce to a 2x2 system per point (`sum_c g_c g_c^T`, `sum_c g_c r_c`), so the cost per point does
+//! not grow with the Jacobian's size: O(D) for the sums, O(1) for the 6x6 update.
+//!
+//! Levenberg-Marquardt per level, coarse to fine (lambda x0.5 on success, x4 on failure, as DSO);
+//! the result converged when, at the finest level, enough points are in view and enough of those
+//! are inliers.
+
+use nalgebra::{Matrix2, Matrix2x6, Point2, SVector, Vector2, Vector6};
+use relockit_core::camera::PinholeCamera;
+use relockit_core::depth::DepthMap;
+use relockit_core::pose::Pose;
+use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian};
+use serde::{Deserialize, Serialize};
+
+use crate::planes::{Planes, Sampler};
+use crate::points::{PointConfig, RefPoints, depth_pyramid, select};
+
+/// The tracker's settings (defaults: DSO's coarse tracker where it has one).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackConfig {
+    pub points: PointConfig,
+    /// Levels of the gray pyramid (fewer if the coarsest would be under 16 pixels).
+    pub gray_levels: usize,
+    /// LM iterations per level, fine to coarse (the last entry serves coarser levels too).
+    pub iterations: Vec<usize>,
+    pub lambda_initial: f64,
+    /// Huber threshold on the residual norm: gray (intensity units 0..255) and features.
+    pub huber_gray: f64,
+    pub huber_features: f64,
+    /// Residual norms above this make a point an outlier (gray, features).
+    pub cutoff_gray: f64,
+    pub cutoff_features: f64,
+    /// Estimate the affine brightness change in gray mode.
+    pub affine: bool,
+    /// Converged: at least this fraction of the finest level's points in view ...
+    pub min_in_view: f64,
+    /// ... and at least this fraction of those inliers.
+    pub min_inliers: f64,
+    /// A level stops when the update is below this (norm of the 6-vector).
+    pub step_tolerance: f64,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        TrackConfig {
+            points: PointConfig::default(),
+            gray_levels: 5,
+            iterations: vec![50, 50, 50, 50, 50],
+            lambda_initial: 0.01,
+            huber_gray: 9.0,
+            huber_features: 0.3,
+            cutoff_gray: 30.0,
+            cutoff_features: 1.5,
+            affine: true,
+            min_in_view: 0.3,
+            min_inliers: 0.5,
+            step_tolerance: 1e-7,
+        }
+    }
+}
+
+/// What is tracked on: gray images (optionally with affine brightness) or feature maps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Mode {
+    Gray,
+    Features,
+}
+
+/// An image pyramid with its per-level intrinsics.
+pub struct Pyramid {
+    pub planes: Vec<Planes>,
+    pub samplers: Vec<Sampler>,
+    pub cams: Vec<PinholeCamera>,
+}
+
+impl Pyramid {
+    /// `levels[l]` must be `cam.at_level(l)`'s size.
+    pub fn new(levels: Vec<Planes>, cam: &PinholeCamera) -> Result<Pyramid, String> {
+        let mut cams = Vec::new();
+        for (l, p) in levels.iter().enumerate() {
+            let c = cam.at_level(l as u32);
+            if (p.width, p.height) != (c.width as usize, c.height as usize) {
+                return Err(format!(
+                    "level {l} is {}x{}, the camera's level {l} is {}x{}",
+                    p.width, p.height, c.width, c.height
+                ));
+            }
+            cams.push(c);
+        }
+        let samplers = levels.iter().map(Sampler::new).collect();
+        Ok(Pyramid {
+            planes: levels,
+            samplers,
+            cams,
+        })
+    }
+
+    /// The gray pyramid of an RGB image (at most `levels`, the coarsest at least 16 pixels wide).
+    pub fn gray(
+        rgb: &image::RgbImage,
+        cam: &PinholeCamera,
+        levels: usize,
+    ) -> Result<Pyramid, String> {
+        let (w, h) = rgb.dimensions();
+        if (w, h) != (cam.width, cam.height) {
+            return Err(format!(
+                "the image is {w}x{h}, the camera {}x{}",
+                cam.width, cam.height
+            ));
+        }
+        let mut n = 1;
+        while n < levels && (w.min(h) >> n) >= 16 {
+            n += 1;
+        }
+        Pyramid::new(Planes::gray(rgb).pyramid(n), cam)
+    }
+
+    pub fn levels(&self) -> usize {
+        self.planes.len()
+    }
+}
+
+/// A reference image: its pyramid and the points of every level.
+pub struct Reference {
+    pub pyramid: Pyramid,
+    pub points: Vec<RefPoints>,
+}
+
+impl Reference {
+    /// Selects the reference points of every level; an error if no level has any.
+    pub fn new(pyramid: Pyramid, depth: &DepthMap, cfg: &PointConfig) -> Result<Reference, String> {
+        let c0 = &pyramid.cams[0];
+        if (depth.width, depth.height) != (c0.width, c0.height) {
+            return Err(format!(
+                "the depth map is {}x{}, the image {}x{}",
+                depth.width, depth.height, c0.width, c0.height
+            ));
+        }
+        let depths = depth_pyramid(depth, pyramid.levels());
+        let points: Vec<RefPoints> = (0..pyramid.levels())
+            .map(|l| {
+                let (w, h, d) = &depths[l];
+                select(
+                    &pyramid.planes[l],
+                    &pyramid.samplers[l],
+                    (*w, *h, d),
+                    l,
+                    cfg,
+                )
+            })
+            .collect();
+        if points[0].len() < 10 {
+            return Err(format!(
+                "the reference has {} usable points (valid depth and gradient) at the finest level",
+                points[0].len()
+            ));
+        }
+        Ok(Reference { pyramid, points })
+    }
+}
+
+/// The outcome of tracking one query image.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrackResult {
+    #[serde(with = "relockit_core::pose::serde_pose")]
+    pub refcam_from_querycam: Pose,
+    /// Affine brightness `(a, b)` (gray mode; `(0, 0)` otherwise).
+    pub affine: (f64, f64),
+    /// RMS residual norm of the finest level's inliers.
+    pub rms: f64,
+    pub inliers: usize,
+    pub points: usize,
+    pub in_view: usize,
+    /// LM iterations per level, fine to coarse.
+    pub iterations: Vec<usize>,
+    pub converged: bool,
+    /// Why it did not converge (empty when it did).
+    pub reason: String,
+}
+
+/// The state being optimised.
+#[derive(Clone, Copy, Debug)]
+struct State {
+    t: Pose,
+    a: f64,
+    b: f64,
+}
+
+/// One linearisation at a state: energy, normal equations and counts.
+struct Linear {
+    energy: f64,
+    eq: NormalEquationsN<8>,
+    in_view: usize,
+    inliers: usize,
+    inlier_sq: f64,
+}
+
+/// How residuals are scored: affine brightness or not, the Huber threshold, the outlier cutoff.
+#[derive(Clone, Copy, Debug)]
+struct Scoring {
+    affine: bool,
+    huber: f64,
+    cutoff: f64,
+}
+
+fn linearize(
+    pts: &RefPoints,
+    cam: &PinholeCamera,
+    query: &Sampler,
+    s: &State,
+    sc: Scoring,
+    buf: &mut Vec<f32>,
+) -> Linear {
+    let Scoring {
+        affine,
+        huber,
+        cutoff,
+    } = sc;
+    let c = pts.channels;
+    buf.resize(3 * c, 0.0);
+    let kernel = Kernel::Huber(huber);
+    let out_cost = kernel.cost(cutoff);
+    let ea = s.a.exp();
+    let mut lin = Linear {
+        energy: 0.0,
+        eq: NormalEquationsN::default(),
+        in_view: 0,
+        inliers: 0,
+        inlier_sq: 0.0,
+    };
+    let (mut h6, mut g6) = (nalgebra::Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
+    for i in 0..pts.len() {
+        let p = cam.unproject(&Point2::new(pts.u[i], pts.v[i]), pts.z[i]);
+        let q = s.t * p;
+        let uv = if q.z > 1e-3 { cam.project(&q) } else { None };
+        let Some(uv) = uv.filter(|uv| query.inside(uv.x, uv.y, 0.0)) else {
+            lin.energy += out_cost;
+            continue;
+        };
+        lin.in_view += 1;
+        query.sample(uv.x, uv.y, buf);
+        let refv = &pts.values[i * c..(i + 1) * c];
+        let mut sq = 0.0f64;
+        for ch in 0..c {
+            let r = f64::from(buf[3 * ch])
+                - if affine {
+                    ea * f64::from(refv[ch]) + s.b
+                } else {
+                    f64::from(refv[ch])
+                };
+            sq += r * r;
+        }
+        let norm = sq.sqrt();
+        if norm > cutoff {
+            lin.energy += out_cost;
+            continue;
+        }
+        lin.inliers += 1;
+        lin.inlier_sq += sq;
+        lin.energy += kernel.cost(norm);
+        let w = kernel.weight(norm);
+        let jgeo: Matrix2x6<f64> = cam.project_jacobian(&q) * point_jacobian(&q.coords);
+        if affine {
+            for ch in 0..c {
+                let g = Vector2::new(f64::from(buf[3 * ch + 1]), f64::from(buf[3 * ch + 2]));
+                let r = f64::from(buf[3 * ch]) - (ea * f64::from(refv[ch]) + s.b);
+                let j6 = jgeo.transpose() * g;
+                let mut j = SVector::<f64, 8>::zeros();
+                j.fixed_rows_mut::<6>(0).copy_from(&j6);
+                j[6] = -ea * f64::from(refv[ch]);
+                j[7] = -1.0;
+                lin.eq.add_weighted(&j, r, w);
+            }
+        } else {
+            // sum_c g_c g_c^T and sum_c g_c r_c, then one 6x6 update.
+            let (mut a2, mut b2) = (Matrix2::<f64>::zeros(), Vector2::<f64>::zeros());
+            for ch in 0..c {
+                let g = Vector2::new(f64::from(buf[3 * ch + 1]), f64::from(buf[3 * ch + 2]));
+                let r = f64::from(buf[3 * ch]) - f64::from(refv[ch]);
+                a2 += g * g.transpose();
+                b2 += g * r;
+            }
+            h6 += jgeo.transpose() * a2 * jgeo * w;
+            g6 += jgeo.transpose() * b2 * w;
+            lin.eq.count += 1;
+        }
+    }
+    if !affine {
+        lin.eq.h.fixed_view_mut::<6, 6>(0, 0).copy_from(&h6);
+        lin.eq.g.fixed_rows_mut::<6>(0).copy_from(&g6);
+    }
+    lin.eq.cost = lin.energy;
+    lin
+}
+
+/// The 6-parameter system inside an 8-parameter one (no affine terms).
+fn pose_only(eq: &NormalEquationsN<8>) -> NormalEquationsN<6> {
+    NormalEquationsN {
+        h: eq.h.fixed_view::<6, 6>(0, 0).into_owned(),
+        g: eq.g.fixed_rows::<6>(0).into_owned(),
+        cost: eq.cost,
+        count: eq.count,
+    }
+}
+
+/// Tracks `query` against `reference` from `init` (`querycam_from_refcam`; identity in the paper's
+/// protocol). Both pyramids must have the same levels.
+pub fn track(
+    reference: &Reference,
+    query: &Pyramid,
+    mode: Mode,
+    init: &Pose,
+    cfg: &TrackConfig,
+) -> TrackResult {
+    let affine = mode == Mode::Gray && cfg.affine;
+    let (huber, base_cutoff) = match mode {
+        Mode::Gray => (cfg.huber_gray, cfg.cutoff_gray),
+        Mode::Features => (cfg.huber_features, cfg.cutoff_features),
+    };
+    let levels = reference.pyramid.levels().min(query.levels());
+    let mut s = State {
+        t: *init,
+        a: 0.0,
+        b: 0.0,
+    };
+    let mut iterations = vec![0; levels];
+    let mut buf = Vec::new();
+    let mut last: Option<Linear> = None;
+    for l in (0..levels).rev() {
+        let pts = &reference.points[l];
+        if pts.is_empty() {
+            continue;
+        }
+        let cam = &query.cams[l];
+        let sampler = &query.samplers[l];
+        // As DSO: where most points are outliers at the start of a coarse level, relax the cutoff.
+        let mut cutoff = base_cutoff;
+        let mut lin = linearize(
+            pts,
+            cam,
+            sampler,
+            &s,
+            Scoring {
+                affine,
+                huber,
+                cutoff,
+            },
+            &mut buf,
+        );
+        for _ in 0..2 {
+            if l == 0 || lin.inliers * 10 >= lin.in_view.max(1) * 4 {
+                break;
+            }
+            cutoff *= 2.0;
+            lin = linearize(
+                pts,
+                cam,
+                sampler,
+                &s,
+                Scoring {
+                    affine,
+                    huber,
+                    cutoff,
+                },
+                &mut buf,
+            );
+        }
+        let max_it = cfg
+            .iterations
+            .get(l)
+            .or(cfg.iterations.last())
+            .copied()
+            .unwrap_or(20);
+        let mut lambda = cfg.lambda_initial;
+        for it in 0..max_it {
+            iterations[l] = it + 1;
+            let step: Option<(Vector6<f64>, f64, f64)> = if affine {
+                lm_step(&lin.eq, lambda).map(|d| (d.fixed_rows::<6>(0).into_owned(), d[6], d[7]))
+            } else {
+                lm_step(&pose_only(&lin.eq), lambda).map(|d| (d, 0.0, 0.0))
+            };
+            let Some((d6, da, db)) = step else { break };
+            let trial = State {
+                t: apply_left(&d6, &s.t),
+                a: s.a + da,
+                b: s.b + db,
+            };
+            let new = linearize(
+                pts,
+                cam,
+                sampler,
+                &trial,
+                Scoring {
+                    affine,
+                    huber,
+                    cutoff,
+                },
+                &mut buf,
+            );
+            if new.energy < lin.energy {
+                s = trial;
+                lin = new;
+                lambda = (lambda * 0.5).max(1e-4);
+                if d6.norm() < cfg.step_tolerance {
+                    break;
+                }
+            } else {
+                lambda *= 4.0;
+                if lambda > 1e4 {
+                    break;
+                }
+            }
+        }
+        if l == 0 && cutoff != base_cutoff {
+            lin = linearize(
+                pts,
+                cam,
+                sampler,
+                &s,
+                Scoring {
+                    affine,
+                    huber,
+                    cutoff: base_cutoff,
+                },
+                &mut buf,
+            );
+        }
+        last = Some(lin);
+    }
+    let points = reference.points.first().map_or(0, RefPoints::len);
+    let (in_view, inliers, rms) = last.as_ref().map_or((0, 0, f64::NAN), |l| {
+        (
+            l.in_view,
+            l.inliers,
+            (l.inlier_sq / l.inliers.max(1) as f64).sqrt(),
+        )
+    });
+    let mut reason = String::new();
+    if (in_view as f64) < cfg.min_in_view * points as f64 {
+        reason = format!("{in_view} of {points} points in view");
+    } else if (inliers as f64) < cfg.min_inliers * in_view as f64 {
+        reason = format!("{inliers} of {in_view} points in view are inliers");
+    } else if !s.t.translation.vector.iter().all(|v| v.is_finite()) {
+        reason = "the pose is not finite".into();
+    }
+    TrackResult {
+        refcam_from_querycam: s.t.inverse(),
+        affine: (s.a, s.b),
+        rms,
+        inliers,
+        points,
+        in_view,
+        iterations,
+        converged: reason.is_empty(),
+        reason,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Point3, Vector3};
+
+    /// d u' / d delta of `u' = pi(exp(delta) T P)` against finite differences.
+    #[test]
+    fn projected_point_jacobian_matches_finite_differences() {
+        let cam = PinholeCamera::from_hfov(64, 48, 70.0);
+        let t = Isometry3::new(
+            Vector3::new(0.1, -0.2, 0.3),
+            Vector3::new(0.02, -0.05, 0.03),
+        );
+        let p = Point3::new(0.7, -0.4, 5.0);
+        let q = t * p;
+        let j = cam.project_jacobian(&q) * point_jacobian(&q.coords);
+        for i in 0..6 {
+            let mut d = Vector6::zeros();
+            d[i] = 1e-6;
+            let up = cam.project(&(apply_left(&d, &t) * p)).expect("in front");
+            let dn = cam.project(&(apply_left(&(-d), &t) * p)).expect("in front");
+            let fd = (up - dn) / 2e-6;
+            for r in 0..2 {
+                assert!(
+                    (fd[r] - j[(r, i)]).abs() < 1e-5,
+                    "({r}, {i}): {} vs {}",
+                    fd[r],
+                    j[(r, i)]
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,207 @@
+//! Multi-channel float images for direct alignment: a gray image is one channel, a feature map D.
+//!
+//! [`Planes`] is the planar layout in which images and network features arrive (`[C, H, W]`);
+//! [`Sampler`] re-packs a level as `(value, d/dx, d/dy)` per channel and pixel, interleaved, so
+//! that a bilinear lookup of all channels with their gradients touches four contiguous runs.
+//! Gradients are central differences (one-sided at the border), as in DSO.
+
+/// A `[C, H, W]` float image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Planes {
+    pub channels: usize,
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Planes {
+    pub fn new(channels: usize, width: usize, height: usize, data: Vec<f32>) -> Planes {
+        assert_eq!(
+            data.len(),
+            channels * width * height,
+            "planes of the wrong size"
+        );
+        Planes {
+            channels,
+            width,
+            height,
+            data,
+        }
+    }
+
+    /// Gray (0..255, as DSO) from 8-bit RGB: `0.299 R + 0.587 G + 0.114 B`.
+    pub fn gray(rgb: &image::RgbImage) -> Planes {
+        let (w, h) = rgb.dimensions();
+        let data = rgb
+            .pixels()
+            .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
+            .collect();
+        Planes::new(1, w as usize, h as usize, data)
+    }
+
+    #[inline]
+    pub fn at(&self, c: usize, x: usize, y: usize) -> f32 {
+        self.data[(c * self.height + y) * self.width + x]
+    }
+
+    /// The next pyramid level: 2x2 means (odd last rows/columns dropped), which matches
+    /// `PinholeCamera::at_level` (`u_l = (u + 0.5) / 2 - 0.5`).
+    pub fn half(&self) -> Planes {
+        let (w, h) = (self.width / 2, self.height / 2);
+        let mut data = Vec::with_capacity(self.channels * w * h);
+        for c in 0..self.channels {
+            for y in 0..h {
+                for x in 0..w {
+                    let s = self.at(c, 2 * x, 2 * y)
+                        + self.at(c, 2 * x + 1, 2 * y)
+                        + self.at(c, 2 * x, 2 * y + 1)
+                        + self.at(c, 2 * x + 1, 2 * y + 1);
+                    data.push(0.25 * s);
+                }
+            }
+        }
+        Planes::new(self.channels, w, h, data)
+    }
+
+    /// This image and `levels - 1` halvings, fine to coarse.
+    pub fn pyramid(self, levels: usize) -> Vec<Planes> {
+        let mut out = vec![self];
+        while out.len() < levels {
+            let next = out[out.len() - 1].half();
+            out.push(next);
+        }
+        out
+    }
+
+    /// Squared gradient magnitude summed over channels at an integer pixel.
+    pub fn gradient_sq(&self, x: usize, y: usize) -> f32 {
+        let (xm, xp) = (x.saturating_sub(1), (x + 1).min(self.width - 1));
+        let (ym, yp) = (y.saturating_sub(1), (y + 1).min(self.height - 1));
+        (0..self.channels)
+            .map(|c| {
+                let gx = (self.at(c, xp, y) - self.at(c, xm, y)) / (xp - xm).max(1) as f32;
+                let gy = (self.at(c, x, yp) - self.at(c, x, ym)) / (yp - ym).max(1) as f32;
+                gx * gx + gy * gy
+            })
+            .sum()
+    }
+}
+
+/// A level packed for bilinear lookups of values and gradients.
+#[derive(Clone, Debug)]
+pub struct Sampler {
+    pub channels: usize,
+    pub width: usize,
+    pub height: usize,
+    /// `[(y * W + x) * C + c] * 3 + {0: value, 1: d/dx, 2: d/dy}`.
+    data: Vec<f32>,
+}
+
+impl Sampler {
+    pub fn new(p: &Planes) -> Sampler {
+        let (w, h, c) = (p.width, p.height, p.channels);
+        let mut data = vec![0.0f32; w * h * c * 3];
+        for y in 0..h {
+            let (ym, yp) = (y.saturating_sub(1), (y + 1).min(h - 1));
+            for x in 0..w {
+                let (xm, xp) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                for ch in 0..c {
+                    let i = ((y * w + x) * c + ch) * 3;
+                    data[i] = p.at(ch, x, y);
+                    data[i + 1] = (p.at(ch, xp, y) - p.at(ch, xm, y)) / (xp - xm).max(1) as f32;
+                    data[i + 2] = (p.at(ch, x, yp) - p.at(ch, x, ym)) / (yp - ym).max(1) as f32;
+                }
+            }
+        }
+        Sampler {
+            channels: c,
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    /// Whether a bilinear lookup at `(u, v)` stays `margin` pixels inside the image.
+    #[inline]
+    pub fn inside(&self, u: f64, v: f64, margin: f64) -> bool {
+        u >= margin
+            && v >= margin
+            && u <= self.width as f64 - 1.0 - margin
+            && v <= self.height as f64 - 1.0 - margin
+    }
+
+    /// Bilinear `(value, d/dx, d/dy)` of every channel at `(u, v)` into `out` (`3 C` values);
+    /// `(u, v)` must be [`inside`](Self::inside) with margin 0.
+    #[inline]
+    pub fn sample(&self, u: f64, v: f64, out: &mut [f32]) {
+        let x0 = (u.floor() as usize).min(self.width.saturating_sub(2));
+        let y0 = (v.floor() as usize).min(self.height.saturating_sub(2));
+        let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+        let k = self.channels * 3;
+        let i00 = (y0 * self.width + x0) * k;
+        let i01 = i00 + k;
+        let i10 = i00 + self.width * k;
+        let i11 = i10 + k;
+        let (w00, w01, w10, w11) = (
+            (1.0 - fx) * (1.0 - fy),
+            fx * (1.0 - fy),
+            (1.0 - fx) * fy,
+            fx * fy,
+        );
+        let d = &self.data;
+        for (j, o) in out.iter_mut().enumerate().take(k) {
+            *o = w00 * d[i00 + j] + w01 * d[i01 + j] + w10 * d[i10 + j] + w11 * d[i11 + j];
+        }
+    }
+
+    /// The values (no gradients) of every channel at an integer pixel.
+    pub fn values_at(&self, x: usize, y: usize, out: &mut [f32]) {
+        let k = self.channels * 3;
+        let i = (y * self.width + x) * k;
+        for (c, o) in out.iter_mut().enumerate().take(self.channels) {
+            *o = self.data[i + 3 * c];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bilinear_values_and_gradients_of_a_plane_are_exact() {
+        // Two channels: 2x + 3y and 5 - y; central differences of a plane are exact inside.
+        let (w, h) = (9, 7);
+        let mut data = Vec::new();
+        for c in 0..2 {
+            for y in 0..h {
+                for x in 0..w {
+                    data.push(if c == 0 {
+                        2.0 * x as f32 + 3.0 * y as f32
+                    } else {
+                        5.0 - y as f32
+                    });
+                }
+            }
+        }
+        let s = Sampler::new(&Planes::new(2, w, h, data));
+        let mut out = [0.0f32; 6];
+        s.sample(3.25, 2.5, &mut out);
+        let expect = [2.0 * 3.25 + 3.0 * 2.5, 2.0, 3.0, 5.0 - 2.5, 0.0, -1.0];
+        for (a, b) in out.iter().zip(expect) {
+            assert!((a - b).abs() < 1e-5, "{out:?}");
+        }
+        assert!(s.inside(0.0, 0.0, 0.0) && !s.inside(8.5, 1.0, 0.0));
+    }
+
+    #[test]
+    fn halving_matches_the_level_convention() {
+        // A ramp in x: level-1 pixel x holds the mean of fine x = 2x and 2x + 1, i.e. the value
+        // at fine u = 2x + 0.5 = (x + 0.5) * 2 - 0.5.
+        let p = Planes::new(1, 8, 4, (0..32).map(|i| (i % 8) as f32).collect());
+        let q = p.half();
+        assert_eq!((q.width, q.height), (4, 2));
+        assert!((q.at(0, 1, 0) - 2.5).abs() < 1e-6);
+        assert_eq!(p.pyramid(3).len(), 3);
+    }
+}
