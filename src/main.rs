@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use relockit_gen::pipeline::{GenerateOptions, Shard, generate};
 
+mod track;
 mod train;
 
 #[derive(Parser, Debug)]
@@ -128,6 +129,47 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "features")]
         out: PathBuf,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// Track one pair of a split (direct image alignment from identity) and print the result.
+    Track {
+        #[arg(default_value = "benchmark")]
+        benchmark: PathBuf,
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Row of pairs/SPLIT.csv (0-based).
+        #[arg(long, default_value_t = 0)]
+        pair: usize,
+        /// gray or features:<checkpoint folder>.
+        #[arg(long, default_value = "gray")]
+        method: String,
+        /// Tracker config (TOML; only the values to change).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// The relocalization-tracking benchmark: every pair of a split, every method, from identity;
+    /// results.csv per method, summary.json/md, cumulative-error plots and a Rerun recording.
+    ///
+    /// Re-running resumes: pairs already in a method's results.csv are kept.
+    Evaluate {
+        #[arg(default_value = "benchmark")]
+        benchmark: PathBuf,
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// gray, features:<checkpoint folder> (repeat the flag for several methods).
+        #[arg(long = "method", default_values_t = vec!["gray".to_string()])]
+        methods: Vec<String>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output folder (default: BENCHMARK/evaluation/SPLIT).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Only the first N pairs.
+        #[arg(long)]
+        limit: Option<usize>,
         #[arg(long, default_value = "cpu")]
         device: String,
     },
@@ -282,6 +324,31 @@ fn run(cli: &Cli) -> Result<()> {
                 !no_progress,
             )
         }
+        Command::Track {
+            benchmark,
+            split,
+            pair,
+            method,
+            config,
+            device,
+        } => track::track_one(benchmark, split, *pair, method, config.as_deref(), device),
+        Command::Evaluate {
+            benchmark,
+            split,
+            methods,
+            config,
+            out,
+            limit,
+            device,
+        } => track::evaluate(
+            benchmark,
+            split,
+            methods,
+            config.as_deref(),
+            out.as_deref(),
+            *limit,
+            device,
+        ),
         Command::Features {
             checkpoint,
             image,

@@ -6,7 +6,13 @@
 //! | `planes.rs` | multi-channel images, pyramids, bilinear lookups with gradients |
 //! | `points.rs` | which reference pixels are tracked, with which depth |
 //! | `direct.rs` | the tracker: LM on SE(3) (+ affine brightness) per level, coarse to fine |
+//! | `evaluate.rs` | the benchmark: every pair of a split, every method, scores |
+//! | `plot.rs` | the cumulative-error plot |
+//! | `recording.rs` | the evaluation's Rerun recording |
 
 pub mod direct;
+pub mod evaluate;
 pub mod planes;
+pub mod plot;
 pub mod points;
+pub mod recording;

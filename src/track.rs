@@ -1,0 +1,145 @@
+//! `relockit track` and `relockit evaluate`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use relockit_core::dataset::Dataset;
+use relockit_track::direct::TrackConfig;
+use relockit_track::evaluate::{Method, MethodKind};
+use relockit_track::planes::Planes;
+
+/// The tracker config: defaults, or a TOML file that overrides them.
+pub fn track_config(file: Option<&Path>) -> Result<TrackConfig> {
+    match file {
+        None => Ok(TrackConfig::default()),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", p.display()))
+        }
+    }
+}
+
+/// A name for a checkpoint's curve: the run folder's name (`.../training/gn/best` -> `features-gn`).
+fn checkpoint_name(ck: &Path) -> String {
+    let last = ck
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let run = if last == "best" || last.starts_with("step-") {
+        let parent = ck.parent();
+        let parent = if last.starts_with("step-") {
+            parent.and_then(Path::parent)
+        } else {
+            parent
+        };
+        parent
+            .and_then(Path::file_name)
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or(last)
+    } else {
+        last
+    };
+    format!("features-{run}")
+}
+
+/// Parses `gray`, `features:<checkpoint>` into methods (networks are loaded here, once).
+pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
+    let mut out = Vec::new();
+    for s in specs {
+        if s == "gray" {
+            out.push(Method {
+                name: "gray".into(),
+                kind: MethodKind::Gray,
+            });
+        } else if let Some(ck) = s.strip_prefix("features:") {
+            let ck = PathBuf::from(ck);
+            let dev = relockit_train::device(device)?;
+            let net = relockit_train::inference::FeatureNet::load(&ck, &dev)
+                .with_context(|| format!("loading the checkpoint of --method {s}"))?;
+            let f = move |rgb: &image::RgbImage| -> Result<Vec<Planes>, String> {
+                let levels = net.pyramid(rgb).map_err(|e| e.to_string())?;
+                Ok(levels
+                    .into_iter()
+                    .map(|l| Planes::new(l.channels, l.width, l.height, l.data))
+                    .collect())
+            };
+            out.push(Method {
+                name: checkpoint_name(&ck),
+                kind: MethodKind::Features(Box::new(f)),
+            });
+        } else {
+            bail!("--method {s:?}: use gray or features:<checkpoint folder>");
+        }
+    }
+    let mut names: Vec<&String> = out.iter().map(|m| &m.name).collect();
+    names.sort();
+    names.dedup();
+    if names.len() != out.len() {
+        bail!("two methods have the same name; give checkpoints of differently named runs");
+    }
+    Ok(out)
+}
+
+pub fn evaluate(
+    benchmark: &Path,
+    split: &str,
+    specs: &[String],
+    config: Option<&Path>,
+    out: Option<&Path>,
+    limit: Option<usize>,
+    device: &str,
+) -> Result<()> {
+    let ds =
+        Dataset::open(benchmark).with_context(|| format!("opening {}", benchmark.display()))?;
+    let cfg = track_config(config)?;
+    let methods = methods(specs, device)?;
+    let out = out.map_or_else(
+        || benchmark.join("evaluation").join(split),
+        Path::to_path_buf,
+    );
+    std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
+    let cfg_json = serde_json::json!({
+        "tool": {"name": "relockit", "version": relockit_core::TOOL_VERSION},
+        "benchmark": benchmark.display().to_string(),
+        "split": split,
+        "methods": specs,
+        "track": cfg,
+    });
+    relockit_core::atomic::write_bytes(
+        &out.join("config.json"),
+        serde_json::to_string_pretty(&cfg_json)?.as_bytes(),
+    )?;
+    let say = |m: &str| eprintln!("{m}");
+    let s = relockit_track::evaluate::evaluate(&ds, split, &methods, &cfg, &out, limit, &say)
+        .map_err(|e| anyhow!("evaluating {}: {e}", benchmark.display()))?;
+    print!("{}", relockit_track::evaluate::markdown(&s));
+    println!(
+        "\nresults in {} (summary.md, summary.json, cumulative.png/svg, recording.rrd)",
+        out.display()
+    );
+    Ok(())
+}
+
+/// Tracks pair `index` of a split and prints the result as JSON.
+pub fn track_one(
+    benchmark: &Path,
+    split: &str,
+    index: usize,
+    spec: &str,
+    config: Option<&Path>,
+    device: &str,
+) -> Result<()> {
+    let ds =
+        Dataset::open(benchmark).with_context(|| format!("opening {}", benchmark.display()))?;
+    let cfg = track_config(config)?;
+    let methods = methods(&[spec.to_string()], device)?;
+    let pairs = relockit_track::evaluate::load_pairs(&ds, split).map_err(|e| anyhow!(e))?;
+    if index >= pairs.len() {
+        bail!("--pair {index}: split '{split}' has {} pairs", pairs.len());
+    }
+    let r = relockit_track::evaluate::track_pair(&ds, &pairs[index], &methods[0], &cfg)
+        .map_err(|e| anyhow!(e))?;
+    println!("{}", serde_json::to_string_pretty(&r)?);
+    Ok(())
+}

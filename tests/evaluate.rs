@@ -1,0 +1,125 @@
+//! `relockit evaluate` end to end on a tiny generated benchmark: every pair gets a row, the
+//! summary's fractions grow with the threshold, plots and the recording are written, a re-run
+//! resumes, a pair with a corrupt reference depth is counted as failed while the rest goes on, and
+//! a checkpoint that does not load is a clear error.
+
+mod common;
+
+use std::path::Path;
+
+fn evaluate(bench: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    common::relockit()
+        .arg("evaluate")
+        .arg(bench)
+        .args(["--split", "test", "--out"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("evaluate")
+}
+
+#[test]
+fn evaluation_scores_every_pair_and_resumes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let body = common::tiny_scene(
+        "weathers = [\"clear_noon\", \"wet_cloudy_sunset\"]",
+        64,
+        48,
+        2,
+        4.0,
+    );
+    let scene = common::write_scene(dir.path(), &body);
+    let bench = dir.path().join("bench");
+    common::assert_ok(&common::generate(&scene, &bench, &[]));
+    let pairs = std::fs::read_to_string(bench.join("pairs/test.csv")).expect("pairs");
+    let n = pairs.lines().count() - 1;
+    assert!(n >= 4, "{n} pairs");
+
+    // Corrupt the reference depth of the first pair: that pair fails, the others are tracked.
+    let first: Vec<&str> = pairs.lines().nth(1).expect("row").split(',').collect();
+    let depth = bench
+        .join("sequences")
+        .join(first[0])
+        .join(first[2])
+        .join("depth")
+        .join(format!(
+            "{:06}.png",
+            first[1].parse::<usize>().expect("frame")
+        ));
+    std::fs::write(&depth, b"not a png").expect("corrupt");
+
+    let out = dir.path().join("eval");
+    let o = evaluate(&bench, &out, &[]);
+    common::assert_ok(&o);
+    let results = std::fs::read_to_string(out.join("gray/results.csv")).expect("results");
+    let rows: Vec<Vec<&str>> = results
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), n, "a row per pair");
+    let failed: Vec<&Vec<&str>> = rows.iter().filter(|r| r[8] == "false").collect();
+    assert!(
+        failed
+            .iter()
+            .any(|r| r[0] == "0" && r[9] == "inf" && r[16].contains("depth")),
+        "{results}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
+            .expect("json");
+    let all = &summary["scores"]["gray"]["all"];
+    assert_eq!(all["pairs"].as_u64(), Some(n as u64));
+    assert!(all["failed"].as_u64().expect("failed") >= 1);
+    let under: Vec<f64> = all["under"]
+        .as_array()
+        .expect("under")
+        .iter()
+        .map(|v| v.as_f64().expect("f64"))
+        .collect();
+    assert!(
+        under.windows(2).all(|w| w[1] >= w[0]),
+        "fractions must grow with the threshold: {under:?}"
+    );
+    assert!(
+        under[4] <= 1.0 - 1.0 / n as f64 + 1e-9,
+        "the failed pair must not count as tracked"
+    );
+    for f in [
+        "summary.md",
+        "cumulative.png",
+        "cumulative.svg",
+        "config.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let svg = std::fs::read_to_string(out.join("cumulative.svg")).expect("svg");
+    assert!(svg.contains("translation error"));
+    assert!(
+        svg.contains("clear_noon -&gt; wet_cloudy_sunset")
+            || svg.contains("clear_noon -> wet_cloudy_sunset")
+    );
+    common::rrd_verify(&out.join("recording.rrd"));
+
+    // A re-run keeps the pairs already scored.
+    let o = evaluate(&bench, &out, &[]);
+    common::assert_ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("{n} of {n} pairs already done")),
+        "{err}"
+    );
+
+    // A checkpoint that does not load.
+    let o = evaluate(
+        &bench,
+        &dir.path().join("e2"),
+        &["--method", "features:/nonexistent/best"],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("/nonexistent/best") && err.contains("config.json"),
+        "{err}"
+    );
+}

@@ -1,0 +1,474 @@
+//! The relocalization-tracking benchmark: every pair of a split is tracked by every method from
+//! identity, and scored by the translation error of `refcam_from_querycam` against the truth.
+//!
+//! ```text
+//! OUT/<method>/results.csv     one row per pair (failed pairs: converged = false, errors = inf)
+//! OUT/summary.json             per method and weather pair: fractions under 0.05/0.1/0.25/0.5/1 m, AUC
+//! OUT/summary.md               the same as a Markdown table
+//! OUT/cumulative.{png,svg}     cumulative translation error, a panel per weather pair, a curve per method
+//! OUT/recording.rrd            per pair, the query image with the reference points before/after
+//! ```
+//!
+//! AUC is the area under the cumulative curve on 0..1 m divided by 1 m: the mean over pairs of
+//! `1 - min(error, 1 m)`. Resumable: pairs already in a method's `results.csv` are not tracked again.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::Point2;
+use rayon::prelude::*;
+use relockit_core::dataset::Dataset;
+use relockit_core::pairs::{Pair, read_pairs};
+use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
+use serde::Serialize;
+
+use crate::direct::{Mode, Pyramid, Reference, TrackConfig, TrackResult, track};
+use crate::planes::Planes;
+
+/// Thresholds of the summary, metres.
+pub const THRESHOLDS_M: [f64; 5] = [0.05, 0.1, 0.25, 0.5, 1.0];
+
+/// A feature network as the evaluation sees it: an RGB image to a pyramid, fine to coarse.
+pub type FeatureFn<'a> = dyn Fn(&image::RgbImage) -> Result<Vec<Planes>, String> + 'a;
+
+/// One method to evaluate.
+pub enum MethodKind<'a> {
+    Gray,
+    Features(Box<FeatureFn<'a>>),
+}
+
+pub struct Method<'a> {
+    /// Folder and curve name (`gray`, `features-gn`, ...).
+    pub name: String,
+    pub kind: MethodKind<'a>,
+}
+
+/// One pair's outcome.
+#[derive(Clone, Debug, Serialize)]
+pub struct PairResult {
+    pub index: usize,
+    pub weather_pair: String,
+    pub converged: bool,
+    pub translation_error_m: f64,
+    pub rotation_error_deg: f64,
+    pub inliers: usize,
+    pub in_view: usize,
+    pub points: usize,
+    pub iterations: usize,
+    pub ms: f64,
+    pub reason: String,
+}
+
+/// Per method and weather pair.
+#[derive(Clone, Debug, Serialize)]
+pub struct Score {
+    pub pairs: usize,
+    pub failed: usize,
+    /// Fraction of pairs under each of [`THRESHOLDS_M`].
+    pub under: Vec<f64>,
+    pub auc: f64,
+    pub median_ms: f64,
+}
+
+/// Scores of a list of results.
+pub fn score(results: &[&PairResult]) -> Score {
+    let n = results.len().max(1) as f64;
+    let under = THRESHOLDS_M
+        .iter()
+        .map(|t| {
+            results
+                .iter()
+                .filter(|r| r.translation_error_m <= *t)
+                .count() as f64
+                / n
+        })
+        .collect();
+    let auc = results
+        .iter()
+        .map(|r| 1.0 - r.translation_error_m.min(1.0))
+        .sum::<f64>()
+        / n;
+    let mut ms: Vec<f64> = results.iter().map(|r| r.ms).collect();
+    ms.sort_by(f64::total_cmp);
+    Score {
+        pairs: results.len(),
+        failed: results.iter().filter(|r| !r.converged).count(),
+        under,
+        auc,
+        median_ms: ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN),
+    }
+}
+
+const RESULTS_HEADER: &str = "index,ref_sequence,ref_frame,ref_camera,query_sequence,query_frame,query_camera,weather_pair,converged,translation_error_m,rotation_error_deg,inliers,in_view,points,iterations,ms,reason";
+
+fn result_row(p: &Pair, r: &PairResult) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{},{},{:.6},{:.5},{},{},{},{},{:.2},{}",
+        r.index,
+        p.ref_sequence,
+        p.ref_frame,
+        p.ref_camera,
+        p.query_sequence,
+        p.query_frame,
+        p.query_camera,
+        r.weather_pair,
+        r.converged,
+        r.translation_error_m,
+        r.rotation_error_deg,
+        r.inliers,
+        r.in_view,
+        r.points,
+        r.iterations,
+        r.ms,
+        r.reason.replace(',', ";")
+    )
+}
+
+/// Rows of an earlier, interrupted run (those whose columns parse).
+fn read_results(path: &Path) -> BTreeMap<usize, PairResult> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return BTreeMap::new();
+    };
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.splitn(17, ',').collect();
+            if f.len() != 17 {
+                return None;
+            }
+            Some(PairResult {
+                index: f[0].parse().ok()?,
+                weather_pair: f[7].to_string(),
+                converged: f[8].parse().ok()?,
+                translation_error_m: f[9].parse().ok()?,
+                rotation_error_deg: f[10].parse().ok()?,
+                inliers: f[11].parse().ok()?,
+                in_view: f[12].parse().ok()?,
+                points: f[13].parse().ok()?,
+                iterations: f[14].parse().ok()?,
+                ms: f[15].parse().ok()?,
+                reason: f[16].to_string(),
+            })
+        })
+        .map(|r| (r.index, r))
+        .collect()
+}
+
+/// The pairs of a split with their truth (from `ground_truth/<split>.csv` when withheld).
+pub fn load_pairs(ds: &Dataset, split: &str) -> Result<Vec<Pair>, String> {
+    let path = ds.layout.pairs(split);
+    let mut pairs = read_pairs(&path, &ds.manifest, &ds.layout).map_err(|e| e.to_string())?;
+    if pairs.iter().any(|p| p.refcam_from_querycam.is_none()) {
+        let gt = ds.layout.withheld_truth(split);
+        pairs = read_pairs(&gt, &ds.manifest, &ds.layout)
+            .map_err(|e| format!("{e} (the split's truth is withheld; it is needed to score)"))?;
+    }
+    if pairs.is_empty() {
+        return Err(format!("{}: no pairs", path.display()));
+    }
+    Ok(pairs)
+}
+
+fn weather_pair(ds: &Dataset, p: &Pair) -> String {
+    let w = |s: &str| {
+        ds.manifest
+            .sequence(s)
+            .map_or_else(|| s.to_string(), |i| i.weather.clone())
+    };
+    format!("{} -> {}", w(&p.ref_sequence), w(&p.query_sequence))
+}
+
+/// Inputs of one pair, ready to track.
+struct Prepared {
+    reference: Reference,
+    query: Pyramid,
+}
+
+fn prepare(
+    ds: &Dataset,
+    p: &Pair,
+    kind: &MethodKind,
+    cfg: &TrackConfig,
+) -> Result<Prepared, String> {
+    let rig = ds.manifest.rig();
+    let rc = rig
+        .camera(&p.ref_camera)
+        .ok_or_else(|| format!("no camera '{}'", p.ref_camera))?;
+    let qc = rig
+        .camera(&p.query_camera)
+        .ok_or_else(|| format!("no camera '{}'", p.query_camera))?;
+    let rgb_r = ds
+        .rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)
+        .map_err(|e| e.to_string())?;
+    let depth = ds
+        .depth(&p.ref_sequence, &p.ref_camera, p.ref_frame)
+        .map_err(|e| e.to_string())?;
+    let rgb_q = ds
+        .rgb(&p.query_sequence, &p.query_camera, p.query_frame)
+        .map_err(|e| e.to_string())?;
+    let (rp, qp) = match kind {
+        MethodKind::Gray => (
+            Pyramid::gray(&rgb_r, &rc.intrinsics, cfg.gray_levels)?,
+            Pyramid::gray(&rgb_q, &qc.intrinsics, cfg.gray_levels)?,
+        ),
+        MethodKind::Features(f) => (
+            Pyramid::new(f(&rgb_r)?, &rc.intrinsics)?,
+            Pyramid::new(f(&rgb_q)?, &qc.intrinsics)?,
+        ),
+    };
+    let reference =
+        Reference::new(rp, &depth, &cfg.points).map_err(|e| format!("reference: {e}"))?;
+    Ok(Prepared {
+        reference,
+        query: qp,
+    })
+}
+
+/// What one run of the evaluation produced.
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub split: String,
+    pub pairs: usize,
+    /// method -> weather pair (and "all") -> score.
+    pub scores: BTreeMap<String, BTreeMap<String, Score>>,
+}
+
+/// Evaluates `methods` on `split`; `say` gets progress lines.
+pub fn evaluate(
+    ds: &Dataset,
+    split: &str,
+    methods: &[Method],
+    cfg: &TrackConfig,
+    out: &Path,
+    limit: Option<usize>,
+    say: &dyn Fn(&str),
+) -> Result<Summary, String> {
+    let mut pairs = load_pairs(ds, split)?;
+    if let Some(n) = limit {
+        pairs.truncate(n);
+    }
+    let mut all: BTreeMap<String, Vec<PairResult>> = BTreeMap::new();
+    let mut rec = crate::recording::EvalRecorder::new(out)?;
+    for m in methods {
+        let dir = out.join(&m.name);
+        let csv = dir.join("results.csv");
+        let mut done = read_results(&csv);
+        done.retain(|i, _| *i < pairs.len());
+        if !done.is_empty() {
+            say(&format!(
+                "{}: {} of {} pairs already done, resuming",
+                m.name,
+                done.len(),
+                pairs.len()
+            ));
+        }
+        let todo: Vec<usize> = (0..pairs.len()).filter(|i| !done.contains_key(i)).collect();
+        let progress = relockit_core::progress::Progress::new(
+            pairs.len(),
+            done.len(),
+            true,
+            &format!("tracked ({})", m.name),
+            "pairs",
+        );
+        for chunk in todo.chunks(32) {
+            // Features come from one network call at a time; tracking runs pairs in parallel.
+            let prepared: Vec<(usize, Result<Prepared, String>)> = chunk
+                .iter()
+                .map(|&i| (i, prepare(ds, &pairs[i], &m.kind, cfg)))
+                .collect();
+            let mode = match m.kind {
+                MethodKind::Gray => Mode::Gray,
+                MethodKind::Features(_) => Mode::Features,
+            };
+            let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
+                .par_iter()
+                .map(|(i, prep)| run_pair(ds, &pairs[*i], *i, prep, mode, cfg))
+                .collect();
+            for ((r, tracked), (_, prep)) in results.into_iter().zip(&prepared) {
+                if let (Some((t, truth)), Ok(prep)) = (&tracked, prep) {
+                    rec.log_pair(
+                        ds,
+                        &m.name,
+                        &pairs[r.index],
+                        r.index,
+                        &prep.reference,
+                        t,
+                        truth,
+                    )?;
+                }
+                done.insert(r.index, r);
+                progress.inc();
+            }
+            write_results(&csv, &pairs, &done)?;
+        }
+        progress.finish();
+        write_results(&csv, &pairs, &done)?;
+        all.insert(m.name.clone(), done.into_values().collect());
+    }
+    rec.finish()?;
+    let mut scores = BTreeMap::new();
+    for (name, results) in &all {
+        let mut by: BTreeMap<String, Vec<&PairResult>> = BTreeMap::new();
+        for r in results {
+            by.entry(r.weather_pair.clone()).or_default().push(r);
+            by.entry("all".into()).or_default().push(r);
+        }
+        scores.insert(
+            name.clone(),
+            by.into_iter().map(|(k, v)| (k, score(&v))).collect(),
+        );
+    }
+    let summary = Summary {
+        split: split.to_string(),
+        pairs: pairs.len(),
+        scores,
+    };
+    let json = serde_json::to_vec_pretty(&summary).map_err(|e| e.to_string())?;
+    relockit_core::atomic::write_bytes(&out.join("summary.json"), &json)
+        .map_err(|e| e.to_string())?;
+    relockit_core::atomic::write_bytes(&out.join("summary.md"), markdown(&summary).as_bytes())
+        .map_err(|e| e.to_string())?;
+    crate::plot::cumulative(&all, &out.join("cumulative"))?;
+    Ok(summary)
+}
+
+fn run_pair(
+    ds: &Dataset,
+    p: &Pair,
+    index: usize,
+    prep: &Result<Prepared, String>,
+    mode: Mode,
+    cfg: &TrackConfig,
+) -> (PairResult, Option<(TrackResult, Pose)>) {
+    let mut r = PairResult {
+        index,
+        weather_pair: weather_pair(ds, p),
+        converged: false,
+        translation_error_m: f64::INFINITY,
+        rotation_error_deg: f64::INFINITY,
+        inliers: 0,
+        in_view: 0,
+        points: 0,
+        iterations: 0,
+        ms: 0.0,
+        reason: String::new(),
+    };
+    let (prep, truth) = match (prep, p.refcam_from_querycam) {
+        (Ok(prep), Some(t)) => (prep, t),
+        (Err(e), _) => {
+            r.reason = e.clone();
+            return (r, None);
+        }
+        (_, None) => {
+            r.reason = "no ground truth".into();
+            return (r, None);
+        }
+    };
+    let t0 = Instant::now();
+    let t = track(&prep.reference, &prep.query, mode, &Pose::identity(), cfg);
+    r.ms = t0.elapsed().as_secs_f64() * 1e3;
+    r.converged = t.converged;
+    r.inliers = t.inliers;
+    r.in_view = t.in_view;
+    r.points = t.points;
+    r.iterations = t.iterations.iter().sum();
+    r.reason.clone_from(&t.reason);
+    // A pair that did not converge counts as failed: its error is infinite.
+    if t.converged {
+        r.translation_error_m = translation_error(&t.refcam_from_querycam, &truth);
+        r.rotation_error_deg = rotation_error_deg(&t.refcam_from_querycam, &truth);
+    }
+    (r, Some((t, truth)))
+}
+
+/// One pair tracked by one method, with its errors (for `relockit track`).
+#[derive(Clone, Debug, Serialize)]
+pub struct SinglePair {
+    pub method: String,
+    pub result: TrackResult,
+    pub translation_error_m: Option<f64>,
+    pub rotation_error_deg: Option<f64>,
+    pub ms: f64,
+}
+
+pub fn track_pair(
+    ds: &Dataset,
+    p: &Pair,
+    method: &Method,
+    cfg: &TrackConfig,
+) -> Result<SinglePair, String> {
+    let prep = prepare(ds, p, &method.kind, cfg)?;
+    let mode = match method.kind {
+        MethodKind::Gray => Mode::Gray,
+        MethodKind::Features(_) => Mode::Features,
+    };
+    let t0 = Instant::now();
+    let result = track(&prep.reference, &prep.query, mode, &Pose::identity(), cfg);
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let truth = p.refcam_from_querycam;
+    Ok(SinglePair {
+        method: method.name.clone(),
+        translation_error_m: truth.map(|t| translation_error(&result.refcam_from_querycam, &t)),
+        rotation_error_deg: truth.map(|t| rotation_error_deg(&result.refcam_from_querycam, &t)),
+        result,
+        ms,
+    })
+}
+
+fn write_results(
+    path: &Path,
+    pairs: &[Pair],
+    done: &BTreeMap<usize, PairResult>,
+) -> Result<(), String> {
+    let mut text = String::from(RESULTS_HEADER);
+    text.push('\n');
+    for (i, r) in done {
+        text.push_str(&result_row(&pairs[*i], r));
+        text.push('\n');
+    }
+    relockit_core::atomic::write_bytes(path, text.as_bytes()).map_err(|e| e.to_string())
+}
+
+/// The summary as a Markdown table.
+pub fn markdown(s: &Summary) -> String {
+    let mut t = format!(
+        "Relocalization tracking on split `{}` ({} pairs); translation error of `refcam_from_querycam`, failed pairs count as errors.\n\n",
+        s.split, s.pairs
+    );
+    t.push_str("| method | weathers | pairs | failed | < 0.05 m | < 0.1 m | < 0.25 m | < 0.5 m | < 1 m | AUC 0..1 m | ms/pair |\n");
+    t.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    for (m, by) in &s.scores {
+        for (w, sc) in by {
+            let _ = write!(t, "| {m} | {w} | {} | {} |", sc.pairs, sc.failed);
+            for u in &sc.under {
+                let _ = write!(t, " {:.3} |", u);
+            }
+            let _ = writeln!(t, " {:.3} | {:.1} |", sc.auc, sc.median_ms);
+        }
+    }
+    t
+}
+
+/// Reference points reprojected into the query image with `querycam_from_refcam`.
+pub fn reprojected(
+    prep_ref: &Reference,
+    querycam_from_refcam: &Pose,
+    cam: &relockit_core::camera::PinholeCamera,
+) -> Vec<[f32; 2]> {
+    let pts = &prep_ref.points[0];
+    let c0 = &prep_ref.pyramid.cams[0];
+    (0..pts.len())
+        .filter_map(|i| {
+            let p = c0.unproject(&Point2::new(pts.u[i], pts.v[i]), pts.z[i]);
+            cam.project(&(querycam_from_refcam * p))
+                .map(|uv| [uv.x as f32, uv.y as f32])
+        })
+        .collect()
+}
+
+/// A method's results folder.
+pub fn method_dir(out: &Path, name: &str) -> PathBuf {
+    out.join(name)
+}
