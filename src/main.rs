@@ -182,6 +182,21 @@ enum Command {
 
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
+    /// Time the direct tracker on a synthetic pair with exact truth: gray and D-channel features,
+    /// several point counts, one core and all cores.
+    Track {
+        /// Image side in pixels.
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        /// Feature channels to time (comma-separated).
+        #[arg(long, default_value = "1,4,16,32", value_delimiter = ',')]
+        dims: Vec<usize>,
+        /// Reference points at level 0 (comma-separated).
+        #[arg(long, default_value = "1000,2000,4000", value_delimiter = ',')]
+        points: Vec<usize>,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
     /// Time training steps (forward + backward + Adam) on synthetic images of a preset's size.
     Train {
         /// `default` or `paper`.
@@ -355,6 +370,28 @@ fn run(cli: &Cli) -> Result<()> {
             out,
             device,
         } => train::features(checkpoint, image, out, device),
+        Command::Bench {
+            what:
+                BenchCommand::Track {
+                    size,
+                    dims,
+                    points,
+                    repeats,
+                },
+        } => {
+            println!(
+                "direct tracking of a synthetic {size}x{size} pair (5 levels, known motion 0.14 m), {} threads:",
+                rayon_threads()
+            );
+            println!("  mode      D  points  ms (1 core)  ms/pair (all cores)  error [m]");
+            for t in relockit_track::bench::run(*size, dims, points, *repeats) {
+                println!(
+                    "  {:<8} {:>2}  {:>6}  {:>11.2}  {:>19.2}  {:.5}",
+                    t.mode, t.channels, t.points, t.ms_single, t.ms_parallel, t.translation_error_m
+                );
+            }
+            Ok(())
+        }
         Command::Bench {
             what:
                 BenchCommand::Train {

@@ -10,6 +10,7 @@
 //! | `plot.rs` | the cumulative-error plot |
 //! | `recording.rs` | the evaluation's Rerun recording |
 
+pub mod bench;
 pub mod direct;
 pub mod evaluate;
 pub mod planes;
