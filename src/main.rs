@@ -141,7 +141,7 @@ enum Command {
         /// Row of pairs/SPLIT.csv (0-based).
         #[arg(long, default_value_t = 0)]
         pair: usize,
-        /// gray or features:<checkpoint folder>.
+        /// gray, indirect or features:<checkpoint folder>.
         #[arg(long, default_value = "gray")]
         method: String,
         /// Tracker config (TOML; only the values to change).
@@ -159,7 +159,7 @@ enum Command {
         benchmark: PathBuf,
         #[arg(long, default_value = "test")]
         split: String,
-        /// gray, features:<checkpoint folder> (repeat the flag for several methods).
+        /// gray, indirect, features:<checkpoint folder> (repeat the flag for several methods).
         #[arg(long = "method", default_values_t = vec!["gray".to_string()])]
         methods: Vec<String>,
         #[arg(long)]

@@ -52,6 +52,11 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
                 name: "gray".into(),
                 kind: MethodKind::Gray,
             });
+        } else if s == "indirect" {
+            out.push(Method {
+                name: "indirect".into(),
+                kind: MethodKind::Indirect,
+            });
         } else if let Some(ck) = s.strip_prefix("features:") {
             let ck = PathBuf::from(ck);
             let dev = relockit_train::device(device)?;
@@ -69,7 +74,7 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
                 kind: MethodKind::Features(Box::new(f)),
             });
         } else {
-            bail!("--method {s:?}: use gray or features:<checkpoint folder>");
+            bail!("--method {s:?}: use gray, indirect or features:<checkpoint folder>");
         }
     }
     let mut names: Vec<&String> = out.iter().map(|m| &m.name).collect();

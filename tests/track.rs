@@ -168,3 +168,38 @@ fn bad_input_is_refused() {
         .expect("refused");
     assert!(e.contains("usable points"), "{e}");
 }
+
+#[test]
+fn the_indirect_baseline_recovers_a_known_pose() {
+    let ds = Dataset::open(fixture()).expect("open");
+    let seq = "r__clear_noon";
+    let cam = ds
+        .manifest
+        .rig()
+        .camera("left_up")
+        .expect("left_up")
+        .clone();
+    let poses = ds.poses(seq).expect("poses");
+    let world_from_cam = |f: usize| poses[f].pose * cam.vehicle_from_cam;
+    let truth = world_from_cam(0).inverse() * world_from_cam(2);
+    let r = relockit_track::indirect::track_indirect(
+        &ds.rgb(seq, "left_up", 0).expect("rgb"),
+        &ds.depth(seq, "left_up", 0).expect("depth"),
+        &cam.intrinsics,
+        &ds.rgb(seq, "left_up", 2).expect("rgb"),
+        &cam.intrinsics,
+        &relockit_track::indirect::IndirectConfig::default(),
+    );
+    let te = translation_error(&r.refcam_from_querycam, &truth);
+    let re = rotation_error_deg(&r.refcam_from_querycam, &truth);
+    eprintln!(
+        "indirect: {te:.4} m, {re:.3} deg, {} inliers of {}",
+        r.inliers, r.points
+    );
+    // Measured 0.049 m / 0.31 deg (372 of 390 matches inliers): FAST keypoints are integer pixels,
+    // which at 160x120 limits PnP to a few centimetres; a wrong pose is off by decimetres or more.
+    assert!(
+        r.converged && te < 0.08 && re < 0.5,
+        "{te} m {re} deg {r:?}"
+    );
+}

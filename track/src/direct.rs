@@ -53,6 +53,8 @@ pub struct TrackConfig {
     pub min_inliers: f64,
     /// A level stops when the update is below this (norm of the 6-vector).
     pub step_tolerance: f64,
+    /// The indirect baseline's settings (`relockit evaluate --method indirect`).
+    pub indirect: crate::indirect::IndirectConfig,
 }
 
 impl Default for TrackConfig {
@@ -70,6 +72,7 @@ impl Default for TrackConfig {
             min_in_view: 0.3,
             min_inliers: 0.5,
             step_tolerance: 1e-7,
+            indirect: crate::indirect::IndirectConfig::default(),
         }
     }
 }

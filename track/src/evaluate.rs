@@ -37,6 +37,8 @@ pub type FeatureFn<'a> = dyn Fn(&image::RgbImage) -> Result<Vec<Planes>, String>
 pub enum MethodKind<'a> {
     Gray,
     Features(Box<FeatureFn<'a>>),
+    /// FAST + BRIEF + PnP RANSAC (`indirect.rs`).
+    Indirect,
 }
 
 pub struct Method<'a> {
@@ -181,9 +183,18 @@ fn weather_pair(ds: &Dataset, p: &Pair) -> String {
 }
 
 /// Inputs of one pair, ready to track.
-struct Prepared {
-    reference: Reference,
-    query: Pyramid,
+enum Prepared {
+    Direct {
+        reference: Reference,
+        query: Pyramid,
+    },
+    Indirect {
+        ref_rgb: image::RgbImage,
+        depth: relockit_core::depth::DepthMap,
+        ref_cam: relockit_core::camera::PinholeCamera,
+        query_rgb: image::RgbImage,
+        query_cam: relockit_core::camera::PinholeCamera,
+    },
 }
 
 fn prepare(
@@ -217,13 +228,52 @@ fn prepare(
             Pyramid::new(f(&rgb_r)?, &rc.intrinsics)?,
             Pyramid::new(f(&rgb_q)?, &qc.intrinsics)?,
         ),
+        MethodKind::Indirect => {
+            return Ok(Prepared::Indirect {
+                ref_rgb: rgb_r,
+                depth,
+                ref_cam: rc.intrinsics,
+                query_rgb: rgb_q,
+                query_cam: qc.intrinsics,
+            });
+        }
     };
     let reference =
         Reference::new(rp, &depth, &cfg.points).map_err(|e| format!("reference: {e}"))?;
-    Ok(Prepared {
+    Ok(Prepared::Direct {
         reference,
         query: qp,
     })
+}
+
+fn mode_of(kind: &MethodKind) -> Mode {
+    match kind {
+        MethodKind::Features(_) => Mode::Features,
+        _ => Mode::Gray,
+    }
+}
+
+/// Tracks a prepared pair from identity.
+fn run_prepared(prep: &Prepared, mode: Mode, cfg: &TrackConfig) -> TrackResult {
+    match prep {
+        Prepared::Direct { reference, query } => {
+            track(reference, query, mode, &Pose::identity(), cfg)
+        }
+        Prepared::Indirect {
+            ref_rgb,
+            depth,
+            ref_cam,
+            query_rgb,
+            query_cam,
+        } => crate::indirect::track_indirect(
+            ref_rgb,
+            depth,
+            ref_cam,
+            query_rgb,
+            query_cam,
+            &cfg.indirect,
+        ),
+    }
 }
 
 /// What one run of the evaluation produced.
@@ -278,25 +328,15 @@ pub fn evaluate(
                 .iter()
                 .map(|&i| (i, prepare(ds, &pairs[i], &m.kind, cfg)))
                 .collect();
-            let mode = match m.kind {
-                MethodKind::Gray => Mode::Gray,
-                MethodKind::Features(_) => Mode::Features,
-            };
+            let mode = mode_of(&m.kind);
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
                 .map(|(i, prep)| run_pair(ds, &pairs[*i], *i, prep, mode, cfg))
                 .collect();
             for ((r, tracked), (_, prep)) in results.into_iter().zip(&prepared) {
-                if let (Some((t, truth)), Ok(prep)) = (&tracked, prep) {
-                    rec.log_pair(
-                        ds,
-                        &m.name,
-                        &pairs[r.index],
-                        r.index,
-                        &prep.reference,
-                        t,
-                        truth,
-                    )?;
+                if let (Some((t, truth)), Ok(Prepared::Direct { reference, .. })) = (&tracked, prep)
+                {
+                    rec.log_pair(ds, &m.name, &pairs[r.index], r.index, reference, t, truth)?;
                 }
                 done.insert(r.index, r);
                 progress.inc();
@@ -367,7 +407,7 @@ fn run_pair(
         }
     };
     let t0 = Instant::now();
-    let t = track(&prep.reference, &prep.query, mode, &Pose::identity(), cfg);
+    let t = run_prepared(prep, mode, cfg);
     r.ms = t0.elapsed().as_secs_f64() * 1e3;
     r.converged = t.converged;
     r.inliers = t.inliers;
@@ -400,12 +440,8 @@ pub fn track_pair(
     cfg: &TrackConfig,
 ) -> Result<SinglePair, String> {
     let prep = prepare(ds, p, &method.kind, cfg)?;
-    let mode = match method.kind {
-        MethodKind::Gray => Mode::Gray,
-        MethodKind::Features(_) => Mode::Features,
-    };
     let t0 = Instant::now();
-    let result = track(&prep.reference, &prep.query, mode, &Pose::identity(), cfg);
+    let result = run_prepared(&prep, mode_of(&method.kind), cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let truth = p.refcam_from_querycam;
     Ok(SinglePair {

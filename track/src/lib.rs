@@ -6,6 +6,7 @@
 //! | `planes.rs` | multi-channel images, pyramids, bilinear lookups with gradients |
 //! | `points.rs` | which reference pixels are tracked, with which depth |
 //! | `direct.rs` | the tracker: LM on SE(3) (+ affine brightness) per level, coarse to fine |
+//! | `indirect.rs` | the indirect baseline: FAST + BRIEF, ratio-test matching, DLT-RANSAC PnP + LM |
 //! | `evaluate.rs` | the benchmark: every pair of a split, every method, scores |
 //! | `plot.rs` | the cumulative-error plot |
 //! | `recording.rs` | the evaluation's Rerun recording |
@@ -13,6 +14,7 @@
 pub mod bench;
 pub mod direct;
 pub mod evaluate;
+pub mod indirect;
 pub mod planes;
 pub mod plot;
 pub mod points;
