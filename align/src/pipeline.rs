@@ -417,13 +417,8 @@ fn write_outputs(
         };
         let _ = write!(
             csv,
-            "{},{},{},{},{},{},{},{:.4},{:.5},{}",
-            p.ref_sequence,
-            p.ref_frame,
-            p.ref_camera,
-            p.query_sequence,
-            p.query_frame,
-            p.query_camera,
+            "{},{},{:.4},{:.5},{}",
+            p.id_columns(),
             r.path.name(),
             r.fitness,
             r.inlier_rmse,
@@ -461,16 +456,7 @@ fn write_outputs(
                 &refcam_from_querycam,
                 &mut recorder,
             )?;
-            let _ = writeln!(
-                index,
-                "{file},inter,{},{},{},{},{},{},{n}",
-                p.ref_sequence,
-                p.ref_frame,
-                p.ref_camera,
-                p.query_sequence,
-                p.query_frame,
-                p.query_camera
-            );
+            let _ = writeln!(index, "{file},inter,{},{n}", p.id_columns());
             n_files += 1;
             n_corr += n;
         }

@@ -29,6 +29,21 @@ pub struct Pair {
     pub refcam_from_querycam: Option<Pose>,
 }
 
+impl Pair {
+    /// The six id columns, comma-separated, in [`ID_HEADER`]'s order.
+    pub fn id_columns(&self) -> String {
+        format!(
+            "{},{},{},{},{},{}",
+            self.ref_sequence,
+            self.ref_frame,
+            self.ref_camera,
+            self.query_sequence,
+            self.query_frame,
+            self.query_camera
+        )
+    }
+}
+
 /// Writes pairs as CSV atomically; `with_truth = false` writes the id columns only (a withheld split).
 pub fn write_pairs(path: &Path, pairs: &[Pair], with_truth: bool) -> Result<()> {
     let mut s = String::from(ID_HEADER);
@@ -38,16 +53,7 @@ pub fn write_pairs(path: &Path, pairs: &[Pair], with_truth: bool) -> Result<()> 
     }
     s.push('\n');
     for p in pairs {
-        let _ = write!(
-            s,
-            "{},{},{},{},{},{}",
-            p.ref_sequence,
-            p.ref_frame,
-            p.ref_camera,
-            p.query_sequence,
-            p.query_frame,
-            p.query_camera
-        );
+        s.push_str(&p.id_columns());
         if with_truth {
             let t = p.refcam_from_querycam.ok_or_else(|| {
                 Error::format(

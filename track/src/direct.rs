@@ -351,37 +351,23 @@ pub fn track(
         }
         let cam = &query.cams[l];
         let sampler = &query.samplers[l];
-        // As DSO: where most points are outliers at the start of a coarse level, relax the cutoff.
-        let mut cutoff = base_cutoff;
-        let mut lin = linearize(
-            pts,
-            cam,
-            sampler,
-            &s,
-            Scoring {
+        let mut lin_at = |st: &State, cutoff: f64| {
+            let sc = Scoring {
                 affine,
                 huber,
                 cutoff,
-            },
-            &mut buf,
-        );
+            };
+            linearize(pts, cam, sampler, st, sc, &mut buf)
+        };
+        // As DSO: where most points are outliers at the start of a coarse level, relax the cutoff.
+        let mut cutoff = base_cutoff;
+        let mut lin = lin_at(&s, cutoff);
         for _ in 0..2 {
             if l == 0 || lin.inliers * 10 >= lin.in_view.max(1) * 4 {
                 break;
             }
             cutoff *= 2.0;
-            lin = linearize(
-                pts,
-                cam,
-                sampler,
-                &s,
-                Scoring {
-                    affine,
-                    huber,
-                    cutoff,
-                },
-                &mut buf,
-            );
+            lin = lin_at(&s, cutoff);
         }
         let max_it = cfg
             .iterations
@@ -403,18 +389,7 @@ pub fn track(
                 a: s.a + da,
                 b: s.b + db,
             };
-            let new = linearize(
-                pts,
-                cam,
-                sampler,
-                &trial,
-                Scoring {
-                    affine,
-                    huber,
-                    cutoff,
-                },
-                &mut buf,
-            );
+            let new = lin_at(&trial, cutoff);
             if new.energy < lin.energy {
                 s = trial;
                 lin = new;
@@ -430,18 +405,7 @@ pub fn track(
             }
         }
         if l == 0 && cutoff != base_cutoff {
-            lin = linearize(
-                pts,
-                cam,
-                sampler,
-                &s,
-                Scoring {
-                    affine,
-                    huber,
-                    cutoff: base_cutoff,
-                },
-                &mut buf,
-            );
+            lin = lin_at(&s, base_cutoff);
         }
         last = Some(lin);
     }

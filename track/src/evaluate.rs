@@ -107,14 +107,9 @@ const RESULTS_HEADER: &str = "index,ref_sequence,ref_frame,ref_camera,query_sequ
 
 fn result_row(p: &Pair, r: &PairResult) -> String {
     format!(
-        "{},{},{},{},{},{},{},{},{},{:.6},{:.5},{},{},{},{},{:.2},{}",
+        "{},{},{},{},{:.6},{:.5},{},{},{},{},{:.2},{}",
         r.index,
-        p.ref_sequence,
-        p.ref_frame,
-        p.ref_camera,
-        p.query_sequence,
-        p.query_frame,
-        p.query_camera,
+        p.id_columns(),
         r.weather_pair,
         r.converged,
         r.translation_error_m,
