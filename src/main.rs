@@ -8,6 +8,7 @@ use relockit_gen::pipeline::{GenerateOptions, Shard, generate};
 
 mod track;
 mod train;
+mod view;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -119,6 +120,15 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         no_progress: bool,
+    },
+    /// Open every Rerun recording under a relockit folder (benchmark, alignment, training run,
+    /// evaluation) in one viewer; without a `rerun` on the PATH, print the command instead.
+    View {
+        #[arg(default_value = "benchmark")]
+        folder: PathBuf,
+        /// Only print the viewer command.
+        #[arg(long)]
+        print: bool,
     },
     /// Write the feature pyramid of an image (level_L.npy, shape (H, W, D)) and a PCA picture.
     Features {
@@ -364,6 +374,7 @@ fn run(cli: &Cli) -> Result<()> {
             *limit,
             device,
         ),
+        Command::View { folder, print } => view::view(folder, *print),
         Command::Features {
             checkpoint,
             image,

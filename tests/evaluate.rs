@@ -123,3 +123,39 @@ fn evaluation_scores_every_pair_and_resumes() {
         "{err}"
     );
 }
+
+#[test]
+fn view_lists_every_recording_of_a_folder() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for f in [
+        "recording.rrd",
+        "alignment/a__b/recording.rrd",
+        "training/gn/recording.rrd.partial",
+    ] {
+        let p = dir.path().join(f);
+        std::fs::create_dir_all(p.parent().expect("parent")).expect("mkdir");
+        std::fs::write(&p, b"x").expect("write");
+    }
+    let out = common::relockit()
+        .arg("view")
+        .arg(dir.path())
+        .arg("--print")
+        .output()
+        .expect("view");
+    common::assert_ok(&out);
+    let line = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(line.starts_with("rerun "), "{line}");
+    assert!(
+        line.contains("alignment/a__b/recording.rrd") && line.contains("/recording.rrd"),
+        "{line}"
+    );
+    assert!(!line.contains(".partial"), "{line}");
+    let empty = tempfile::tempdir().expect("tempdir");
+    let out = common::relockit()
+        .arg("view")
+        .arg(empty.path())
+        .output()
+        .expect("view");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no .rrd recordings"));
+}
