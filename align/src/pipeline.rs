@@ -184,6 +184,28 @@ pub struct AlignSummary {
     pub correspondences: usize,
 }
 
+impl AlignSummary {
+    fn new(
+        out: &Path,
+        results: &[FrameResult],
+        errors: Option<ErrorReport>,
+        correspondence_files: usize,
+        correspondences: usize,
+    ) -> AlignSummary {
+        AlignSummary {
+            out: out.to_path_buf(),
+            frame_pairs: results.len(),
+            failed: results
+                .iter()
+                .filter(|r| r.path == AlignPath::Failed)
+                .count(),
+            errors,
+            correspondence_files,
+            correspondences,
+        }
+    }
+}
+
 /// Judges an ICP solution; `prior` is the guess it started from (for chained solutions).
 fn check(
     res: &IcpResult,
@@ -535,17 +557,7 @@ fn write_outputs(
         recorder.log_trajectories(reference, query, &pa, &pb)?;
     }
     recorder.finish()?;
-    Ok(AlignSummary {
-        out: out.to_path_buf(),
-        frame_pairs: results.len(),
-        failed: results
-            .iter()
-            .filter(|r| r.path == AlignPath::Failed)
-            .count(),
-        errors,
-        correspondence_files: n_files,
-        correspondences: n_corr,
-    })
+    Ok(AlignSummary::new(out, results, errors, n_files, n_corr))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -684,17 +696,7 @@ pub fn align_generic(
     write_json(&out.join("config.json"), &resolved)?;
     recorder.log_series(&results, &vec![None; results.len()])?;
     recorder.finish()?;
-    Ok(AlignSummary {
-        out: out.to_path_buf(),
-        frame_pairs: results.len(),
-        failed: results
-            .iter()
-            .filter(|r| r.path == AlignPath::Failed)
-            .count(),
-        errors: None,
-        correspondence_files: 0,
-        correspondences: 0,
-    })
+    Ok(AlignSummary::new(out, &results, None, 0, 0))
 }
 
 #[cfg(test)]

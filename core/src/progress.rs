@@ -34,7 +34,7 @@ impl Progress {
             b
         });
         Progress {
-            bar: if show { bar } else { None },
+            bar,
             unit: unit.to_string(),
             verb: if show {
                 verb.to_string()

@@ -15,7 +15,7 @@
 //! # Timelines
 //! `frame` (sequence index of the frame) and `time` (seconds since the sequence start).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use re_sdk::{RecordingStream, RecordingStreamBuilder};
 use re_sdk_types::archetypes::{
@@ -206,4 +206,33 @@ pub fn finish(rec: RecordingStream) -> Result<()> {
     rec.flush_blocking().map_err(rr_err)?;
     drop(rec);
     Ok(())
+}
+
+/// A recording written as `<path>.partial` and renamed to `path` by [`PartialRecording::finish`],
+/// so a killed stage never leaves a truncated file under the real name.
+pub struct PartialRecording {
+    pub rec: RecordingStream,
+    partial: PathBuf,
+    path: PathBuf,
+}
+
+impl PartialRecording {
+    pub fn create(path: &Path, recording_id: &str) -> Result<PartialRecording> {
+        let mut name = path.as_os_str().to_owned();
+        name.push(".partial");
+        let partial = PathBuf::from(name);
+        let rec = create_recording(&partial, recording_id)?;
+        Ok(PartialRecording {
+            rec,
+            partial,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Flushes, closes and renames the recording; returns its final path.
+    pub fn finish(self) -> Result<PathBuf> {
+        finish(self.rec)?;
+        std::fs::rename(&self.partial, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        Ok(self.path)
+    }
 }

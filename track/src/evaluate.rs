@@ -14,7 +14,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use nalgebra::Point2;
@@ -497,9 +497,4 @@ pub fn reprojected(
                 .map(|uv| [uv.x as f32, uv.y as f32])
         })
         .collect()
-}
-
-/// A method's results folder.
-pub fn method_dir(out: &Path, name: &str) -> PathBuf {
-    out.join(name)
 }

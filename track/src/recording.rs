@@ -10,18 +10,16 @@
 
 use std::path::Path;
 
-use re_sdk::RecordingStream;
 use re_sdk_types::archetypes::{EncodedImage, Points2D, Scalars};
 use relockit_core::dataset::Dataset;
 use relockit_core::pairs::Pair;
 use relockit_core::pose::{Pose, translation_error};
+use relockit_core::viz::PartialRecording;
 
 use crate::direct::{Reference, TrackResult};
 
 pub struct EvalRecorder {
-    rec: RecordingStream,
-    partial: std::path::PathBuf,
-    path: std::path::PathBuf,
+    rec: PartialRecording,
 }
 
 fn err(e: impl std::fmt::Display) -> String {
@@ -30,11 +28,9 @@ fn err(e: impl std::fmt::Display) -> String {
 
 impl EvalRecorder {
     pub fn new(out: &Path) -> Result<EvalRecorder, String> {
-        let path = out.join("recording.rrd");
-        let partial = out.join("recording.rrd.partial");
-        let rec = relockit_core::viz::create_recording(&partial, "relockit-evaluate")
+        let rec = PartialRecording::create(&out.join("recording.rrd"), "relockit-evaluate")
             .map_err(|e| e.to_string())?;
-        Ok(EvalRecorder { rec, partial, path })
+        Ok(EvalRecorder { rec })
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -48,7 +44,7 @@ impl EvalRecorder {
         t: &TrackResult,
         truth_refcam_from_querycam: &Pose,
     ) -> Result<(), String> {
-        let rec = &self.rec;
+        let rec = &self.rec.rec;
         rec.set_time_sequence("pair", index as i64);
         let base = format!("eval/{method}/query");
         let png = std::fs::read(
@@ -92,8 +88,6 @@ impl EvalRecorder {
     }
 
     pub fn finish(self) -> Result<(), String> {
-        relockit_core::viz::finish(self.rec).map_err(|e| e.to_string())?;
-        std::fs::rename(&self.partial, &self.path)
-            .map_err(|e| format!("{}: {e}", self.path.display()))
+        self.rec.finish().map(|_| ()).map_err(|e| e.to_string())
     }
 }

@@ -101,7 +101,7 @@ pub fn write_features(
     }]);
     let picture = crate::pca::side_by_side(&[rgb, pca[0].clone()]);
     let p = out.join("pca.png");
-    relockit_core::atomic::write_bytes(&p, &crate::recording::png_bytes(&picture)?)?;
+    relockit_core::image_io::write_rgb_png(&p, &picture)?;
     written.push(p);
     Ok(written)
 }

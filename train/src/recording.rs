@@ -13,8 +13,9 @@
 
 use std::path::{Path, PathBuf};
 
-use re_sdk::RecordingStream;
 use re_sdk_types::archetypes::{EncodedImage, Scalars};
+
+use relockit_core::viz::PartialRecording;
 
 use crate::{Error, Result};
 
@@ -22,9 +23,7 @@ use crate::{Error, Result};
 pub const STEP_TIMELINE: &str = "step";
 
 pub struct TrainRecorder {
-    rec: Option<RecordingStream>,
-    partial: PathBuf,
-    path: PathBuf,
+    rec: Option<PartialRecording>,
 }
 
 fn err(e: impl std::fmt::Display) -> Error {
@@ -34,22 +33,22 @@ fn err(e: impl std::fmt::Display) -> Error {
 impl TrainRecorder {
     /// A recorder writing to `<run>/recording.rrd` (or one that does nothing when `enabled` is false).
     pub fn new(run: &Path, enabled: bool) -> Result<TrainRecorder> {
-        let path = run.join("recording.rrd");
-        let partial = run.join("recording.rrd.partial");
         let rec = if enabled {
-            Some(relockit_core::viz::create_recording(
-                &partial,
+            Some(PartialRecording::create(
+                &run.join("recording.rrd"),
                 "relockit-train",
             )?)
         } else {
             None
         };
-        Ok(TrainRecorder { rec, partial, path })
+        Ok(TrainRecorder { rec })
     }
 
     /// Logs named scalars at `step`.
     pub fn scalars(&self, step: usize, values: &[(&str, f64)]) -> Result<()> {
-        let Some(rec) = &self.rec else { return Ok(()) };
+        let Some(PartialRecording { rec, .. }) = &self.rec else {
+            return Ok(());
+        };
         rec.set_time_sequence(STEP_TIMELINE, step as i64);
         for (name, v) in values {
             if v.is_finite() {
@@ -62,7 +61,9 @@ impl TrainRecorder {
 
     /// Logs a PNG picture at `step`.
     pub fn picture(&self, step: usize, name: &str, png: Vec<u8>) -> Result<()> {
-        let Some(rec) = &self.rec else { return Ok(()) };
+        let Some(PartialRecording { rec, .. }) = &self.rec else {
+            return Ok(());
+        };
         rec.set_time_sequence(STEP_TIMELINE, step as i64);
         rec.log(
             format!("train/features/{name}"),
@@ -73,18 +74,9 @@ impl TrainRecorder {
 
     /// Closes the recording and gives it its final name.
     pub fn finish(self) -> Result<Option<PathBuf>> {
-        let Some(rec) = self.rec else { return Ok(None) };
-        relockit_core::viz::finish(rec)?;
-        std::fs::rename(&self.partial, &self.path)
-            .map_err(|e| relockit_core::Error::io(&self.path, e))?;
-        Ok(Some(self.path))
+        self.rec
+            .map(PartialRecording::finish)
+            .transpose()
+            .map_err(Error::from)
     }
-}
-
-/// PNG bytes of an RGB image.
-pub fn png_bytes(img: &image::RgbImage) -> Result<Vec<u8>> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png)
-        .map_err(|e| Error::Other(format!("PNG encoding: {e}")))?;
-    Ok(out.into_inner())
 }

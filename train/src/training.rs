@@ -18,10 +18,10 @@ use relockit_core::progress::Progress;
 
 use crate::checkpoint::{self, CheckpointState};
 use crate::config::TrainConfig;
-use crate::data::{self, BatchSpec, HostBatch, PairSet};
+use crate::data::{self, BatchSpec, HostBatch};
 use crate::loss::level_loss;
 use crate::model::UNet;
-use crate::recording::{TrainRecorder, png_bytes};
+use crate::recording::TrainRecorder;
 use crate::{Error, Result};
 
 /// What `relockit train` was asked to do.
@@ -195,8 +195,8 @@ fn resolved_config(opts: &TrainOptions) -> Result<Vec<u8>> {
 }
 
 /// Checks an existing run folder against this run: same config, and `--resume` when it has
-/// checkpoints. Returns the checkpoint to resume from, if any.
-fn check_run_folder(opts: &TrainOptions) -> Result<Option<(usize, PathBuf)>> {
+/// checkpoints. Returns its checkpoints, oldest first (none for a new run).
+fn check_run_folder(opts: &TrainOptions) -> Result<Vec<(usize, PathBuf)>> {
     let cfg_path = opts.out.join("config.json");
     if cfg_path.is_file() {
         let saved = checkpoint::read_config(&opts.out)?;
@@ -211,7 +211,7 @@ fn check_run_folder(opts: &TrainOptions) -> Result<Option<(usize, PathBuf)>> {
     }
     let found = checkpoint::list(&opts.out);
     if found.is_empty() {
-        return Ok(None);
+        return Ok(found);
     }
     if !opts.resume {
         return Err(Error::Other(format!(
@@ -221,7 +221,7 @@ fn check_run_folder(opts: &TrainOptions) -> Result<Option<(usize, PathBuf)>> {
             found.last().map_or(0, |c| c.0)
         )));
     }
-    Ok(found.last().cloned())
+    Ok(found)
 }
 
 /// Reads `metrics.csv` rows of steps before `before`.
@@ -270,7 +270,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         levels: cfg.model.levels(),
         channels: cfg.model.in_channels,
     };
-    let resume_from = check_run_folder(opts)?;
+    let checkpoints = check_run_folder(opts)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| relockit_core::Error::io(&opts.out, e))?;
     let config_json = resolved_config(opts)?;
     relockit_core::atomic::write_bytes(&opts.out.join("config.json"), &config_json)?;
@@ -282,9 +282,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let (mut start, mut elapsed0) = (0usize, 0.0f64);
     let mut best: Option<(usize, f64)> = None;
     let mut resumed_from = None;
-    if let Some((_, _)) = resume_from {
+    if !checkpoints.is_empty() {
         // Newest first; a checkpoint that does not load is named and skipped (it is redone).
-        for (step, dir) in checkpoint::list(&opts.out).into_iter().rev() {
+        for (step, dir) in checkpoints.into_iter().rev() {
             let loaded = checkpoint::read_state(&dir).and_then(|st| {
                 let m = checkpoint::load_model(&dir, &cfg.model, &ad)?;
                 let o = checkpoint::load_optimizer(&dir, optimizer(cfg))?;
@@ -367,7 +367,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         if (step == steps || (vis > 0 && step.is_multiple_of(vis)))
             && let Some(b) = val_batches.first()
         {
-            let png = png_bytes(&feature_picture(&valid, b, &plain))?;
+            let png = relockit_core::image_io::encode_rgb_png(&feature_picture(&valid, b, &plain))?;
             recorder.picture(step, "val_pair_0", png)?;
         }
         let state = CheckpointState {
@@ -461,15 +461,4 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         recording,
     };
     Ok(summary)
-}
-
-/// The pair set of a split (for tools that inspect the data).
-pub fn split_pairs(
-    benchmark: &Path,
-    alignment: &Path,
-    split: &str,
-    cfg: &TrainConfig,
-) -> Result<PairSet> {
-    let ds = Dataset::open(benchmark)?;
-    data::load_split(&ds, alignment, split, &cfg.data)
 }
