@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use relockit_gen::pipeline::{GenerateOptions, Shard, generate};
 
+mod reproduce;
 mod track;
 mod train;
 mod view;
@@ -169,7 +170,8 @@ enum Command {
         benchmark: PathBuf,
         #[arg(long, default_value = "test")]
         split: String,
-        /// gray, indirect, features:<checkpoint folder> (repeat the flag for several methods).
+        /// gray, indirect, features:<checkpoint folder> (repeat the flag for several methods); a
+        /// suffix @L tracks on at most L pyramid levels (e.g. gray@2).
         #[arg(long = "method", default_values_t = vec!["gray".to_string()])]
         methods: Vec<String>,
         #[arg(long)]
@@ -182,6 +184,28 @@ enum Command {
         limit: Option<usize>,
         #[arg(long, default_value = "cpu")]
         device: String,
+    },
+    /// The whole experiment for a preset (smoke, medium, paper): generate, align, train GN-Net and
+    /// the contrastive-only ablation, evaluate gray, both models and the indirect baseline on the
+    /// test split, and write a report (tables, plots, alignment accuracy, timings, configs).
+    ///
+    /// Re-running continues where a killed run stopped; damaged intermediate files are named and redone.
+    Reproduce {
+        /// smoke (minutes), medium (hours on 2 cores) or paper (a cluster and a GPU).
+        #[arg(default_value = "smoke")]
+        preset: String,
+        /// Output folder (default: runs/PRESET).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Training steps of each model (default: the preset's).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Training and feature device: cpu, or cuda in a build with `--features cuda`.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// No progress bars.
+        #[arg(long)]
+        no_progress: bool,
     },
     /// Benchmarks that print figures.
     Bench {
@@ -263,6 +287,26 @@ fn parse_init(s: &str) -> Result<relockit_core::pose::Pose> {
         0.0,
         0.0,
     ))
+}
+
+/// Every query sequence with its route's reference-weather sequence: `(reference, query)`.
+fn all_alignment_pairs(ds: &relockit_core::dataset::Dataset) -> Vec<(String, String)> {
+    let m = &ds.manifest;
+    let mut v = Vec::new();
+    for r in m
+        .sequences
+        .iter()
+        .filter(|s| s.weather == m.reference_weather)
+    {
+        for q in m
+            .sequences
+            .iter()
+            .filter(|s| s.route == r.route && s.name != r.name)
+        {
+            v.push((r.name.clone(), q.name.clone()));
+        }
+    }
+    v
 }
 
 fn align(
@@ -373,8 +417,24 @@ fn run(cli: &Cli) -> Result<()> {
             out.as_deref(),
             *limit,
             device,
-        ),
+        )
+        .map(|_| ()),
         Command::View { folder, print } => view::view(folder, *print),
+        Command::Reproduce {
+            preset,
+            out,
+            steps,
+            device,
+            no_progress,
+        } => reproduce::reproduce(&reproduce::Options {
+            preset: preset.clone(),
+            out: out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("runs").join(preset)),
+            steps: *steps,
+            device: device.clone(),
+            progress: !no_progress,
+        }),
         Command::Features {
             checkpoint,
             image,
@@ -498,22 +558,7 @@ fn run(cli: &Cli) -> Result<()> {
             let pairs: Vec<(String, String)> = if *all {
                 let ds = relockit_core::dataset::Dataset::open(benchmark)
                     .with_context(|| format!("opening {}", benchmark.display()))?;
-                let m = &ds.manifest;
-                let mut v = Vec::new();
-                for r in m
-                    .sequences
-                    .iter()
-                    .filter(|s| s.weather == m.reference_weather)
-                {
-                    for q in m
-                        .sequences
-                        .iter()
-                        .filter(|s| s.route == r.route && s.name != r.name)
-                    {
-                        v.push((r.name.clone(), q.name.clone()));
-                    }
-                }
-                v
+                all_alignment_pairs(&ds)
             } else {
                 match (reference, query) {
                     (Some(r), Some(q)) => vec![(r.clone(), q.clone())],

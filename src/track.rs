@@ -43,25 +43,43 @@ fn checkpoint_name(ck: &Path) -> String {
     format!("features-{run}")
 }
 
-/// Parses `gray`, `features:<checkpoint>` into methods (networks are loaded here, once).
+/// Splits a trailing `@L` (track on at most L pyramid levels) off a method spec.
+fn split_levels(spec: &str) -> Result<(&str, Option<usize>)> {
+    match spec.rsplit_once('@') {
+        Some((base, l)) if !l.is_empty() && l.bytes().all(|b| b.is_ascii_digit()) => {
+            let l: usize = l.parse()?;
+            if l == 0 {
+                bail!("--method {spec:?}: @L needs L >= 1 pyramid levels");
+            }
+            Ok((base, Some(l)))
+        }
+        _ => Ok((spec, None)),
+    }
+}
+
+/// Parses `gray`, `indirect`, `features:<checkpoint>` (each optionally `@L`: at most L pyramid
+/// levels) into methods (networks are loaded here, once).
 pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
     let mut out = Vec::new();
-    for s in specs {
+    for spec in specs {
+        let (s, max_levels) = split_levels(spec)?;
         if s == "gray" {
             out.push(Method {
                 name: "gray".into(),
                 kind: MethodKind::Gray,
+                max_levels,
             });
         } else if s == "indirect" {
             out.push(Method {
                 name: "indirect".into(),
                 kind: MethodKind::Indirect,
+                max_levels,
             });
         } else if let Some(ck) = s.strip_prefix("features:") {
             let ck = PathBuf::from(ck);
             let dev = relockit_train::device(device)?;
             let net = relockit_train::inference::FeatureNet::load(&ck, &dev)
-                .with_context(|| format!("loading the checkpoint of --method {s}"))?;
+                .with_context(|| format!("loading the checkpoint of --method {spec}"))?;
             let f = move |rgb: &image::RgbImage| -> Result<Vec<Planes>, String> {
                 let levels = net.pyramid(rgb).map_err(|e| e.to_string())?;
                 Ok(levels
@@ -72,9 +90,12 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
             out.push(Method {
                 name: checkpoint_name(&ck),
                 kind: MethodKind::Features(Box::new(f)),
+                max_levels,
             });
         } else {
-            bail!("--method {s:?}: use gray, indirect or features:<checkpoint folder>");
+            bail!(
+                "--method {spec:?}: use gray, indirect or features:<checkpoint folder>, optionally with @L (at most L pyramid levels)"
+            );
         }
     }
     let mut names: Vec<&String> = out.iter().map(|m| &m.name).collect();
@@ -94,7 +115,7 @@ pub fn evaluate(
     out: Option<&Path>,
     limit: Option<usize>,
     device: &str,
-) -> Result<()> {
+) -> Result<relockit_track::evaluate::Summary> {
     let ds =
         Dataset::open(benchmark).with_context(|| format!("opening {}", benchmark.display()))?;
     let cfg = track_config(config)?;
@@ -123,7 +144,7 @@ pub fn evaluate(
         "\nresults in {} (summary.md, summary.json, cumulative.png/svg, recording.rrd)",
         out.display()
     );
-    Ok(())
+    Ok(s)
 }
 
 /// Tracks pair `index` of a split and prints the result as JSON.

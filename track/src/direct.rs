@@ -36,6 +36,10 @@ pub struct TrackConfig {
     pub points: PointConfig,
     /// Levels of the gray pyramid (fewer if the coarsest would be under 16 pixels).
     pub gray_levels: usize,
+    /// Track on at most this many levels, the finest ones (0: all of the pyramid's levels). Coarse
+    /// levels widen the basin on large images but mislead on small, noisy ones: `relockit
+    /// reproduce` chooses it per method on the validation split.
+    pub max_levels: usize,
     /// LM iterations per level, fine to coarse (the last entry serves coarser levels too).
     pub iterations: Vec<usize>,
     pub lambda_initial: f64,
@@ -62,6 +66,7 @@ impl Default for TrackConfig {
         TrackConfig {
             points: PointConfig::default(),
             gray_levels: 5,
+            max_levels: 0,
             iterations: vec![50, 50, 50, 50, 50],
             lambda_initial: 0.01,
             huber_gray: 9.0,
@@ -335,7 +340,10 @@ pub fn track(
         Mode::Gray => (cfg.huber_gray, cfg.cutoff_gray),
         Mode::Features => (cfg.huber_features, cfg.cutoff_features),
     };
-    let levels = reference.pyramid.levels().min(query.levels());
+    let mut levels = reference.pyramid.levels().min(query.levels());
+    if cfg.max_levels > 0 {
+        levels = levels.min(cfg.max_levels);
+    }
     let mut s = State {
         t: *init,
         a: 0.0,

@@ -45,6 +45,19 @@ pub struct Method<'a> {
     /// Folder and curve name (`gray`, `features-gn`, ...).
     pub name: String,
     pub kind: MethodKind<'a>,
+    /// This method's `TrackConfig::max_levels` (else the shared config's).
+    pub max_levels: Option<usize>,
+}
+
+impl Method<'_> {
+    /// The tracker config of this method: the shared one with its own overrides.
+    pub fn config(&self, shared: &TrackConfig) -> TrackConfig {
+        let mut c = shared.clone();
+        if let Some(l) = self.max_levels {
+            c.max_levels = l;
+        }
+        c
+    }
 }
 
 /// One pair's outcome.
@@ -123,34 +136,45 @@ fn result_row(p: &Pair, r: &PairResult) -> String {
     )
 }
 
-/// Rows of an earlier, interrupted run (those whose columns parse).
-fn read_results(path: &Path) -> BTreeMap<usize, PairResult> {
+/// Rows of an earlier, interrupted run (those whose columns parse) and the number of lines that
+/// do not (a row cut off by a kill, an edited file): those pairs are tracked again.
+fn read_results(path: &Path) -> (BTreeMap<usize, PairResult>, usize) {
     let Ok(text) = std::fs::read_to_string(path) else {
-        return BTreeMap::new();
+        return (BTreeMap::new(), 0);
     };
-    text.lines()
+    let mut bad = 0;
+    let rows = text
+        .lines()
         .skip(1)
+        .filter(|l| !l.trim().is_empty())
         .filter_map(|l| {
-            let f: Vec<&str> = l.splitn(17, ',').collect();
-            if f.len() != 17 {
-                return None;
-            }
-            Some(PairResult {
-                index: f[0].parse().ok()?,
-                weather_pair: f[7].to_string(),
-                converged: f[8].parse().ok()?,
-                translation_error_m: f[9].parse().ok()?,
-                rotation_error_deg: f[10].parse().ok()?,
-                inliers: f[11].parse().ok()?,
-                in_view: f[12].parse().ok()?,
-                points: f[13].parse().ok()?,
-                iterations: f[14].parse().ok()?,
-                ms: f[15].parse().ok()?,
-                reason: f[16].to_string(),
-            })
+            let r = parse_result(l);
+            bad += usize::from(r.is_none());
+            r
         })
         .map(|r| (r.index, r))
-        .collect()
+        .collect();
+    (rows, bad)
+}
+
+fn parse_result(l: &str) -> Option<PairResult> {
+    let f: Vec<&str> = l.splitn(17, ',').collect();
+    if f.len() != 17 {
+        return None;
+    }
+    Some(PairResult {
+        index: f[0].parse().ok()?,
+        weather_pair: f[7].to_string(),
+        converged: f[8].parse().ok()?,
+        translation_error_m: f[9].parse().ok()?,
+        rotation_error_deg: f[10].parse().ok()?,
+        inliers: f[11].parse().ok()?,
+        in_view: f[12].parse().ok()?,
+        points: f[13].parse().ok()?,
+        iterations: f[14].parse().ok()?,
+        ms: f[15].parse().ok()?,
+        reason: f[16].to_string(),
+    })
 }
 
 /// The pairs of a split with their truth (from `ground_truth/<split>.csv` when withheld).
@@ -299,7 +323,15 @@ pub fn evaluate(
     for m in methods {
         let dir = out.join(&m.name);
         let csv = dir.join("results.csv");
-        let mut done = read_results(&csv);
+        let mcfg = m.config(cfg);
+        let cfg = &mcfg;
+        let (mut done, bad) = read_results(&csv);
+        if bad > 0 {
+            say(&format!(
+                "warning: {}: {bad} rows could not be read (cut off or edited); their pairs are tracked again",
+                csv.display()
+            ));
+        }
         done.retain(|i, _| *i < pairs.len());
         if !done.is_empty() {
             say(&format!(
@@ -434,6 +466,7 @@ pub fn track_pair(
     method: &Method,
     cfg: &TrackConfig,
 ) -> Result<SinglePair, String> {
+    let cfg = &method.config(cfg);
     let prep = prepare(ds, p, &method.kind, cfg)?;
     let t0 = Instant::now();
     let result = run_prepared(&prep, mode_of(&method.kind), cfg);

@@ -227,3 +227,31 @@ pub fn weights(dir: &Path, device: &Device) -> Result<Vec<f32>> {
     model.visit(&mut c);
     Ok(c.0)
 }
+
+/// Makes `<run>/best` a loadable copy of the checkpoint with the lowest validation metric among
+/// the checkpoints that load (for a `best/` that was damaged after training). Returns the step
+/// chosen, or `None` when no checkpoint of the run loads.
+pub fn repair_best(run: &Path, device: &Device) -> Result<Option<usize>> {
+    let mut chosen: Option<(f64, usize, PathBuf)> = None;
+    for (step, dir) in list(run) {
+        let Ok(state) = read_state(&dir) else {
+            continue;
+        };
+        let Some(metric) = state.val_metric else {
+            continue;
+        };
+        if load_any(&dir, device).is_err() {
+            continue;
+        }
+        if chosen.as_ref().is_none_or(|(m, _, _)| metric < *m) {
+            chosen = Some((metric, step, dir));
+        }
+    }
+    match chosen {
+        Some((_, step, dir)) => {
+            mark_best(run, &dir)?;
+            Ok(Some(step))
+        }
+        None => Ok(None),
+    }
+}

@@ -1,0 +1,261 @@
+//! `relockit reproduce smoke`: the whole pipeline on the smoke preset (real Mitsuba, real ICP, real
+//! training, real tracking), killed during alignment and resumed, then with damaged intermediate
+//! files that must be named and redone; the report is checked for sanity (every method tracked
+//! every pair, monotone curves, an alignment row per sequence pair).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{assert_ok, relockit};
+
+fn start(out: &Path, log: &Path) -> Child {
+    relockit()
+        .args([
+            "reproduce",
+            "smoke",
+            "--steps",
+            "20",
+            "--no-progress",
+            "--out",
+        ])
+        .arg(out)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).expect("log file"))
+        .spawn()
+        .expect("start relockit reproduce")
+}
+
+fn run(out: &Path) -> std::process::Output {
+    relockit()
+        .args([
+            "reproduce",
+            "smoke",
+            "--steps",
+            "20",
+            "--no-progress",
+            "--out",
+        ])
+        .arg(out)
+        .output()
+        .expect("run relockit reproduce")
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).expect("read json")).expect("parse json")
+}
+
+/// The first complete alignment folder (its recording is its last file).
+fn first_alignment(bench: &Path) -> Option<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(bench.join("alignment"))
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("recording.rrd").is_file())
+        .collect();
+    dirs.sort();
+    dirs.into_iter().next()
+}
+
+fn check_report(out: &Path) {
+    let report = out.join("report");
+    for f in [
+        "README.md",
+        "report.json",
+        "cumulative.png",
+        "cumulative.svg",
+        "configs/scene.toml",
+        "configs/alignment.json",
+        "configs/training-gn.json",
+        "configs/training-contrastive.json",
+        "configs/evaluation.json",
+    ] {
+        assert!(report.join(f).is_file(), "report file {f} missing");
+    }
+    let r = json(&report.join("report.json"));
+    let pairs = r["tracking"]["pairs"].as_u64().expect("pairs") as usize;
+    assert!(pairs > 100, "smoke test split has {pairs} pairs");
+    let scores = r["tracking"]["scores"].as_object().expect("scores");
+    let mut methods: Vec<&str> = scores.keys().map(String::as_str).collect();
+    methods.sort();
+    assert_eq!(
+        methods,
+        ["features-contrastive", "features-gn", "gray", "indirect"]
+    );
+    for (m, by) in scores {
+        let all = &by["all"];
+        assert_eq!(
+            all["pairs"].as_u64(),
+            Some(pairs as u64),
+            "{m} tracked every pair"
+        );
+        let under: Vec<f64> = all["under"]
+            .as_array()
+            .expect("under")
+            .iter()
+            .map(|v| v.as_f64().expect("fraction"))
+            .collect();
+        assert!(
+            under.windows(2).all(|w| w[0] <= w[1]) && under.iter().all(|u| (0.0..=1.0).contains(u)),
+            "{m}: cumulative fractions {under:?} not monotone in [0, 1]"
+        );
+        let auc = all["auc"].as_f64().expect("auc");
+        assert!((0.0..=1.0).contains(&auc), "{m}: AUC {auc}");
+        // Per weather pair rows add up to all pairs.
+        let sum: u64 = by
+            .as_object()
+            .expect("weather pairs")
+            .iter()
+            .filter(|(w, _)| *w != "all")
+            .map(|(_, s)| s["pairs"].as_u64().expect("pairs"))
+            .sum();
+        assert_eq!(sum, pairs as u64, "{m}: weather pairs cover all pairs");
+        let results = out
+            .join("benchmark/evaluation/test")
+            .join(m)
+            .join("results.csv");
+        let rows = std::fs::read_to_string(&results)
+            .expect("results.csv")
+            .lines()
+            .count()
+            - 1;
+        assert_eq!(rows, pairs, "{}", results.display());
+    }
+    let chosen = r["tracker_levels"]["chosen"]
+        .as_object()
+        .expect("chosen levels");
+    assert_eq!(chosen.len(), 3, "gray and both models: {chosen:?}");
+    for (m, l) in chosen {
+        let l = l.as_u64().expect("levels");
+        assert!((1..=4).contains(&l), "{m}: {l} levels");
+    }
+    let align = r["alignment"].as_array().expect("alignment rows");
+    assert_eq!(align.len(), 6, "3 routes x 2 query weathers");
+    for a in align {
+        assert!(a["aligned"].as_u64().expect("aligned") > 0, "{a}");
+        let t = a["translation_median_m"].as_f64().expect("median");
+        assert!(t < 1.0, "lidar alignment median error {t} m: {a}");
+    }
+    let train = r["training"].as_array().expect("training rows");
+    assert_eq!(train.len(), 2);
+    for t in train {
+        assert_eq!(t["steps"].as_u64(), Some(20), "{t}");
+    }
+    for (name, s) in r["stages"].as_object().expect("stages") {
+        assert_eq!(s["done"].as_bool(), Some(true), "stage {name}");
+        assert!(
+            s["seconds"].as_f64().expect("seconds") > 0.0,
+            "stage {name}"
+        );
+    }
+    let md = std::fs::read_to_string(report.join("README.md")).expect("README");
+    for needle in [
+        "| features-gn | all |",
+        "| gray | all |",
+        "Alignment accuracy",
+        "| train-gn |",
+        "chosen on the validation split",
+    ] {
+        assert!(md.contains(needle), "report README lacks {needle:?}:\n{md}");
+    }
+}
+
+#[test]
+fn reproduce_smoke_resumes_and_redoes_damaged_files() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let out = tmp.path().join("smoke");
+    let bench = out.join("benchmark");
+
+    // Killed during the alignment stage, after its first sequence pair.
+    let log = tmp.path().join("first.log");
+    let mut child = start(&out, &log);
+    let t0 = Instant::now();
+    while first_alignment(&bench).is_none() {
+        if let Some(status) = child.try_wait().expect("wait") {
+            panic!(
+                "reproduce ended ({status}) before it was killed:\n{}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(1800),
+            "no alignment after 30 min"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    child.kill().expect("kill");
+    child.wait().expect("wait");
+    let stages = json(&out.join("stages.json"));
+    assert_eq!(stages["generate"]["done"].as_bool(), Some(true));
+    assert_eq!(stages["align"]["done"].as_bool(), Some(false));
+    assert!(stages.get("train-gn").is_none(), "{stages}");
+
+    // Re-run: continues with the rest of the alignment and everything after it.
+    let o = run(&out);
+    assert_ok(&o);
+    let stages = json(&out.join("stages.json"));
+    assert_eq!(stages["align"]["runs"].as_u64(), Some(2));
+    let note = stages["align"]["note"].as_str().expect("note");
+    assert!(note.contains("reused"), "{note}");
+    assert!(
+        !note.contains(" 0 reused"),
+        "the finished pair is reused: {note}"
+    );
+    assert!(
+        stages["generate"]["note"]
+            .as_str()
+            .expect("note")
+            .contains(" 0 rendered"),
+        "nothing rendered again: {stages}"
+    );
+    check_report(&out);
+
+    // Damage: a correspondence file, the GN model's best weights, an evaluation row, an image.
+    let adir = first_alignment(&bench).expect("alignment");
+    let index = std::fs::read_to_string(adir.join("correspondences/index.csv")).expect("index");
+    let npy = adir.join(
+        index
+            .lines()
+            .nth(1)
+            .expect("row")
+            .split(',')
+            .next()
+            .expect("file"),
+    );
+    let bytes = std::fs::read(&npy).expect("npy");
+    std::fs::write(&npy, &bytes[..bytes.len() / 2]).expect("truncate npy");
+    let model = bench.join("training/gn/best/model.bpk");
+    let bytes = std::fs::read(&model).expect("model");
+    std::fs::write(&model, &bytes[..bytes.len() / 3]).expect("truncate model");
+    let results = bench.join("evaluation/test/gray/results.csv");
+    let text = std::fs::read_to_string(&results).expect("results");
+    std::fs::write(&results, &text[..text.len() - 30]).expect("cut results");
+    let ds = relockit_core::dataset::Dataset::open(&bench).expect("open");
+    let seq = &ds.manifest.sequences[0].name;
+    let image = ds.layout.rgb(seq, "front", 3);
+    std::fs::write(&image, b"\x89PNG\r\n\x1a\n not really").expect("corrupt png");
+
+    let o = run(&out);
+    assert_ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    for (what, needle) in [
+        ("the corrupt image", image.display().to_string()),
+        ("the truncated correspondences", npy.display().to_string()),
+        ("the truncated best model", model.display().to_string()),
+        ("the cut results", results.display().to_string()),
+    ] {
+        assert!(err.contains(&needle), "{what} ({needle}) not named:\n{err}");
+    }
+    let stages = json(&out.join("stages.json"));
+    let gen_note = stages["generate"]["note"].as_str().expect("note");
+    assert!(gen_note.contains(" 1 rendered"), "{gen_note}");
+    let align_note = stages["align"]["note"].as_str().expect("note");
+    assert!(align_note.contains("1 of them redone"), "{align_note}");
+    assert!(
+        ds.rgb(seq, "front", 3).is_ok(),
+        "the image was rendered again"
+    );
+    assert!(relockit_core::npy::read_npy_f32_array(&npy).is_ok());
+    check_report(&out);
+}
