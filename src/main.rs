@@ -179,7 +179,10 @@ enum Command {
         /// Output folder (default: BENCHMARK/evaluation/SPLIT).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Only the first N pairs.
+        /// Only every N-th pair of the split.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        /// Only the first N pairs (of those).
         #[arg(long)]
         limit: Option<usize>,
         #[arg(long, default_value = "cpu")]
@@ -407,6 +410,7 @@ fn run(cli: &Cli) -> Result<()> {
             methods,
             config,
             out,
+            every,
             limit,
             device,
         } => track::evaluate(
@@ -415,7 +419,10 @@ fn run(cli: &Cli) -> Result<()> {
             methods,
             config.as_deref(),
             out.as_deref(),
-            *limit,
+            relockit_track::evaluate::Subset {
+                every: *every,
+                limit: *limit,
+            },
             device,
         )
         .map(|_| ()),

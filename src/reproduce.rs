@@ -27,7 +27,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, anyhow, bail};
 use rayon::prelude::*;
 use relockit_core::dataset::Dataset;
-use relockit_track::evaluate::{Summary, THRESHOLDS_M};
+use relockit_track::evaluate::{Subset, Summary, THRESHOLDS_M};
 use serde::{Deserialize, Serialize};
 
 /// What a preset runs.
@@ -396,6 +396,8 @@ fn fingerprint(path: &Path) -> Result<String> {
 
 /// The pyramid depths tried on the validation split (`TrackConfig::max_levels`).
 const LEVEL_CANDIDATES: [usize; 4] = [1, 2, 3, 4];
+/// About this many validation pairs are used to choose them.
+const TUNE_PAIRS: usize = 400;
 
 /// A method of the evaluation: its name, its spec without levels, and what its results depend on.
 struct MethodSpec {
@@ -467,14 +469,24 @@ struct Tuning {
 /// split): coarse levels help where the images are large and sharp, and mislead on small noisy ones.
 fn tune_stage(bench: &Path, methods: &[MethodSpec], device: &str) -> Result<(Tuning, String)> {
     let mut auc: BTreeMap<String, BTreeMap<usize, f64>> = BTreeMap::new();
+    // A spread subset of about TUNE_PAIRS validation pairs: 4 depths x 3 methods stay affordable.
+    let ds = Dataset::open(bench)?;
+    let n = relockit_track::evaluate::load_pairs(&ds, "val")
+        .map_err(|e| anyhow!(e))?
+        .len();
+    let subset = Subset {
+        every: n.div_ceil(TUNE_PAIRS).max(1),
+        limit: None,
+    };
     for l in LEVEL_CANDIDATES {
         let out = bench.join("evaluation").join(format!("val-levels-{l}"));
         let mut specs = Vec::new();
         for m in methods {
-            check_stamp(&out, &m.name, &stamp(m, l))?;
+            let inputs = format!("{} every={}", stamp(m, l), subset.every);
+            check_stamp(&out, &m.name, &inputs)?;
             specs.push(format!("{}@{l}", m.spec));
         }
-        let s = crate::track::evaluate(bench, "val", &specs, None, Some(&out), None, device)?;
+        let s = crate::track::evaluate(bench, "val", &specs, None, Some(&out), subset, device)?;
         for (m, by) in &s.scores {
             let a = by.get("all").map_or(f64::NAN, |x| x.auc);
             auc.entry(m.clone()).or_default().insert(l, a);
@@ -515,7 +527,7 @@ fn evaluate_stage(
             m.spec.clone()
         });
     }
-    let s = crate::track::evaluate(bench, "test", &specs, None, Some(&out), None, device)?;
+    let s = crate::track::evaluate(bench, "test", &specs, None, Some(&out), Subset::ALL, device)?;
     // Every method must have a row for every pair (failures included).
     for (m, by) in &s.scores {
         let n = by.get("all").map_or(0, |sc| sc.pairs);

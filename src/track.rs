@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, bail};
 use relockit_core::dataset::Dataset;
 use relockit_track::direct::TrackConfig;
-use relockit_track::evaluate::{Method, MethodKind};
+use relockit_track::evaluate::{Method, MethodKind, Subset};
 use relockit_track::planes::Planes;
 
 /// The tracker config: defaults, or a TOML file that overrides them.
@@ -113,7 +113,7 @@ pub fn evaluate(
     specs: &[String],
     config: Option<&Path>,
     out: Option<&Path>,
-    limit: Option<usize>,
+    subset: Subset,
     device: &str,
 ) -> Result<relockit_track::evaluate::Summary> {
     let ds =
@@ -130,6 +130,7 @@ pub fn evaluate(
         "benchmark": benchmark.display().to_string(),
         "split": split,
         "methods": specs,
+        "subset": subset,
         "track": cfg,
     });
     relockit_core::atomic::write_bytes(
@@ -137,7 +138,7 @@ pub fn evaluate(
         serde_json::to_string_pretty(&cfg_json)?.as_bytes(),
     )?;
     let say = |m: &str| eprintln!("{m}");
-    let s = relockit_track::evaluate::evaluate(&ds, split, &methods, &cfg, &out, limit, &say)
+    let s = relockit_track::evaluate::evaluate(&ds, split, &methods, &cfg, &out, subset, &say)
         .map_err(|e| anyhow!("evaluating {}: {e}", benchmark.display()))?;
     print!("{}", relockit_track::evaluate::markdown(&s));
     println!(

@@ -304,6 +304,21 @@ pub struct Summary {
     pub scores: BTreeMap<String, BTreeMap<String, Score>>,
 }
 
+/// Which pairs of a split to evaluate: every `every`-th (1: all), then at most `limit`. A result's
+/// `index` is its position in this subset; its id columns name the pair.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Subset {
+    pub every: usize,
+    pub limit: Option<usize>,
+}
+
+impl Subset {
+    pub const ALL: Subset = Subset {
+        every: 1,
+        limit: None,
+    };
+}
+
 /// Evaluates `methods` on `split`; `say` gets progress lines.
 pub fn evaluate(
     ds: &Dataset,
@@ -311,11 +326,14 @@ pub fn evaluate(
     methods: &[Method],
     cfg: &TrackConfig,
     out: &Path,
-    limit: Option<usize>,
+    subset: Subset,
     say: &dyn Fn(&str),
 ) -> Result<Summary, String> {
-    let mut pairs = load_pairs(ds, split)?;
-    if let Some(n) = limit {
+    let mut pairs: Vec<Pair> = load_pairs(ds, split)?
+        .into_iter()
+        .step_by(subset.every.max(1))
+        .collect();
+    if let Some(n) = subset.limit {
         pairs.truncate(n);
     }
     let mut all: BTreeMap<String, Vec<PairResult>> = BTreeMap::new();
