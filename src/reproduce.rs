@@ -50,7 +50,7 @@ fn preset(name: &str) -> Result<Preset> {
         "medium" => Preset {
             scene: "medium.toml",
             train_preset: "default",
-            steps: 1500,
+            steps: 1000,
             crop: Some(128),
         },
         "paper" => Preset {
