@@ -75,6 +75,10 @@ enum Command {
         /// Correspondences from the `aligned` poses or the benchmark's `ground_truth`.
         #[arg(long, default_value = "aligned")]
         correspondences_from: String,
+        /// Accumulate the scans along the sequence's `odometry` file, or along `lidar` odometry
+        /// estimated from its 3D lidar scans (KISS-ICP style).
+        #[arg(long, default_value = "odometry")]
+        odometry: String,
         /// Output folder (default: BENCHMARK/alignment).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -210,6 +214,35 @@ enum Command {
         #[arg(long)]
         no_progress: bool,
     },
+    /// Lidar odometry (KISS-ICP style: constant velocity, voxel-hash local map, adaptive threshold,
+    /// robust point-to-point ICP) from a sequence's 3D lidar scans: writes a TUM trajectory
+    /// (`odom_from_vehicle` at the scan times) and prints the time per scan and, for a generated
+    /// sequence, the drift against the ground truth (KITTI's relative translation error).
+    LidarOdometry {
+        /// Benchmark folder (or give --dir for a sequence in the generic format).
+        #[arg(required_unless_present = "dir")]
+        benchmark: Option<PathBuf>,
+        /// Sequence of the benchmark.
+        #[arg(long, required_unless_present = "dir")]
+        sequence: Option<String>,
+        /// The benchmark's 3D lidar.
+        #[arg(long, default_value = "spinning")]
+        lidar: String,
+        /// A sequence in the generic format (scans/, timestamps.txt, vehicle_from_lidar.txt).
+        #[arg(long, conflicts_with_all = ["benchmark", "sequence"])]
+        dir: Option<PathBuf>,
+        /// Trajectory file (default: BENCHMARK/lidar_odometry/SEQ.txt or DIR/lidar_odometry.txt).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Deskew each scan with the predicted motion.
+        #[arg(long)]
+        deskew: bool,
+        /// Odometry settings (TOML, `align/src/odometry.rs` `OdometryConfig`; only what changes).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        no_progress: bool,
+    },
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
@@ -317,6 +350,7 @@ fn align(
     pairs: &[(String, String)],
     init: Option<&str>,
     correspondences_from: &str,
+    odometry: &str,
     out: Option<&std::path::Path>,
 ) -> Result<()> {
     use relockit_align::pipeline::{AlignConfig, align_sequences};
@@ -326,8 +360,12 @@ fn align(
     let ds = relockit_core::dataset::Dataset::open(benchmark)
         .with_context(|| format!("opening {}", benchmark.display()))?;
     let init = init.map(parse_init).transpose()?;
+    if !["odometry", "lidar"].contains(&odometry) {
+        bail!("--odometry {odometry:?}: use odometry (the sequence's file) or lidar");
+    }
     let cfg = AlignConfig {
         correspondences_from: correspondences_from.to_string(),
+        odometry: odometry.to_string(),
         ..AlignConfig::default()
     };
     let root = out
@@ -364,6 +402,72 @@ fn align(
             dir.join("recording.rrd").display()
         );
     }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn lidar_odometry(
+    benchmark: Option<&std::path::Path>,
+    sequence: Option<&str>,
+    lidar: &str,
+    dir: Option<&std::path::Path>,
+    out: Option<&std::path::Path>,
+    deskew: bool,
+    config: Option<&std::path::Path>,
+    progress: bool,
+) -> Result<()> {
+    use relockit_align::odometry::{OdometryConfig, run_benchmark, run_generic};
+    let mut cfg: OdometryConfig = match config {
+        None => OdometryConfig::default(),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+        }
+    };
+    cfg.deskew |= deskew;
+    let (run, default_out) = match (dir, benchmark, sequence) {
+        (Some(d), _, _) => (
+            run_generic(d, &cfg, progress)
+                .with_context(|| format!("lidar odometry of {}", d.display()))?,
+            d.join("lidar_odometry.txt"),
+        ),
+        (None, Some(b), Some(s)) => {
+            let ds = relockit_core::dataset::Dataset::open(b)
+                .with_context(|| format!("opening {}", b.display()))?;
+            (
+                run_benchmark(&ds, s, lidar, &cfg, progress)
+                    .with_context(|| format!("lidar odometry of {s}"))?,
+                b.join("lidar_odometry").join(format!("{s}.txt")),
+            )
+        }
+        _ => bail!("give a benchmark and --sequence, or --dir"),
+    };
+    let out = out.map_or(default_out, std::path::Path::to_path_buf);
+    relockit_core::atomic::create_parent(&out)?;
+    relockit_core::pose_io::write_tum(&out, &run.poses)?;
+    let summary = out.with_extension("json");
+    let json = serde_json::json!({
+        "tool": {"name": "relockit", "version": relockit_core::TOOL_VERSION},
+        "config": cfg,
+        "run": run,
+    });
+    relockit_core::atomic::write_bytes(&summary, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    println!(
+        "{}: {} scans ({:.0} points each), {:.1} ms per scan",
+        run.sequence, run.scans, run.points_per_scan, run.ms_per_scan
+    );
+    if let Some(d) = &run.drift {
+        println!(
+            "  drift against the ground truth over {:.0} m: {:.2} % translation, {:.3} deg/100 m rotation ({} segments of {:?} m)",
+            d.trajectory_m, d.translation_percent, d.rotation_deg_per_100m, d.segments, d.lengths_m
+        );
+    }
+    println!(
+        "  trajectory (TUM) in {}, summary in {}",
+        out.display(),
+        summary.display()
+    );
     Ok(())
 }
 
@@ -427,6 +531,25 @@ fn run(cli: &Cli) -> Result<()> {
         )
         .map(|_| ()),
         Command::View { folder, print } => view::view(folder, *print),
+        Command::LidarOdometry {
+            benchmark,
+            sequence,
+            lidar,
+            dir,
+            out,
+            deskew,
+            config,
+            no_progress,
+        } => lidar_odometry(
+            benchmark.as_deref(),
+            sequence.as_deref(),
+            lidar,
+            dir.as_deref(),
+            out.as_deref(),
+            *deskew,
+            config.as_deref(),
+            !no_progress,
+        ),
         Command::Reproduce {
             preset,
             out,
@@ -556,6 +679,7 @@ fn run(cli: &Cli) -> Result<()> {
             all,
             init,
             correspondences_from,
+            odometry,
             out,
             ..
         } => {
@@ -577,6 +701,7 @@ fn run(cli: &Cli) -> Result<()> {
                 &pairs,
                 init.as_deref(),
                 correspondences_from,
+                odometry,
                 out.as_deref(),
             )
         }

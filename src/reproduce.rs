@@ -331,6 +331,7 @@ fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((), String)>
             &[(r.clone(), q.clone())],
             None,
             "aligned",
+            "odometry",
             Some(&root),
         )?;
         if let Some(why) = alignment_problem(&dir) {

@@ -7,7 +7,7 @@ use std::path::Path;
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use relockit_core::dataset::Dataset;
 use relockit_core::pointcloud::read_ply_cloud;
-use relockit_core::pose_io::read_tum;
+use relockit_core::pose_io::{StampedPose, read_tum};
 
 use crate::grid::voxel_downsample;
 use crate::{AlignError, Result};
@@ -26,13 +26,13 @@ pub struct SequenceScans {
 }
 
 /// The pose between two odometry poses: linear in translation, spherical in rotation.
-fn interpolate(a: &Isometry3<f64>, b: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
+pub(crate) fn interpolate(a: &Isometry3<f64>, b: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
     let t = a.translation.vector.lerp(&b.translation.vector, s);
     let r = a.rotation.slerp(&b.rotation, s);
     Isometry3::from_parts(Translation3::from(t), r)
 }
 
-fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
+pub(crate) fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| AlignError::Input(format!("{}: {e}", path.display())))?;
     let mut out = Vec::new();
@@ -60,9 +60,17 @@ fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
     Ok(out)
 }
 
+/// Replaces a sequence's odometry (given at its frames' timestamps) by another at the same times.
+pub type OdometrySource<'a> = &'a dyn Fn(&[StampedPose]) -> Result<Vec<StampedPose>>;
+
 /// Loads every scan of `lidar` in `seq` of a relockit benchmark and places it with the sequence's
-/// odometry.
-pub fn load_scans(ds: &Dataset, seq: &str, lidar: &str) -> Result<SequenceScans> {
+/// odometry (`odometry.txt`, or what `odometry` makes of its frame times).
+pub fn load_scans(
+    ds: &Dataset,
+    seq: &str,
+    lidar: &str,
+    odometry: Option<OdometrySource>,
+) -> Result<SequenceScans> {
     if ds.manifest.sequence(seq).is_none() {
         return Err(AlignError::Input(format!(
             "{}: no sequence {seq:?}",
@@ -81,7 +89,11 @@ pub fn load_scans(ds: &Dataset, seq: &str, lidar: &str) -> Result<SequenceScans>
             ))
         })?;
     let odom_path = ds.layout.odometry(seq);
-    let odom = read_tum(&odom_path)?;
+    let mut odom = read_tum(&odom_path)?;
+    if let Some(o) = odometry {
+        // The same frames (timestamps), other poses (e.g. lidar odometry resampled at them).
+        odom = o(&odom)?;
+    }
     let times = read_timestamps(&ds.layout.lidar_timestamps(seq, lidar))?;
     place_scans(
         seq,
@@ -101,8 +113,23 @@ pub fn load_generic(dir: &Path) -> Result<SequenceScans> {
         || dir.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
     );
-    let extr = dir.join("vehicle_from_lidar.txt");
-    let text = std::fs::read_to_string(&extr)
+    let vehicle_from_lidar = read_extrinsics(&dir.join("vehicle_from_lidar.txt"))?;
+    let odom_path = dir.join("odometry.txt");
+    let odom = read_tum(&odom_path)?;
+    let times = read_timestamps(&dir.join("timestamps.txt"))?;
+    place_scans(
+        &name,
+        &odom_path,
+        &odom,
+        &times,
+        &vehicle_from_lidar,
+        &|k| dir.join("scans").join(format!("{k:06}.ply")),
+    )
+}
+
+/// Reads a `vehicle_from_lidar.txt`: `tx ty tz qx qy qz qw` (`#` comments allowed).
+pub(crate) fn read_extrinsics(extr: &Path) -> Result<Isometry3<f64>> {
+    let text = std::fs::read_to_string(extr)
         .map_err(|e| AlignError::Input(format!("{}: {e}", extr.display())))?;
     let v: Vec<f64> = text
         .split_whitespace()
@@ -123,28 +150,17 @@ pub fn load_generic(dir: &Path) -> Result<SequenceScans> {
             extr.display()
         )));
     }
-    let vehicle_from_lidar = Isometry3::from_parts(
+    Ok(Isometry3::from_parts(
         Translation3::new(v[0], v[1], v[2]),
         nalgebra::UnitQuaternion::from_quaternion(q),
-    );
-    let odom_path = dir.join("odometry.txt");
-    let odom = read_tum(&odom_path)?;
-    let times = read_timestamps(&dir.join("timestamps.txt"))?;
-    place_scans(
-        &name,
-        &odom_path,
-        &odom,
-        &times,
-        &vehicle_from_lidar,
-        &|k| dir.join("scans").join(format!("{k:06}.ply")),
-    )
+    ))
 }
 
 /// Places scans (taken at `times`) with odometry interpolated at their timestamps.
 fn place_scans(
     seq: &str,
     odom_path: &Path,
-    odom: &[relockit_core::pose_io::StampedPose],
+    odom: &[StampedPose],
     times: &[f64],
     vehicle_from_lidar: &Isometry3<f64>,
     scan_path: &dyn Fn(usize) -> std::path::PathBuf,

@@ -12,7 +12,7 @@ type Key = (i64, i64, i64);
 /// A multiply-xor hasher for voxel keys: the std SipHash costs more than the rest of a
 /// nearest-neighbour query (27 cell lookups per query).
 #[derive(Default)]
-struct KeyHasher(u64);
+pub(crate) struct KeyHasher(u64);
 
 impl Hasher for KeyHasher {
     fn finish(&self) -> u64 {

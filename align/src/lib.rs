@@ -14,6 +14,7 @@ pub mod fpfh;
 pub mod grid;
 pub mod icp;
 pub mod normals;
+pub mod odometry;
 pub mod pipeline;
 pub mod ransac;
 pub mod recording;

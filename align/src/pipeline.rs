@@ -46,6 +46,11 @@ pub struct AlignConfig {
     pub correspondences_from: String,
     /// Intra-sequence correspondence pairs of the reference sequence, frame offsets (<= 5).
     pub intra_offsets: Vec<usize>,
+    /// The trajectory the scans are accumulated along: the sequence's `odometry` file, or `lidar`
+    /// odometry (KISS-ICP style, `odometry.rs`) from the 3D lidar `odometry_lidar`.
+    pub odometry: String,
+    pub odometry_lidar: String,
+    pub lidar_odometry: crate::odometry::OdometryConfig,
 }
 
 impl Default for AlignConfig {
@@ -65,6 +70,9 @@ impl Default for AlignConfig {
             correspondences: CorrespondenceConfig::default(),
             correspondences_from: "aligned".into(),
             intra_offsets: vec![2, 5],
+            odometry: "odometry".into(),
+            odometry_lidar: "spinning".into(),
+            lidar_odometry: crate::odometry::OdometryConfig::default(),
         }
     }
 }
@@ -337,8 +345,8 @@ pub fn align_sequences(
 ) -> Result<AlignSummary> {
     let pairs = pairs_between(ds, reference, query)?;
     let lidar = pick_lidar(ds, cfg)?;
-    let rs = load_scans(ds, reference, &lidar)?;
-    let qs = load_scans(ds, query, &lidar)?;
+    let rs = load_along_odometry(ds, reference, &lidar, cfg, say)?;
+    let qs = load_along_odometry(ds, query, &lidar, cfg, say)?;
     let frames: BTreeSet<(usize, usize)> =
         pairs.iter().map(|p| (p.query_frame, p.ref_frame)).collect();
     let mut results: Vec<FrameResult> = Vec::new();
@@ -377,6 +385,45 @@ pub fn align_sequences(
         results.push(FrameResult::new(rf, qf, path, pose, res.as_ref(), reason));
     }
     write_outputs(ds, reference, query, cfg, out, &pairs, &results, recorder)
+}
+
+/// The scans of `seq` placed along the configured odometry.
+fn load_along_odometry(
+    ds: &Dataset,
+    seq: &str,
+    lidar: &str,
+    cfg: &AlignConfig,
+    say: &dyn Fn(&str),
+) -> Result<crate::accumulate::SequenceScans> {
+    match cfg.odometry.as_str() {
+        "odometry" => load_scans(ds, seq, lidar, None),
+        "lidar" => {
+            let run = crate::odometry::run_benchmark(
+                ds,
+                seq,
+                &cfg.odometry_lidar,
+                &cfg.lidar_odometry,
+                false,
+            )?;
+            say(&format!(
+                "{seq}: lidar odometry over {} scans, {:.1} ms per scan{}",
+                run.scans,
+                run.ms_per_scan,
+                run.drift.as_ref().map_or(String::new(), |d| format!(
+                    ", drift {:.2} % ({:.2} deg/100 m)",
+                    d.translation_percent, d.rotation_deg_per_100m
+                ))
+            ));
+            let resample = |frames: &[relockit_core::pose_io::StampedPose]| {
+                let times: Vec<f64> = frames.iter().map(|f| f.timestamp).collect();
+                Ok(crate::odometry::resample(&run, &times))
+            };
+            load_scans(ds, seq, lidar, Some(&resample))
+        }
+        other => Err(AlignError::Input(format!(
+            "odometry {other:?}: use odometry (the sequence's file) or lidar"
+        ))),
+    }
 }
 
 /// The chained guess: the last solution moved by both sequences' odometry.

@@ -18,6 +18,8 @@ pub enum Kernel {
     Huber(f64),
     /// `rho = k^2/2 log(1 + (r/k)^2)`: strongly down-weights outliers.
     Cauchy(f64),
+    /// `rho = (k^2 r^2 / 2) / (k^2 + r^2)`: bounded, as KISS-ICP's point-to-point ICP.
+    GemanMcClure(f64),
 }
 
 impl Kernel {
@@ -34,6 +36,7 @@ impl Kernel {
                 }
             }
             Kernel::Cauchy(k) => 0.5 * k * k * (1.0 + (r / k).powi(2)).ln(),
+            Kernel::GemanMcClure(k) => 0.5 * k * k * r * r / (k * k + r * r),
         }
     }
 
@@ -46,6 +49,10 @@ impl Kernel {
                 if a <= k { 1.0 } else { k / a }
             }
             Kernel::Cauchy(k) => 1.0 / (1.0 + (r / k).powi(2)),
+            Kernel::GemanMcClure(k) => {
+                let k2 = k * k;
+                k2 * k2 / (k2 + r * r).powi(2)
+            }
         }
     }
 }
