@@ -243,10 +243,38 @@ enum Command {
         #[arg(long)]
         no_progress: bool,
     },
+    /// Import real recordings into relockit's generic sequence format (for `align-sequences
+    /// --reference-dir/--query-dir` and `lidar-odometry --dir`).
+    Import {
+        #[command(subcommand)]
+        what: ImportCommand,
+    },
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum ImportCommand {
+    /// An Oxford RobotCar drive as its SDK documents it: 2D laser scans (`lms_front/<t>.bin`),
+    /// visual odometry (`vo/vo.csv`), the SDK's `extrinsics/`, and the Bayer centre stereo images.
+    Robotcar {
+        /// The drive's folder.
+        folder: PathBuf,
+        /// The sequence folder to write (generic format).
+        #[arg(long)]
+        out: PathBuf,
+        /// The 2D laser.
+        #[arg(long, default_value = "lms_front")]
+        lidar: String,
+        /// The SDK's extrinsics folder (default: FOLDER/extrinsics).
+        #[arg(long)]
+        extrinsics: Option<PathBuf>,
+        /// At most this many demosaiced images (default: all; 0: none).
+        #[arg(long)]
+        max_images: Option<usize>,
     },
 }
 
@@ -531,6 +559,34 @@ fn run(cli: &Cli) -> Result<()> {
         )
         .map(|_| ()),
         Command::View { folder, print } => view::view(folder, *print),
+        Command::Import {
+            what:
+                ImportCommand::Robotcar {
+                    folder,
+                    out,
+                    lidar,
+                    extrinsics,
+                    max_images,
+                },
+        } => {
+            let s = relockit_align::robotcar::import(
+                folder,
+                lidar,
+                extrinsics.as_deref(),
+                out,
+                *max_images,
+            )
+            .with_context(|| format!("importing the RobotCar drive {}", folder.display()))?;
+            println!(
+                "{}: {} scans ({} outside the visual odometry's span skipped), {} odometry poses, {} images",
+                s.out.display(),
+                s.scans,
+                s.scans_outside_odometry,
+                s.odometry_poses,
+                s.images
+            );
+            Ok(())
+        }
         Command::LidarOdometry {
             benchmark,
             sequence,

@@ -18,6 +18,7 @@ pub mod odometry;
 pub mod pipeline;
 pub mod ransac;
 pub mod recording;
+pub mod robotcar;
 pub mod synthetic;
 
 /// Errors of the alignment stage; each names the file or the step.
