@@ -19,7 +19,7 @@ use relockit_core::pointcloud::read_ply_cloud;
 use relockit_core::pose_io::{StampedPose, read_tum};
 
 use crate::accumulate::read_timestamps;
-use crate::grid::{KeyHasher, voxel_downsample};
+use crate::grid::KeyHasher;
 use crate::{AlignError, Result};
 
 /// Settings (KISS-ICP's defaults for a 100 m lidar).
@@ -72,6 +72,18 @@ fn key(p: &Vector3<f64>, size: f64) -> Key {
     )
 }
 
+/// Voxel downsampling that keeps the first point of each voxel (as KISS-ICP), not the centroid:
+/// centroids of a sampled plane sit on the voxel grid, and two scans snapped to grids of their own
+/// frames lock ICP onto the grid (it stalls on a street of planar facades).
+pub fn voxel_first(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>> {
+    let mut seen: HashMap<Key, (), BuildHasherDefault<KeyHasher>> = HashMap::default();
+    points
+        .iter()
+        .filter(|p| seen.insert(key(p, size), ()).is_none())
+        .copied()
+        .collect()
+}
+
 /// The local map: points in odometry coordinates hashed by voxel, at most N per voxel.
 pub struct LocalMap {
     voxel: f64,
@@ -96,10 +108,15 @@ impl LocalMap {
         self.cells.values().map(Vec::len).sum()
     }
 
+    /// Adds points; a voxel takes at most `max_per_voxel`, each at least `voxel / sqrt(max)` from
+    /// the ones it holds (so a voxel is not filled by one dense ring).
     pub fn add(&mut self, points: &[Vector3<f64>]) {
+        let min_d2 = self.voxel * self.voxel / self.max_per_voxel.max(1) as f64;
         for p in points {
             let cell = self.cells.entry(key(p, self.voxel)).or_default();
-            if cell.len() < self.max_per_voxel {
+            if cell.len() < self.max_per_voxel
+                && cell.iter().all(|q| (q - p).norm_squared() >= min_d2)
+            {
                 cell.push(*p);
             }
         }
@@ -162,7 +179,7 @@ impl AdaptiveThreshold {
         if motion.translation.vector.norm() < self.min_motion {
             return;
         }
-        let theta = deviation.rotation.angle();
+        let theta = angle(&deviation.rotation);
         let e = 2.0 * self.max_range * (theta / 2.0).sin() + deviation.translation.vector.norm();
         self.sum_sq += e * e;
         self.count += 1;
@@ -176,6 +193,16 @@ impl AdaptiveThreshold {
             (self.sum_sq / self.count as f64).sqrt()
         }
     }
+}
+
+fn renormalized(mut t: Isometry3<f64>) -> Isometry3<f64> {
+    t.rotation.renormalize();
+    t
+}
+
+/// The rotation angle of `q`, robust where `|w|` rounds above 1 (`UnitQuaternion::angle` is `acos`).
+fn angle(q: &UnitQuaternion<f64>) -> f64 {
+    2.0 * q.imag().norm().atan2(q.scalar().abs())
 }
 
 /// `exp(s * log(delta))`: a fraction of a motion.
@@ -289,8 +316,8 @@ impl LidarOdometry {
         } else {
             cropped
         };
-        let frame = voxel_downsample(&points, 0.5 * self.cfg.voxel_m);
-        let source = voxel_downsample(&frame, 1.5 * self.cfg.voxel_m);
+        let frame = voxel_first(&points, 0.5 * self.cfg.voxel_m);
+        let source = voxel_first(&frame, 1.5 * self.cfg.voxel_m);
         let sigma = self.threshold.sigma();
         let mut info = StepInfo {
             iterations: 0,
@@ -301,11 +328,16 @@ impl LidarOdometry {
         let pose = if self.map.is_empty() || source.is_empty() {
             prediction
         } else {
-            let (t, it, n) = self.icp(&source, &prediction, 3.0 * sigma, sigma / 3.0);
+            // KISS-ICP's kernel: weight k / (k + r^2)^2 * k with k = sigma, i.e. Geman-McClure with a
+            // scale of sqrt(sigma) metres.
+            let (t, it, n) = self.icp(&source, &prediction, 3.0 * sigma, sigma.sqrt());
             info.iterations = it;
             info.correspondences = n;
-            // Too few matches (an empty or occluded scan): keep the prediction, do not diverge.
-            if n < 10 { prediction } else { t }
+            // Too few matches (an empty or occluded scan) or a degenerate solve: keep the
+            // prediction, do not diverge.
+            let finite = t.translation.vector.iter().all(|v| v.is_finite())
+                && t.rotation.coords.iter().all(|v| v.is_finite());
+            if n < 10 || !finite { prediction } else { t }
         };
         self.threshold
             .update(&(prediction.inverse() * pose), &(last.inverse() * pose));
@@ -316,6 +348,9 @@ impl LidarOdometry {
         self.map.add(&world);
         self.map
             .remove_far(&pose.translation.vector, self.cfg.max_range_m);
+        // Products of poses drift off the unit quaternion, and the constant-velocity prediction
+        // (three products) compounds that error from scan to scan: renormalise.
+        let pose = renormalized(pose);
         self.poses.push(pose);
         (pose, info)
     }
@@ -356,7 +391,7 @@ impl LidarOdometry {
             if n < 6 {
                 return (t, it + 1, n);
             }
-            let Some(delta) = lm_step(&eq, 0.0) else {
+            let Some(delta) = lm_step(&eq, 0.0).filter(|d| d.iter().all(|v| v.is_finite())) else {
                 return (t, it + 1, n);
             };
             t = apply_left(&delta, &t);
@@ -412,7 +447,7 @@ pub fn drift(estimate: &[Isometry3<f64>], truth: &[Isometry3<f64>], step: usize)
             let est = estimate[i].inverse() * estimate[j];
             let e = gt.inverse() * est;
             t_sum += e.translation.vector.norm() / len;
-            r_sum += e.rotation.angle().to_degrees() / len * 100.0;
+            r_sum += angle(&e.rotation).to_degrees() / len * 100.0;
             count += 1;
         }
     }

@@ -4,7 +4,7 @@ time per scan printed beside relockit's.
 
     python3 -m venv /tmp/kiss && /tmp/kiss/bin/pip install kiss-icp numpy
     relockit lidar-odometry BENCHMARK --sequence SEQ          # writes BENCHMARK/lidar_odometry/SEQ.json
-    /tmp/kiss/bin/python bench/kiss_icp.py BENCHMARK SEQ [--deskew]
+    /tmp/kiss/bin/python bench/kiss_icp_compare.py BENCHMARK SEQ [--deskew]
 
 The scans are relockit's PLY files (`sequences/SEQ/lidar/spinning/NNNNNN.ply`, binary little-endian
 x, y, z, intensity as float, ring as ushort), read with numpy. Both tools run with the same settings
