@@ -77,37 +77,8 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     // The same two sequences in the generic format (scans, timestamps, odometry, extrinsic), as a
     // user's own drives would come: aligned from a rough first guess.
     let ds = Dataset::open(&bench).expect("dataset");
-    let lidar = ds
-        .manifest
-        .lidars
-        .iter()
-        .find(|l| l.name == "pushbroom")
-        .expect("pushbroom");
     for seq in ["r__clear_noon", "r__wet_noon"] {
-        let g = dir.path().join("generic").join(seq);
-        std::fs::create_dir_all(g.join("scans")).expect("mkdir");
-        for e in std::fs::read_dir(ds.layout.lidar_dir(seq, "pushbroom"))
-            .expect("ls")
-            .flatten()
-        {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if name.ends_with(".ply") {
-                std::fs::copy(e.path(), g.join("scans").join(&name)).expect("copy");
-            }
-        }
-        std::fs::copy(
-            ds.layout.lidar_timestamps(seq, "pushbroom"),
-            g.join("timestamps.txt"),
-        )
-        .expect("copy");
-        std::fs::copy(ds.layout.odometry(seq), g.join("odometry.txt")).expect("copy");
-        let t = lidar.vehicle_from_lidar.translation.vector;
-        let q = lidar.vehicle_from_lidar.rotation.coords;
-        std::fs::write(
-            g.join("vehicle_from_lidar.txt"),
-            format!("{} {} {} {} {} {} {}\n", t.x, t.y, t.z, q.x, q.y, q.z, q.w),
-        )
-        .expect("write");
+        common::export_generic(&ds, seq, "pushbroom", &dir.path().join("generic").join(seq));
     }
     let gt_r = ds.poses("r__clear_noon").expect("gt");
     let gt_q = ds.poses("r__wet_noon").expect("gt");

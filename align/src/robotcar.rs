@@ -362,8 +362,9 @@ pub fn import(
 }
 
 /// Writes a drive in the generic format (2D scans with z = 0 in the lidar frame; images
-/// optional) as a RobotCar folder, with the given extrinsics: the reverse of [`import`], for tests.
-/// `t0_us` is the UNIX time of the first scan.
+/// optional, `(seconds, image)`) as a RobotCar folder: the reverse of [`import`], for tests.
+/// `vehicle_from_lms` must be the drive's `vehicle_from_lidar`; `vehicle_from_stereo` places the
+/// camera whose motion the VO reports. `t0_us` is the UNIX time of second 0.
 pub fn export(
     generic: &Path,
     vehicle_from_lms: &Isometry3<f64>,
@@ -391,8 +392,9 @@ pub fn export(
     }
     atomic::write_bytes(&out.join("lms_front.timestamps"), list.as_bytes())?;
     let mut csv = String::from("source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw\n");
+    // VO is the stereo camera's motion: odom_from_stereo = odom_from_vehicle * vehicle_from_stereo.
     for w in odom.windows(2) {
-        let rel = w[0].pose.inverse() * w[1].pose;
+        let rel = (w[0].pose * vehicle_from_stereo).inverse() * (w[1].pose * vehicle_from_stereo);
         let v = xyzrpy_from_se3(&rel);
         csv.push_str(&format!(
             "{},{},{:.9},{:.9},{:.9},{:.12},{:.12},{:.12}\n",

@@ -188,3 +188,37 @@ pub fn scene_raycaster(ds: &relockit_core::dataset::Dataset) -> relockit_gen::ra
         .collect();
     relockit_gen::raycast::Raycaster::new(meshes.iter()).expect("bvh")
 }
+
+/// Writes sequence `seq` of a benchmark in the generic format (`scans/`, `timestamps.txt`,
+/// `odometry.txt`, `vehicle_from_lidar.txt`) from its lidar `lidar`, as a user's own drive.
+pub fn export_generic(ds: &relockit_core::dataset::Dataset, seq: &str, lidar: &str, g: &Path) {
+    let info = ds
+        .manifest
+        .lidars
+        .iter()
+        .find(|l| l.name == lidar)
+        .expect("lidar");
+    std::fs::create_dir_all(g.join("scans")).expect("mkdir");
+    for e in std::fs::read_dir(ds.layout.lidar_dir(seq, lidar))
+        .expect("ls")
+        .flatten()
+    {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.ends_with(".ply") {
+            std::fs::copy(e.path(), g.join("scans").join(&name)).expect("copy");
+        }
+    }
+    std::fs::copy(
+        ds.layout.lidar_timestamps(seq, lidar),
+        g.join("timestamps.txt"),
+    )
+    .expect("copy");
+    std::fs::copy(ds.layout.odometry(seq), g.join("odometry.txt")).expect("copy");
+    let t = info.vehicle_from_lidar.translation.vector;
+    let q = info.vehicle_from_lidar.rotation.coords;
+    std::fs::write(
+        g.join("vehicle_from_lidar.txt"),
+        format!("{} {} {} {} {} {} {}\n", t.x, t.y, t.z, q.x, q.y, q.z, q.w),
+    )
+    .expect("write");
+}
