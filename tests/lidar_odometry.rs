@@ -17,7 +17,7 @@ weathers = ["clear_noon"]
 
 [town]
 blocks = [3, 2]
-block_size_m = [50.0, 44.0]
+block_size_m = [50.0, 50.0]
 
 [render]
 width = 32
