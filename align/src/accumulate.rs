@@ -132,8 +132,9 @@ pub(crate) fn read_extrinsics(extr: &Path) -> Result<Isometry3<f64>> {
     let text = std::fs::read_to_string(extr)
         .map_err(|e| AlignError::Input(format!("{}: {e}", extr.display())))?;
     let v: Vec<f64> = text
-        .split_whitespace()
-        .filter(|w| !w.starts_with('#'))
+        .lines()
+        .filter(|l| !l.trim_start().starts_with('#'))
+        .flat_map(str::split_whitespace)
         .map(str::parse)
         .collect::<std::result::Result<_, _>>()
         .map_err(|e| AlignError::Input(format!("{}: {e}", extr.display())))?;
