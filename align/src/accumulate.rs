@@ -60,6 +60,30 @@ pub(crate) fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
     Ok(out)
 }
 
+/// Checks that `seq` is a sequence of the benchmark and returns the rig's lidar `lidar`.
+pub fn sequence_lidar<'a>(
+    ds: &'a Dataset,
+    seq: &str,
+    lidar: &str,
+) -> Result<&'a relockit_core::dataset::LidarInfo> {
+    if ds.manifest.sequence(seq).is_none() {
+        return Err(AlignError::Input(format!(
+            "{}: no sequence {seq:?}",
+            ds.layout.manifest().display()
+        )));
+    }
+    ds.manifest
+        .lidars
+        .iter()
+        .find(|l| l.name == lidar)
+        .ok_or_else(|| {
+            AlignError::Input(format!(
+                "{}: no lidar {lidar:?} in the rig",
+                ds.layout.manifest().display()
+            ))
+        })
+}
+
 /// Replaces a sequence's odometry (given at its frames' timestamps) by another at the same times.
 pub type OdometrySource<'a> = &'a dyn Fn(&[StampedPose]) -> Result<Vec<StampedPose>>;
 
@@ -71,23 +95,7 @@ pub fn load_scans(
     lidar: &str,
     odometry: Option<OdometrySource>,
 ) -> Result<SequenceScans> {
-    if ds.manifest.sequence(seq).is_none() {
-        return Err(AlignError::Input(format!(
-            "{}: no sequence {seq:?}",
-            ds.layout.manifest().display()
-        )));
-    }
-    let lidar_info = ds
-        .manifest
-        .lidars
-        .iter()
-        .find(|l| l.name == lidar)
-        .ok_or_else(|| {
-            AlignError::Input(format!(
-                "{}: no lidar {lidar:?} in the rig",
-                ds.layout.manifest().display()
-            ))
-        })?;
+    let lidar_info = sequence_lidar(ds, seq, lidar)?;
     let odom_path = ds.layout.odometry(seq);
     let mut odom = read_tum(&odom_path)?;
     if let Some(o) = odometry {

@@ -537,27 +537,11 @@ pub fn run_benchmark(
     cfg: &OdometryConfig,
     progress: bool,
 ) -> Result<OdometryRun> {
-    let info = ds
-        .manifest
-        .lidars
-        .iter()
-        .find(|l| l.name == lidar)
-        .ok_or_else(|| {
-            AlignError::Input(format!(
-                "{}: no lidar {lidar:?} in the rig",
-                ds.layout.manifest().display()
-            ))
-        })?;
+    let info = crate::accumulate::sequence_lidar(ds, seq, lidar)?;
     if info.kind != "spinning" {
         return Err(AlignError::Input(format!(
             "lidar {lidar:?} is a {} scanner: lidar odometry needs 3D scans (a spinning lidar)",
             info.kind
-        )));
-    }
-    if ds.manifest.sequence(seq).is_none() {
-        return Err(AlignError::Input(format!(
-            "{}: no sequence {seq:?}",
-            ds.layout.manifest().display()
         )));
     }
     let times = read_timestamps(&ds.layout.lidar_timestamps(seq, lidar))?;
