@@ -74,6 +74,53 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     assert!(files > 0 && index.contains(",intra,") && index.contains(",inter,"));
     common::rrd_verify(&adir.join("recording.rrd"));
 
+    // The same pair accumulated along lidar odometry (from the 3D scans) instead of the drifting
+    // odometry file: within the same bounds (on the smoke scene it is more accurate: median
+    // 0.03 m against 0.17 m, README).
+    let lout = dir.path().join("alignment-lidar");
+    let out = align(
+        &bench,
+        &[
+            "--reference",
+            "r__clear_noon",
+            "--query",
+            "r__wet_noon",
+            "--odometry",
+            "lidar",
+            "--out",
+            lout.to_str().expect("utf-8 path"),
+        ],
+    );
+    common::assert_ok(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("lidar odometry over"), "{stderr}");
+    let lerr: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(lout.join("r__clear_noon__r__wet_noon/errors.json"))
+            .expect("errors.json"),
+    )
+    .expect("json");
+    let l_med = lerr["translation_m"]["median"].as_f64().expect("median");
+    let l_max = lerr["translation_m"]["max"].as_f64().expect("max");
+    assert!(
+        lerr["aligned"] == errors["aligned"] && l_med < 0.3 && l_max < 0.6,
+        "alignment along lidar odometry: {lerr}"
+    );
+    let bad = align(
+        &bench,
+        &[
+            "--reference",
+            "r__clear_noon",
+            "--query",
+            "r__wet_noon",
+            "--odometry",
+            "gps",
+        ],
+    );
+    assert!(
+        !bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--odometry"),
+        "an unknown odometry source is refused"
+    );
+
     // The same two sequences in the generic format (scans, timestamps, odometry, extrinsic), as a
     // user's own drives would come: aligned from a rough first guess.
     let ds = Dataset::open(&bench).expect("dataset");
