@@ -824,7 +824,9 @@ fn write_report(
         let _ = writeln!(
             md,
             "| {name} | {:.0} | {} | {} |",
-            s.seconds, s.runs, s.note
+            s.seconds,
+            s.runs,
+            s.note.replace('|', "\\|")
         );
     }
     let _ = writeln!(
