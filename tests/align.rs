@@ -132,13 +132,7 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     let gt_r = ds.poses("r__clear_noon").expect("gt");
     let gt_q = ds.poses("r__wet_noon").expect("gt");
     let t0 = gt_r[0].pose.inverse() * gt_q[0].pose;
-    let init = format!(
-        "{} {} {} {}",
-        t0.translation.x + 0.3,
-        t0.translation.y - 0.2,
-        t0.translation.z,
-        t0.rotation.euler_angles().2.to_degrees() + 2.0
-    );
+    let init = common::rough_init(&t0);
     let gout = dir.path().join("generic_out");
     let out = common::relockit()
         .arg("align-sequences")

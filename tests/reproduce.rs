@@ -11,17 +11,23 @@ use std::time::{Duration, Instant};
 
 use common::{assert_ok, relockit};
 
+/// `relockit reproduce smoke` into `out`, 20 training steps per model.
+fn reproduce(out: &Path) -> std::process::Command {
+    let mut c = relockit();
+    c.args([
+        "reproduce",
+        "smoke",
+        "--steps",
+        "20",
+        "--no-progress",
+        "--out",
+    ])
+    .arg(out);
+    c
+}
+
 fn start(out: &Path, log: &Path) -> Child {
-    relockit()
-        .args([
-            "reproduce",
-            "smoke",
-            "--steps",
-            "20",
-            "--no-progress",
-            "--out",
-        ])
-        .arg(out)
+    reproduce(out)
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(log).expect("log file"))
         .spawn()
@@ -29,18 +35,7 @@ fn start(out: &Path, log: &Path) -> Child {
 }
 
 fn run(out: &Path) -> std::process::Output {
-    relockit()
-        .args([
-            "reproduce",
-            "smoke",
-            "--steps",
-            "20",
-            "--no-progress",
-            "--out",
-        ])
-        .arg(out)
-        .output()
-        .expect("run relockit reproduce")
+    reproduce(out).output().expect("run relockit reproduce")
 }
 
 fn json(path: &Path) -> serde_json::Value {

@@ -197,13 +197,7 @@ fn robotcar_layout_round_trips_and_bad_files_are_named() {
     let gt_r = ds.poses("r__clear_noon").expect("gt");
     let gt_q = ds.poses("r__wet_noon").expect("gt");
     let t0 = (gt_r[0].pose * vfs).inverse() * (gt_q[0].pose * vfs);
-    let init = format!(
-        "{} {} {} {}",
-        t0.translation.x + 0.3,
-        t0.translation.y - 0.2,
-        t0.translation.z,
-        t0.rotation.euler_angles().2.to_degrees() + 2.0
-    );
+    let init = common::rough_init(&t0);
     let aout = dir.path().join("imported-alignment");
     let o = common::relockit()
         .arg("align-sequences")

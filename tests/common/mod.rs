@@ -222,3 +222,14 @@ pub fn export_generic(ds: &relockit_core::dataset::Dataset, seq: &str, lidar: &s
     )
     .expect("write");
 }
+
+/// The `--init "tx ty tz yaw_deg"` of a rough first guess: `truth` moved by (0.3, -0.2) m and 2 deg.
+pub fn rough_init(truth: &nalgebra::Isometry3<f64>) -> String {
+    format!(
+        "{} {} {} {}",
+        truth.translation.x + 0.3,
+        truth.translation.y - 0.2,
+        truth.translation.z,
+        truth.rotation.euler_angles().2.to_degrees() + 2.0
+    )
+}
