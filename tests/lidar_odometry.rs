@@ -70,11 +70,7 @@ fn lidar_odometry_drift_stays_bounded_on_a_generated_drive() {
     common::assert_ok(&common::generate(&scene, &bench, &["--max-images", "0"]));
     let ds = Dataset::open(&bench).expect("dataset");
     let seq = ds.manifest.sequences[0].name.clone();
-    let lidar = ds
-        .manifest
-        .lidars
-        .iter()
-        .find(|l| l.name == "spinning")
+    let lidar = relockit_align::accumulate::sequence_lidar(&ds, &seq, "spinning")
         .expect("spinning lidar")
         .vehicle_from_lidar;
     let truth: Vec<Isometry3<f64>> = read_tum(&ds.layout.lidar_gt_poses(&seq, "spinning"))

@@ -75,11 +75,7 @@ fn robotcar_layout_round_trips_and_bad_files_are_named() {
     let bench = dir.path().join("bench");
     common::assert_ok(&common::generate(&scene, &bench, &[]));
     let ds = Dataset::open(&bench).expect("dataset");
-    let vfl = ds
-        .manifest
-        .lidars
-        .iter()
-        .find(|l| l.name == "pushbroom")
+    let vfl = relockit_align::accumulate::sequence_lidar(&ds, "r__clear_noon", "pushbroom")
         .expect("pushbroom")
         .vehicle_from_lidar;
     // A stereo camera 1.7 m forward, 1.2 m up, pitched 2 degrees: the VO reports its motion.

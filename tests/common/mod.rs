@@ -192,12 +192,7 @@ pub fn scene_raycaster(ds: &relockit_core::dataset::Dataset) -> relockit_gen::ra
 /// Writes sequence `seq` of a benchmark in the generic format (`scans/`, `timestamps.txt`,
 /// `odometry.txt`, `vehicle_from_lidar.txt`) from its lidar `lidar`, as a user's own drive.
 pub fn export_generic(ds: &relockit_core::dataset::Dataset, seq: &str, lidar: &str, g: &Path) {
-    let info = ds
-        .manifest
-        .lidars
-        .iter()
-        .find(|l| l.name == lidar)
-        .expect("lidar");
+    let info = relockit_align::accumulate::sequence_lidar(ds, seq, lidar).expect("lidar");
     std::fs::create_dir_all(g.join("scans")).expect("mkdir");
     for e in std::fs::read_dir(ds.layout.lidar_dir(seq, lidar))
         .expect("ls")
