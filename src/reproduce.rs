@@ -397,8 +397,10 @@ fn fingerprint(path: &Path) -> Result<String> {
 
 /// The pyramid depths tried on the validation split (`TrackConfig::max_levels`).
 const LEVEL_CANDIDATES: [usize; 4] = [1, 2, 3, 4];
-/// About this many validation pairs are used to choose them.
-const TUNE_PAIRS: usize = 400;
+/// About this many validation pairs are used to choose them: enough to separate depths whose AUC
+/// differs by a few hundredths, and 12 evaluations of them (3 methods x 4 depths) stay well under
+/// the cost of the test evaluation.
+const TUNE_PAIRS: usize = 200;
 
 /// A method of the evaluation: its name, its spec without levels, and what its results depend on.
 struct MethodSpec {
