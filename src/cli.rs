@@ -203,11 +203,10 @@ pub enum Command {
         /// Training steps of each model (default: the preset's).
         #[arg(long)]
         steps: Option<usize>,
-        /// About this many spread validation pairs choose each method's pyramid depth: 200 separate
-        /// depths whose AUC differs by a few hundredths, and their 12 evaluations (3 methods x 4
-        /// depths) stay well under the cost of the test evaluation.
-        #[arg(long, default_value_t = 200)]
-        tune_pairs: usize,
+        /// About this many spread validation pairs choose each model's checkpoint (every saved
+        /// checkpoint tracks them; the highest validation AUC is evaluated on the test split).
+        #[arg(long, alias = "tune-pairs", default_value_t = 200)]
+        select_pairs: usize,
         /// Training and feature device: cpu, or cuda in a build with `--features cuda`.
         #[arg(long, default_value = "cpu")]
         device: String,

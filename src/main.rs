@@ -120,7 +120,7 @@ fn run(cli: &Cli) -> Result<()> {
             preset,
             out,
             steps,
-            tune_pairs,
+            select_pairs,
             device,
             no_progress,
         } => reproduce::reproduce(&reproduce::Options {
@@ -129,7 +129,7 @@ fn run(cli: &Cli) -> Result<()> {
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("runs").join(preset)),
             steps: *steps,
-            tune_pairs: (*tune_pairs).max(1),
+            select_pairs: (*select_pairs).max(1),
             device: device.clone(),
             progress: !no_progress,
         }),

@@ -53,31 +53,31 @@ fn split_levels(spec: &str) -> Result<(&str, Option<usize>)> {
     }
 }
 
-/// Parses `gray`, `indirect`, `features:<checkpoint>` (each optionally `@L`: at most L pyramid
+/// Parses `gray`, `indirect`, `identity`, `features:<checkpoint>` (each optionally `@L`: at most L pyramid
 /// levels) into methods (networks are loaded here, once).
 pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
     let mut out = Vec::new();
     for spec in specs {
         let (s, max_levels) = split_levels(spec)?;
-        if s == "gray" {
+        if s == "gray" || s == "indirect" || s == "identity" {
             out.push(Method {
-                name: "gray".into(),
-                kind: MethodKind::Gray,
+                name: s.into(),
+                kind: match s {
+                    "gray" => MethodKind::Gray,
+                    "indirect" => MethodKind::Indirect,
+                    _ => MethodKind::Identity,
+                },
                 model: None,
                 max_levels,
-            });
-        } else if s == "indirect" {
-            out.push(Method {
-                name: "indirect".into(),
-                kind: MethodKind::Indirect,
-                model: None,
-                max_levels,
+                feature_scale: None,
             });
         } else if let Some(ck) = s.strip_prefix("features:") {
             let ck = PathBuf::from(ck);
             let dev = relockit_train::device(device)?;
             let net = relockit_train::inference::FeatureNet::load(&ck, &dev)
                 .with_context(|| format!("loading the checkpoint of --method {spec}"))?;
+            let stats = relockit_train::feature_stats::read(&ck)
+                .with_context(|| format!("the feature statistics of --method {spec}"))?;
             let f = move |rgb: &image::RgbImage| -> relockit_track::Result<Vec<Planes>> {
                 let levels = net
                     .pyramid(rgb)
@@ -95,10 +95,11 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
                     &ck.join("model.bpk"),
                 )?),
                 max_levels,
+                feature_scale: stats.map(|s| s.scale),
             });
         } else {
             bail!(
-                "--method {spec:?}: use gray, indirect or features:<checkpoint folder>, optionally with @L (at most L pyramid levels)"
+                "--method {spec:?}: use gray, indirect, identity (no tracking) or features:<checkpoint folder>, optionally with @L (at most L pyramid levels)"
             );
         }
     }

@@ -137,6 +137,38 @@ fn evaluation_scores_every_pair_and_resumes() {
         "{err}"
     );
 
+    // The statistics of the report: identity (no tracking) ends where it started, distance bins
+    // hold every pair, every two methods are compared with a bootstrap interval.
+    let e3 = dir.path().join("e3");
+    common::assert_ok(&evaluate(
+        &bench,
+        &e3,
+        &["--method", "gray", "--method", "identity"],
+    ));
+    let (rows, _) =
+        relockit_core::outputs::evaluation::read_results(&e3, "identity").expect("rows");
+    assert_eq!(rows.len(), n);
+    for r in &rows {
+        assert!(r.converged && r.start_distance_m > 0.0, "{r:?}");
+        assert!(
+            (r.translation_error_m - r.start_distance_m).abs() < 1e-9,
+            "{r:?}"
+        );
+    }
+    let s = relockit_core::outputs::evaluation::read_summary(&e3).expect("summary");
+    assert_eq!(s.comparisons.len(), 1);
+    let c = &s.comparisons[0];
+    assert_eq!((c.a.as_str(), c.b.as_str()), ("gray", "identity"));
+    assert!(c.low <= c.difference && c.difference <= c.high, "{c:?}");
+    let in_bins: usize = s.by_distance["identity"].values().map(|b| b.pairs).sum();
+    assert_eq!(in_bins, n);
+    assert_eq!(s.start_distance.bins.values().sum::<usize>(), n);
+    let md = std::fs::read_to_string(e3.join("summary.md")).expect("md");
+    assert!(
+        md.contains("AUC differences") && md.contains("| gray | identity |"),
+        "{md}"
+    );
+
     // A checkpoint that does not load.
     let o = evaluate(
         &bench,

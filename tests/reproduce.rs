@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use common::{assert_ok, relockit};
 
-/// `relockit reproduce smoke` into `out`, 20 training steps per model, 40 tuning pairs.
+/// `relockit reproduce smoke` into `out`, 20 training steps per model, 40 selection pairs.
 fn reproduce(out: &Path) -> std::process::Command {
     let mut c = relockit();
     c.args([
@@ -19,9 +19,9 @@ fn reproduce(out: &Path) -> std::process::Command {
         "smoke",
         "--steps",
         "20",
-        // Fewer validation pairs for the pyramid-depth choice than the preset's 200: the test
-        // checks the stage, not the choice.
-        "--tune-pairs",
+        // Fewer validation pairs for the checkpoint choice than the preset's 200: the test checks
+        // the stage, not the choice.
+        "--select-pairs",
         "40",
         "--no-progress",
         "--out",
@@ -80,8 +80,54 @@ fn check_report(out: &Path) {
     methods.sort();
     assert_eq!(
         methods,
-        ["features-contrastive", "features-gn", "gray", "indirect"]
+        [
+            "features-contrastive",
+            "features-gn",
+            "gray",
+            "identity",
+            "indirect"
+        ]
     );
+    let test_dir = out.join("benchmark/evaluation/test");
+    let rows_of = |m: &str| {
+        relockit_core::outputs::evaluation::read_results(&test_dir, m)
+            .expect("results")
+            .0
+    };
+    // Every direct method of the evaluation tracked the same reference points, pair by pair.
+    let gray = rows_of("gray");
+    for m in ["features-gn", "features-contrastive"] {
+        let rows = rows_of(m);
+        assert_eq!(rows.len(), gray.len());
+        for (a, b) in gray.iter().zip(&rows) {
+            assert_eq!(a.index, b.index);
+            if a.iterations > 0 && b.iterations > 0 {
+                assert!(!a.point_set.is_empty(), "{a:?}");
+                assert_eq!(
+                    a.point_set, b.point_set,
+                    "pair {}: {m} tracked other points",
+                    a.index
+                );
+            }
+        }
+    }
+    // The identity row's error is its start distance.
+    for r in rows_of("identity") {
+        assert!(
+            (r.translation_error_m - r.start_distance_m).abs() < 1e-9,
+            "{r:?}"
+        );
+    }
+    // Every statistic of the report: distance bins, comparisons, start distances.
+    let t = &r["tracking"];
+    let bins = t["by_distance"]["gray"].as_object().expect("distance bins");
+    let in_bins: u64 = bins
+        .values()
+        .map(|s| s["pairs"].as_u64().expect("pairs"))
+        .sum();
+    assert_eq!(in_bins, pairs as u64, "distance bins cover all pairs");
+    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 10);
+    assert!(t["start_distance"]["median"].as_f64().expect("median") > 0.0);
     for (m, by) in scores {
         let all = &by["all"];
         assert_eq!(
@@ -122,13 +168,16 @@ fn check_report(out: &Path) {
         assert!(bad.is_empty(), "{bad:?}");
         assert_eq!(rows.len(), pairs, "{}", results.display());
     }
-    let chosen = r["tracker_levels"]["chosen"]
+    let chosen = r["checkpoint_selection"]["chosen"]
         .as_object()
-        .expect("chosen levels");
-    assert_eq!(chosen.len(), 3, "gray and both models: {chosen:?}");
-    for (m, l) in chosen {
-        let l = l.as_u64().expect("levels");
-        assert!((1..=4).contains(&l), "{m}: {l} levels");
+        .expect("chosen checkpoints");
+    assert_eq!(chosen.len(), 2, "both models: {chosen:?}");
+    for (m, step) in chosen {
+        assert_eq!(
+            step.as_u64(),
+            Some(20),
+            "{m}: the only checkpoint of 20 steps"
+        );
     }
     let align = r["alignment"].as_array().expect("alignment rows");
     assert_eq!(align.len(), 6, "3 routes x 2 query weathers");
@@ -156,6 +205,10 @@ fn check_report(out: &Path) {
         "Alignment accuracy",
         "| train-gn |",
         "chosen on the validation split",
+        "By start distance",
+        "AUC differences",
+        "Start distances",
+        "| identity | all |",
     ] {
         assert!(md.contains(needle), "report README lacks {needle:?}:\n{md}");
     }

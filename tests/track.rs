@@ -11,7 +11,7 @@ use std::sync::OnceLock;
 use nalgebra::{Isometry3, Vector3};
 use relockit_core::dataset::Dataset;
 use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
-use relockit_track::direct::{Mode, Pyramid, Reference, TrackConfig, track};
+use relockit_track::direct::{Mode, Pyramid, Reference, Thresholds, TrackConfig, track};
 use relockit_track::planes::Planes;
 
 /// A tiny single-weather benchmark at 40 frames per second (small motions between frames).
@@ -46,9 +46,10 @@ fn pair(cfg: &TrackConfig, frames: (usize, usize)) -> Pair {
     let rgb = ds.rgb(seq, "front", frames.0).expect("rgb");
     let depth = ds.depth(seq, "front", frames.0).expect("depth");
     let query_rgb = ds.rgb(seq, "front", frames.1).expect("rgb");
-    let refp = Pyramid::gray(&rgb, &cam.intrinsics, cfg.gray_levels).expect("pyramid");
+    let levels = cfg.levels_for(cam.intrinsics.width, cam.intrinsics.height);
+    let refp = Pyramid::gray(&rgb, &cam.intrinsics, levels).expect("pyramid");
     let reference = Reference::new(refp, &depth, &cfg.points).expect("reference");
-    let query = Pyramid::gray(&query_rgb, &cam.intrinsics, cfg.gray_levels).expect("pyramid");
+    let query = Pyramid::gray(&query_rgb, &cam.intrinsics, levels).expect("pyramid");
     Pair {
         reference,
         query,
@@ -137,13 +138,20 @@ fn three_channel_features(rgb: &image::RgbImage, levels: usize) -> Vec<Planes> {
 
 #[test]
 fn features_with_several_channels_recover_a_known_motion() {
-    // The feature thresholds in these channels' units: gray's, for a residual norm over 3 channels.
-    let gray = TrackConfig::default();
-    let cfg = TrackConfig {
-        huber_features: gray.huber_gray * 3f64.sqrt(),
-        cutoff_features: gray.cutoff_gray * 3f64.sqrt(),
-        ..gray
-    };
+    // The feature thresholds in these channels' units: gray's, for a residual norm over 3 channels
+    // (the scale a model's feature statistics would give: sqrt(3) times gray's spread).
+    let cfg = TrackConfig::default();
+    let features = Mode::Features(
+        cfg.feature_thresholds(Some(3f64.sqrt()))
+            .expect("scaled thresholds"),
+    );
+    assert_eq!(
+        features,
+        Mode::Features(Thresholds {
+            huber: cfg.huber_gray * 3f64.sqrt(),
+            cutoff: cfg.cutoff_gray * 3f64.sqrt()
+        })
+    );
     let p = pair(&cfg, (0, 2));
     let ds = Dataset::open(fixture()).expect("open");
     let cam = ds.manifest.rig().camera("front").expect("front").intrinsics;
@@ -158,7 +166,7 @@ fn features_with_several_channels_recover_a_known_motion() {
     let r = track(
         &reference,
         &feats(&p.query_rgb),
-        Mode::Features,
+        features,
         &Isometry3::identity(),
         &cfg,
     );
@@ -185,7 +193,7 @@ fn features_with_several_channels_recover_a_known_motion() {
     let r2 = track(
         &reference,
         &shifted(&p.query_rgb),
-        Mode::Features,
+        features,
         &Isometry3::identity(),
         &cfg,
     );
@@ -201,7 +209,7 @@ fn features_with_several_channels_recover_a_known_motion() {
     let r3 = track(
         &shared,
         &feats(&p.query_rgb),
-        Mode::Features,
+        features,
         &Isometry3::identity(),
         &cfg,
     );

@@ -117,8 +117,12 @@ pub struct CameraMountConfig {
 pub struct MotionConfig {
     /// Speed range, m/s; each sequence draws one.
     pub speed_mps: [f64; 2],
-    /// Lateral offset range from the lane centre, metres; each sequence draws one.
+    /// Lateral offset range from the lane centre, metres. With `lateral_period_m > 0` every drive
+    /// sweeps the whole range along the route (a sinusoid of that period with its own phase), so
+    /// that two drives of a route are sometimes close and sometimes far apart; with 0 each drive
+    /// keeps one offset drawn from the range.
     pub lateral_offset_m: [f64; 2],
+    pub lateral_period_m: f64,
     /// Lane centre, right of the street centre line, metres.
     pub lane_offset_m: f64,
     /// Amplitude of the slow lane wander, metres.
@@ -257,6 +261,7 @@ impl Default for MotionConfig {
         MotionConfig {
             speed_mps: [6.0, 10.0],
             lateral_offset_m: [-0.7, 0.7],
+            lateral_period_m: 40.0,
             lane_offset_m: 2.2,
             wander_m: 0.15,
             roll_pitch_jitter_deg: 0.6,
@@ -356,6 +361,14 @@ impl SceneConfig {
             if !range_ok(v) {
                 return bad(format!("{name} = {v:?} must be [min, max] with min <= max"));
             }
+        }
+        if !(m.lateral_period_m == 0.0 || m.lateral_period_m >= 1.0)
+            || !m.lateral_period_m.is_finite()
+        {
+            return bad(format!(
+                "motion.lateral_period_m = {} must be 0 (a constant offset per drive) or at least 1 m",
+                m.lateral_period_m
+            ));
         }
         if t.building_height_m[0] <= 0.0
             || t.building_width_m[0] < 2.0
@@ -607,7 +620,12 @@ pub fn load_scene(path: &Path) -> Result<LoadedScene> {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct PairsConfig {
-    /// The weather of the reference sequences (default: the first weather).
+    /// Pair every ordered combination of two different weathers on a route (the paper's protocol:
+    /// tracking "only across sequences with a different weather condition"). Off: only
+    /// `reference_weather` -> every other weather.
+    pub all_weather_pairs: bool,
+    /// The weather of the reference sequences when `all_weather_pairs` is off (default: the first
+    /// weather).
     pub reference_weather: String,
     /// Use every n-th query frame.
     pub query_every: usize,
@@ -625,6 +643,7 @@ pub struct PairsConfig {
 impl Default for PairsConfig {
     fn default() -> Self {
         PairsConfig {
+            all_weather_pairs: true,
             reference_weather: String::new(),
             query_every: 1,
             cross_camera: false,

@@ -1,6 +1,7 @@
-//! The benchmark's task, as in GN-Net: every query frame of a sequence recorded in another weather
-//! is paired with the nearest frame (along the route) of the reference sequence of the same route,
-//! same camera by default, with the ground-truth `refcam_from_querycam`.
+//! The benchmark's task, as in GN-Net: for every ordered pair of sequences of one route recorded in
+//! different weathers (or, with `all_weather_pairs = false`, the reference weather's sequence and
+//! each other one), every query frame is paired with the nearest frame (vehicle positions) of the
+//! reference sequence, same camera by default, with the ground-truth `refcam_from_querycam`.
 
 use std::collections::BTreeMap;
 
@@ -22,13 +23,11 @@ pub fn build_pairs(
     for reference in plan
         .sequences
         .iter()
-        .filter(|s| s.info.weather == reference_weather)
+        .filter(|s| cfg.all_weather_pairs || s.info.weather == reference_weather)
     {
-        for query in plan
-            .sequences
-            .iter()
-            .filter(|s| s.info.route == reference.info.route && s.info.weather != reference_weather)
-        {
+        for query in plan.sequences.iter().filter(|s| {
+            s.info.route == reference.info.route && s.info.weather != reference.info.weather
+        }) {
             for qf in (0..query.poses.len()).step_by(step) {
                 let q = &query.poses[qf];
                 let rf = (0..reference.poses.len())
@@ -113,5 +112,65 @@ pub fn stats(pairs: &[Pair], file: &str, withheld: bool) -> PairStats {
         median_distance_m,
         mean_rotation_deg,
         median_rotation_deg,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeSet;
+
+    use super::*;
+
+    /// The smoke scene's pairs: with `all_weather_pairs`, every ordered pair of different weathers
+    /// on each route (3 weathers: 6), each query frame once per combination, every pair across
+    /// weathers and within `max_distance_m`; without, only reference weather -> the others (2).
+    #[test]
+    fn every_ordered_weather_pair_of_a_route_is_paired() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/smoke.toml");
+        let scene = crate::config::load_scene(&path).expect("smoke scene");
+        let plan = crate::plan::build_plan(&scene, &[]).expect("plan");
+        let weather = |seq: &str| {
+            plan.sequences
+                .iter()
+                .find(|s| s.info.name == seq)
+                .map(|s| s.info.weather.clone())
+                .expect("sequence")
+        };
+        let reference = scene.config.reference_weather().to_string();
+        for all in [true, false] {
+            let cfg = PairsConfig {
+                all_weather_pairs: all,
+                ..PairsConfig::default()
+            };
+            let by_split = build_pairs(&plan, &cfg, &reference);
+            assert_eq!(by_split.len(), 3, "{:?}", by_split.keys());
+            for pairs in by_split.values() {
+                let combos: BTreeSet<(&str, &str)> = pairs
+                    .iter()
+                    .map(|p| (p.ref_sequence.as_str(), p.query_sequence.as_str()))
+                    .collect();
+                assert_eq!(combos.len(), if all { 6 } else { 2 }, "{combos:?}");
+                for (r, q) in &combos {
+                    assert_ne!(weather(r), weather(q));
+                    if !all {
+                        assert_eq!(weather(r), reference);
+                    }
+                    // Each query image at most once per combination.
+                    let frames: Vec<(usize, &str)> = pairs
+                        .iter()
+                        .filter(|p| {
+                            (p.ref_sequence.as_str(), p.query_sequence.as_str()) == (*r, *q)
+                        })
+                        .map(|p| (p.query_frame, p.query_camera.as_str()))
+                        .collect();
+                    let unique: BTreeSet<&(usize, &str)> = frames.iter().collect();
+                    assert_eq!(unique.len(), frames.len());
+                }
+                for p in pairs {
+                    let t = p.refcam_from_querycam.expect("truth");
+                    assert!(t.translation.vector.norm() <= cfg.max_distance_m + 2.0);
+                }
+            }
+        }
     }
 }

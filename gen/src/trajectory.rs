@@ -172,7 +172,10 @@ impl RoutePath {
 #[derive(Clone, Debug)]
 pub struct Drive {
     pub speed: f64,
+    /// The constant lateral offset (`motion.lateral_period_m = 0`).
     pub lateral: f64,
+    /// The phase of the lateral sweep (`motion.lateral_period_m > 0`).
+    pub lateral_phase: f64,
     wander_phase: f64,
     jitter: [(f64, f64, f64); 4],
 }
@@ -190,6 +193,8 @@ impl Drive {
         };
         let speed = range(motion.speed_mps);
         let lateral = range(motion.lateral_offset_m);
+        let lateral_phase =
+            ChaCha8Rng::seed_from_u64(seed ^ 0x1a7e).random_range(0.0..std::f64::consts::TAU);
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51de);
         let wander_phase = rng.random_range(0.0..std::f64::consts::TAU);
         let jitter = [(); 4].map(|_| {
@@ -202,9 +207,30 @@ impl Drive {
         Drive {
             speed,
             lateral,
+            lateral_phase,
             wander_phase,
             jitter,
         }
+    }
+}
+
+impl Drive {
+    /// The offset from the lane centre at arc length `s` (sweep and wander) and its derivative
+    /// along the route.
+    pub fn offset_at(&self, motion: &MotionConfig, s: f64) -> (f64, f64) {
+        let (mut o, mut d) = (self.lateral, 0.0);
+        if motion.lateral_period_m > 0.0 {
+            let [lo, hi] = motion.lateral_offset_m;
+            let k = std::f64::consts::TAU / motion.lateral_period_m;
+            let (mid, half) = (0.5 * (lo + hi), 0.5 * (hi - lo));
+            o = mid + half * (k * s + self.lateral_phase).sin();
+            d = half * k * (k * s + self.lateral_phase).cos();
+        }
+        let a = s / 23.0 + self.wander_phase;
+        (
+            o + motion.wander_m * a.sin(),
+            d + motion.wander_m / 23.0 * a.cos(),
+        )
     }
 }
 
@@ -237,10 +263,12 @@ pub fn drive_pose_at(
     };
     let s = (t * drive.speed).clamp(0.0, path.length());
     let (c, heading) = path.eval(s);
-    let wander = motion.wander_m * (s / 23.0 + drive.wander_phase).sin();
-    let offset = lane_offset + drive.lateral + wander;
+    let (offset, slope) = drive.offset_at(motion, s);
+    let offset = lane_offset + offset;
     let right = Vector2::new(heading.sin(), -heading.cos());
     let p = c + right * offset;
+    // The vehicle faces where it goes: a drift to the right turns it right.
+    let heading = heading - slope.atan();
     let roll = wave(drive.jitter[0], drive.jitter[1]);
     let pitch = wave(drive.jitter[2], drive.jitter[3]);
     let z = 0.01 * (t * 3.1 + drive.wander_phase).sin();
@@ -301,6 +329,36 @@ mod tests {
         );
     }
 
+    /// Two drives of one route sweep the lateral range with different phases, so their distance
+    /// varies along the route (weather pairs span near and far starts).
+    #[test]
+    fn drives_sweep_the_lateral_range() {
+        let motion = MotionConfig::default();
+        let (a, b) = (Drive::sample(&motion, 1), Drive::sample(&motion, 2));
+        let gaps: Vec<f64> = (0..400)
+            .map(|i| {
+                let s = i as f64 * 0.25;
+                (a.offset_at(&motion, s).0 - b.offset_at(&motion, s).0).abs()
+            })
+            .collect();
+        let (lo, hi) = gaps
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(l, h), g| (l.min(*g), h.max(*g)));
+        assert!(lo < 0.1 && hi > 0.5, "gaps {lo}..{hi}");
+        // The derivative is the offset's slope.
+        let (o0, d0) = a.offset_at(&motion, 10.0);
+        let (o1, _) = a.offset_at(&motion, 10.001);
+        assert!(((o1 - o0) / 0.001 - d0).abs() < 1e-3);
+        // Period 0: a constant offset per drive (plus wander).
+        let fixed = MotionConfig {
+            lateral_period_m: 0.0,
+            wander_m: 0.0,
+            ..motion
+        };
+        assert_eq!(a.offset_at(&fixed, 3.0).0, a.lateral);
+        assert_eq!(a.offset_at(&fixed, 30.0).0, a.lateral);
+    }
+
     #[test]
     fn drive_keeps_speed_lane_and_small_jitter() {
         let t = town();
@@ -325,12 +383,16 @@ mod tests {
             // Driving along +x on the street y = 0: the right lane is at negative y.
             let y = p.translation.vector.y;
             let lateral = -(y) - motion.lane_offset_m;
+            let [lo, hi] = motion.lateral_offset_m;
             assert!(
-                (lateral - drive.lateral).abs() <= motion.wander_m + 1e-9,
+                lateral >= lo - motion.wander_m - 1e-9 && lateral <= hi + motion.wander_m + 1e-9,
                 "lateral {lateral}"
             );
             let (roll, pitch, yaw) = p.rotation.euler_angles();
-            assert!(yaw.abs() < 1e-9 && roll.abs() <= max_jitter && pitch.abs() <= max_jitter);
+            let max_slope = 0.5 * (hi - lo) * std::f64::consts::TAU / motion.lateral_period_m
+                + motion.wander_m / 23.0;
+            assert!(yaw.abs() <= max_slope.atan() + 1e-9, "yaw {yaw}");
+            assert!(roll.abs() <= max_jitter && pitch.abs() <= max_jitter);
             saw_roll |= roll.abs() > 0.1 * max_jitter;
             saw_pitch |= pitch.abs() > 0.1 * max_jitter;
         }

@@ -1,31 +1,22 @@
-//! The methods `reproduce` evaluates. What their results depend on (checkpoint, pyramid depth,
-//! pairs) is checked by `evaluate` itself (`inputs.json` beside each method's rows).
+//! The methods `reproduce` evaluates on the test split: no tracking (the start), the indirect
+//! baseline, gray and each model's checkpoint chosen on the validation split. What their results
+//! depend on (checkpoint, pairs, config) is checked by `evaluate` itself (`inputs.json` beside
+//! each method's rows).
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Result, anyhow};
 
-/// A method of the evaluation: its name and its spec without levels.
-pub(super) struct MethodSpec {
-    pub(super) name: String,
-    pub(super) spec: String,
-}
+use super::select::Selection;
 
-pub(super) fn method_specs(runs: &[PathBuf]) -> Result<Vec<MethodSpec>> {
-    let mut v = vec![MethodSpec {
-        name: "gray".into(),
-        spec: "gray".into(),
-    }];
+/// The `--method` specs of the test evaluation.
+pub(super) fn method_specs(runs: &[PathBuf], selection: &Selection) -> Result<Vec<String>> {
+    let mut v: Vec<String> = ["identity", "indirect", "gray"].map(String::from).to_vec();
     for run in runs {
-        let best = relockit_train::checkpoint::best_dir(run);
-        v.push(MethodSpec {
-            name: format!(
-                "features-{}",
-                run.file_name()
-                    .map_or(String::new(), |n| n.to_string_lossy().to_string())
-            ),
-            spec: format!("features:{}", best.display()),
-        });
+        let ck = selection
+            .checkpoint(run)
+            .ok_or_else(|| anyhow!("no checkpoint chosen for {}", run.display()))?;
+        v.push(format!("features:{}", ck.display()));
     }
     Ok(v)
 }

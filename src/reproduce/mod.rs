@@ -5,9 +5,10 @@
 //! OUT/benchmark/alignment/<r>__<q>/  align-sequences --all (lidar ground truth + correspondences)
 //! OUT/benchmark/training/gn/         train --loss both        (GN-Net)
 //! OUT/benchmark/training/contrastive train --loss contrastive (the ablation)
-//! OUT/benchmark/evaluation/val-levels-L/  tune: gray and both models on the validation split,
-//!                                    tracking on at most L pyramid levels (L = 1..4)
-//! OUT/benchmark/evaluation/test/     evaluate: gray, indirect, both models (each with its L)
+//! OUT/benchmark/evaluation/val-select/<run>-step-N/  select: every checkpoint on a fixed spread
+//!                                    subset of validation pairs; each run's best AUC is chosen
+//! OUT/benchmark/evaluation/test/     evaluate: identity (no tracking), indirect, gray, both
+//!                                    models' chosen checkpoints; every statistic of the report
 //! OUT/stages.json                    per stage: seconds (summed over runs), runs, done
 //! OUT/report/                        README.md, report.json, cumulative plots, configs/
 //! ```
@@ -17,14 +18,14 @@
 //! correspondence `.npy` must read with the counts of its index (else the pair is aligned again),
 //! a training run resumes from its newest loadable checkpoint and its `best/` must load (else it is
 //! rebuilt from the checkpoints), and an evaluation's rows must parse and have been made with the
-//! checkpoint now in `best/` and the same pyramid depth (else they are tracked again).
+//! chosen checkpoint and the same tracker config (else they are tracked again).
 
 mod journal;
 mod methods;
 mod preset;
 mod report;
+mod select;
 mod stages;
-mod tune;
 
 use std::path::PathBuf;
 
@@ -35,15 +36,15 @@ use journal::Stages;
 use methods::method_specs;
 use preset::{preset, scene_file};
 use report::write_report;
+use select::select_stage;
 use stages::{align_stage, evaluate_stage, generate_stage, train_stage};
-use tune::tune_stage;
 
 pub struct Options {
     pub preset: String,
     pub out: PathBuf,
     pub steps: Option<usize>,
-    /// About this many validation pairs choose the pyramid depths.
-    pub tune_pairs: usize,
+    /// About this many spread validation pairs choose each model's checkpoint.
+    pub select_pairs: usize,
     pub device: String,
     pub progress: bool,
 }
@@ -85,17 +86,15 @@ pub fn reproduce(opts: &Options) -> Result<()> {
         runs.push(run);
     }
 
-    let methods = method_specs(&runs)?;
-    let tuning = stages.run("tune", || {
-        tune_stage(&bench, &methods, opts.tune_pairs, &opts.device)
+    let selection = stages.run("select", || {
+        select_stage(&bench, &runs, opts.select_pairs, &opts.device)
     })?;
-    let summary = stages.run("evaluate", || {
-        evaluate_stage(&bench, &methods, &tuning, &opts.device)
-    })?;
+    let specs = method_specs(&runs, &selection)?;
+    let summary = stages.run("evaluate", || evaluate_stage(&bench, &specs, &opts.device))?;
     let so_far = stages.stages.clone();
     stages.run("report", || {
         write_report(
-            opts, &scene, &bench, &pairs, &runs, &summary, &tuning, &so_far,
+            opts, &scene, &bench, &pairs, &runs, &summary, &selection, &so_far,
         )
         .map(|dir| ((), format!("report in {}", dir.display())))
     })?;

@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use super::Options;
 use super::journal::StageRecord;
-use super::tune::{LEVEL_CANDIDATES, Tuning};
+use super::select::Selection;
 
 /// One alignment's row of the accuracy table.
 #[derive(Serialize)]
@@ -140,7 +140,7 @@ pub(super) fn write_report(
     pairs: &[(String, String)],
     runs: &[PathBuf],
     summary: &Summary,
-    tuning: &Tuning,
+    selection: &Selection,
     stages: &BTreeMap<String, StageRecord>,
 ) -> Result<PathBuf> {
     let dir = opts.out.join("report");
@@ -202,41 +202,30 @@ pub(super) fn write_report(
     );
     let _ = writeln!(
         md,
-        "## Relocalization tracking (test split, {} pairs, from identity)\n\nFraction of pairs whose translation error of `refcam_from_querycam` is under each threshold; failed pairs count as errors. AUC is the area under the cumulative curve on 0..1 m.\n",
-        summary.pairs
+        "## Relocalization tracking (test split, {} pairs, from identity)\n\nEvery direct method tracks the same reference points (DSO's selector on the reference gray image) with DSO's coarse tracker; `identity` is the start itself. AUC is the area under the cumulative translation-error curve on 0..1 m. Made by `relockit reproduce {}` (the same tables: `{}`).\n",
+        summary.pairs,
+        opts.preset,
+        eval.join("summary.md").display()
     );
-    md.push_str("| method | weathers | pairs | failed | < 0.1 m | < 0.25 m | < 0.5 m | AUC |\n");
-    md.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n");
-    for (m, by) in &summary.scores {
-        for (w, sc) in by {
+    md.push_str(&relockit_track::evaluate::markdown(summary));
+    md.push_str("\n![cumulative translation error](cumulative.png)\n\n");
+    let _ = writeln!(
+        md,
+        "## Checkpoints, chosen on the validation split\n\nEvery saved checkpoint tracked the same {} validation pairs (every {}-th); the highest AUC was evaluated on the test split. The trainer's one-step metric (validation |mu - u_b| after one Gauss-Newton step) is shown beside it.\n\n| run | step | validation AUC | one-step metric [px] | chosen |\n| --- | ---: | ---: | ---: | --- |",
+        selection.pairs, selection.every
+    );
+    for (run, cands) in &selection.runs {
+        for c in cands {
+            let chosen = selection.chosen.get(run) == Some(&c.step);
             let _ = writeln!(
                 md,
-                "| {m} | {w} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
-                sc.pairs,
-                sc.failed,
-                sc.under_at(0.1),
-                sc.under_at(0.25),
-                sc.under_at(0.5),
-                sc.auc
+                "| {run} | {} | {:.3} | {:.3} | {} |",
+                c.step,
+                c.val_auc,
+                c.one_step_px,
+                if chosen { "yes" } else { "" }
             );
         }
-    }
-    md.push_str("\n![cumulative translation error](cumulative.png)\n\n");
-    md.push_str("## Tracker pyramid depth, chosen on the validation split\n\nValidation AUC of each direct method when tracking on at most L pyramid levels (the finest ones); the test split above uses the chosen L.\n\n| method |");
-    for l in LEVEL_CANDIDATES {
-        let _ = write!(md, " L = {l} |");
-    }
-    md.push_str(" chosen |\n| --- |");
-    for _ in LEVEL_CANDIDATES {
-        md.push_str(" ---: |");
-    }
-    md.push_str(" ---: |\n");
-    for (m, by) in &tuning.auc {
-        let _ = write!(md, "| {m} |");
-        for l in LEVEL_CANDIDATES {
-            let _ = write!(md, " {:.3} |", by.get(&l).copied().unwrap_or(f64::NAN));
-        }
-        let _ = writeln!(md, " {} |", tuning.chosen.get(m).copied().unwrap_or(0));
     }
     md.push('\n');
     md.push_str(
@@ -261,7 +250,7 @@ pub(super) fn write_report(
             a.rotation_max_deg
         );
     }
-    md.push_str("\n## Training (best checkpoint by the validation metric)\n\n");
+    md.push_str("\n## Training (`best/`: the lowest one-step metric, a diagnostic)\n\n");
     md.push_str("| run | steps | best step | validation abs(mu - u_b) [px] | loss, first 10 steps | loss, last 10 steps | training time [s] |\n");
     md.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for t in &train_rows {
@@ -293,7 +282,7 @@ pub(super) fn write_report(
         "machine": machine(),
         "versions": versions,
         "tracking": summary,
-        "tracker_levels": tuning,
+        "checkpoint_selection": selection,
         "alignment": align_rows,
         "training": train_rows,
         "stages": stages,

@@ -7,9 +7,6 @@ use rayon::prelude::*;
 use relockit_core::dataset::Dataset;
 use relockit_track::evaluate::{Subset, Summary};
 
-use super::methods::MethodSpec;
-use super::tune::Tuning;
-
 /// Benchmark images and depth maps that do not decode are named and deleted, then
 /// `generate-benchmark` (resumable) renders whatever is missing.
 pub(super) fn generate_stage(scene: &Path, bench: &Path, progress: bool) -> Result<((), String)> {
@@ -150,21 +147,11 @@ pub(super) fn train_stage(
 
 pub(super) fn evaluate_stage(
     bench: &Path,
-    methods: &[MethodSpec],
-    tuning: &Tuning,
+    specs: &[String],
     device: &str,
 ) -> Result<(Summary, String)> {
     let out = bench.join("evaluation").join("test");
-    let mut specs = vec!["indirect".to_string()];
-    for m in methods {
-        let l = tuning.chosen.get(&m.name).copied().unwrap_or(0);
-        specs.push(if l > 0 {
-            format!("{}@{l}", m.spec)
-        } else {
-            m.spec.clone()
-        });
-    }
-    let s = crate::track::evaluate(bench, "test", &specs, None, Some(&out), Subset::ALL, device)?;
+    let s = crate::track::evaluate(bench, "test", specs, None, Some(&out), Subset::ALL, device)?;
     // Every method must have a row for every pair (failures included).
     for (m, by) in &s.scores {
         let n = by.get("all").map_or(0, |sc| sc.pairs);

@@ -69,19 +69,18 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
         data: vec![5.0; (size * size) as usize],
     };
     let mut out = Vec::new();
+    // The synthetic channels are in gray units: feature mode uses gray's thresholds.
+    let cfg0 = TrackConfig::default();
     let mut cases: Vec<(Mode, usize, usize)> = counts.iter().map(|&n| (Mode::Gray, 1, n)).collect();
     for &d in dims {
         for &n in counts {
-            cases.push((Mode::Features, d, n));
+            cases.push((Mode::Features(cfg0.gray_thresholds()), d, n));
         }
     }
     for (mode, d, n) in cases {
         let mut cfg = TrackConfig::default();
         cfg.points.count = n;
-        // The synthetic channels are in gray units.
-        cfg.huber_features = cfg.huber_gray;
-        cfg.cutoff_features = cfg.cutoff_gray;
-        let levels = 5;
+        let levels = cfg.levels_for(size, size);
         let pyr = |pose: &Pose| {
             let p = render(&cam, pose, d);
             Pyramid::new(p.pyramid(levels), &cam).expect("pyramid sizes")
@@ -105,7 +104,7 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
         });
         let par = t0.elapsed().as_secs_f64() * 1e3 / jobs as f64;
         out.push(TrackTiming {
-            mode: if mode == Mode::Gray {
+            mode: if matches!(mode, Mode::Gray) {
                 "gray".into()
             } else {
                 "features".into()

@@ -1,39 +1,54 @@
 //! The tracker's typed configuration (`relockit evaluate --config FILE` overrides it; the resolved
-//! one is written beside every evaluation).
+//! one is written beside every evaluation). Defaults are DSO's coarse tracker's
+//! (`CoarseTracker::trackNewestCoarse` and `settings.cpp`); `track/README.md` lists each one.
 
 use serde::{Deserialize, Serialize};
 
 use crate::indirect::IndirectConfig;
 use crate::points::PointConfig;
 
-/// The tracker's settings (defaults: DSO's coarse tracker where it has one).
+/// The tracker's settings.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackConfig {
     pub points: PointConfig,
-    /// Levels of the gray pyramid (fewer if the coarsest would be under 16 pixels).
-    pub gray_levels: usize,
-    /// Track on at most this many levels, the finest ones (0: all of the pyramid's levels). Coarse
-    /// levels widen the basin on large images but mislead on small, noisy ones: `relockit
-    /// reproduce` chooses it per method on the validation split.
+    /// Pyramid levels: halve while both sides are even and the level has more than
+    /// `min_level_pixels` pixels (DSO: 5000), at most `pyramid_levels` (DSO's `PYR_LEVELS`: 6).
+    pub min_level_pixels: usize,
+    pub pyramid_levels: usize,
+    /// Track on at most this many levels, the finest ones (0: every level of the pyramid).
     pub max_levels: usize,
     /// LM iterations per level, fine to coarse (the last entry serves coarser levels too).
     pub iterations: Vec<usize>,
     pub lambda_initial: f64,
-    /// Huber threshold on the residual norm: gray (intensity units 0..255) and features.
+    /// Below this lambda the step is lengthened by `(limit / lambda)^(1/4)` (DSO's
+    /// `lambdaExtrapolationLimit`), and a failed step never leaves lambda under it.
+    pub lambda_extrapolation_limit: f64,
+    /// Huber threshold on a point's residual norm, gray units (0..255).
     pub huber_gray: f64,
-    pub huber_features: f64,
-    /// Residual norms above this make a point an outlier (gray, features).
+    /// Residual norms above this count as outliers (cost of the cutoff, no normal equations).
     pub cutoff_gray: f64,
-    pub cutoff_features: f64,
+    /// A level's cutoff is doubled while more than this fraction of its points in view are
+    /// outliers (up to `cutoff_relax_max` times the cutoff); a level that needed it is tracked once
+    /// more (once per pair), as DSO.
+    pub cutoff_relax_fraction: f64,
+    pub cutoff_relax_max: f64,
+    /// Feature methods' thresholds in feature units. Unset (the default): gray's thresholds times
+    /// the model's feature-to-gray spread ratio, measured on the training split and stored with
+    /// the checkpoint (`feature_stats.json`).
+    pub huber_features: Option<f64>,
+    pub cutoff_features: Option<f64>,
     /// Estimate the affine brightness change in gray mode.
     pub affine: bool,
     /// Converged: at least this fraction of the finest level's points in view ...
     pub min_in_view: f64,
     /// ... and at least this fraction of those inliers.
     pub min_inliers: f64,
-    /// A level stops when the update is below this (norm of the 6-vector).
+    /// A level stops when an increment (accepted or not) is at most this long (metres and
+    /// radians, plus the affine terms).
     pub step_tolerance: f64,
+    /// Points projecting closer than this to the border are out of view, pixels (DSO: 2).
+    pub border_px: f64,
     /// The indirect baseline's settings (`relockit evaluate --method indirect`).
     pub indirect: IndirectConfig,
 }
@@ -42,27 +57,70 @@ impl Default for TrackConfig {
     fn default() -> Self {
         TrackConfig {
             points: PointConfig::default(),
-            gray_levels: 5,
+            min_level_pixels: 5000,
+            pyramid_levels: 6,
             max_levels: 0,
-            iterations: vec![50, 50, 50, 50, 50],
+            iterations: vec![10, 20, 50, 50, 50],
             lambda_initial: 0.01,
+            lambda_extrapolation_limit: 0.001,
             huber_gray: 9.0,
-            huber_features: 0.3,
-            cutoff_gray: 30.0,
-            cutoff_features: 1.5,
+            cutoff_gray: 20.0,
+            cutoff_relax_fraction: 0.6,
+            cutoff_relax_max: 50.0,
+            huber_features: None,
+            cutoff_features: None,
             affine: true,
             min_in_view: 0.3,
             min_inliers: 0.5,
-            step_tolerance: 1e-7,
+            step_tolerance: 1e-3,
+            border_px: 2.0,
             indirect: IndirectConfig::default(),
         }
+    }
+}
+
+/// The Huber threshold and outlier cutoff of one tracking mode, in its units.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Thresholds {
+    pub huber: f64,
+    pub cutoff: f64,
+}
+
+impl TrackConfig {
+    /// The pyramid depth DSO uses for a `width x height` image (capped by `pyramid_levels`).
+    pub fn levels_for(&self, width: u32, height: u32) -> usize {
+        let (mut w, mut h, mut n) = (width as usize, height as usize, 1);
+        while w % 2 == 0 && h % 2 == 0 && w * h > self.min_level_pixels && n < self.pyramid_levels {
+            w /= 2;
+            h /= 2;
+            n += 1;
+        }
+        n
+    }
+
+    pub fn gray_thresholds(&self) -> Thresholds {
+        Thresholds {
+            huber: self.huber_gray,
+            cutoff: self.cutoff_gray,
+        }
+    }
+
+    /// A feature model's thresholds: the configured ones, else gray's scaled by the model's
+    /// feature-to-gray spread ratio (`scale`); `None` when neither is known.
+    pub fn feature_thresholds(&self, scale: Option<f64>) -> Option<Thresholds> {
+        let g = self.gray_thresholds();
+        Some(Thresholds {
+            huber: self.huber_features.or(scale.map(|s| g.huber * s))?,
+            cutoff: self.cutoff_features.or(scale.map(|s| g.cutoff * s))?,
+        })
     }
 }
 
 impl relockit_core::config_file::Validate for TrackConfig {
     fn validate(&self) -> Result<(), String> {
         use relockit_core::config_file::check_range;
-        check_range("gray_levels", self.gray_levels as f64, 1.0, 12.0)?;
+        check_range("min_level_pixels", self.min_level_pixels as f64, 16.0, 1e9)?;
+        check_range("pyramid_levels", self.pyramid_levels as f64, 1.0, 12.0)?;
         check_range("max_levels", self.max_levels as f64, 0.0, 12.0)?;
         if self.iterations.is_empty() || self.iterations.iter().any(|&n| n == 0 || n > 10_000) {
             return Err(format!(
@@ -71,12 +129,77 @@ impl relockit_core::config_file::Validate for TrackConfig {
             ));
         }
         check_range("lambda_initial", self.lambda_initial, 0.0, 1e6)?;
+        check_range(
+            "lambda_extrapolation_limit",
+            self.lambda_extrapolation_limit,
+            0.0,
+            1.0,
+        )?;
         check_range("huber_gray", self.huber_gray, 1e-6, 255.0)?;
-        check_range("huber_features", self.huber_features, 1e-6, 1e6)?;
         check_range("cutoff_gray", self.cutoff_gray, 1e-6, 1e6)?;
-        check_range("cutoff_features", self.cutoff_features, 1e-6, 1e6)?;
+        check_range(
+            "cutoff_relax_fraction",
+            self.cutoff_relax_fraction,
+            0.0,
+            1.0,
+        )?;
+        check_range("cutoff_relax_max", self.cutoff_relax_max, 1.0, 1e6)?;
+        if let Some(v) = self.huber_features {
+            check_range("huber_features", v, 1e-9, 1e6)?;
+        }
+        if let Some(v) = self.cutoff_features {
+            check_range("cutoff_features", v, 1e-9, 1e6)?;
+        }
         check_range("min_in_view", self.min_in_view, 0.0, 1.0)?;
         check_range("min_inliers", self.min_inliers, 0.0, 1.0)?;
-        check_range("step_tolerance", self.step_tolerance, 0.0, 1.0)
+        check_range("step_tolerance", self.step_tolerance, 0.0, 1.0)?;
+        check_range("border_px", self.border_px, 0.0, 100.0)?;
+        if self.points.count == 0 || self.points.block_px == 0 || self.points.potential == 0 {
+            return Err("points.count, points.block_px and points.potential must be > 0".into());
+        }
+        check_range(
+            "points.level_downweight",
+            f64::from(self.points.level_downweight),
+            0.0,
+            1.0,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// DSO's level rule: halve while the level has more than 5000 pixels.
+    #[test]
+    fn pyramid_depth_follows_dso() {
+        let c = TrackConfig::default();
+        assert_eq!(c.levels_for(640, 480), 4); // 640, 320, 160, 80 (4800 px)
+        assert_eq!(c.levels_for(512, 512), 4);
+        assert_eq!(c.levels_for(256, 256), 3);
+        assert_eq!(c.levels_for(128, 128), 2);
+        assert_eq!(c.levels_for(160, 120), 2);
+        assert_eq!(c.levels_for(70, 70), 1); // 4900 px
+        assert_eq!(c.levels_for(126, 98), 2); // 63 x 49 is odd
+    }
+
+    #[test]
+    fn feature_thresholds_scale_gray_unless_given() {
+        let c = TrackConfig::default();
+        assert_eq!(c.feature_thresholds(None), None);
+        let t = c.feature_thresholds(Some(0.01)).expect("scaled");
+        assert!((t.huber - 0.09).abs() < 1e-12 && (t.cutoff - 0.2).abs() < 1e-12);
+        let c = TrackConfig {
+            huber_features: Some(0.5),
+            cutoff_features: Some(2.0),
+            ..c
+        };
+        assert_eq!(
+            c.feature_thresholds(None),
+            Some(Thresholds {
+                huber: 0.5,
+                cutoff: 2.0
+            })
+        );
     }
 }

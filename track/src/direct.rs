@@ -10,14 +10,19 @@
 //!
 //! `d r_c / d delta = g_c^T (d pi / d P') [I | -[P']_x]` with `g_c` the bilinear image gradient at
 //! `u'`. A point's robust weight is the Huber weight of its residual norm `|r|` (one weight for all
-//! channels); points with `|r|` above the outlier cutoff, or outside the image, cost the cutoff's
-//! Huber cost and add nothing to the normal equations. Without the affine terms the D channels
-//! reduce to a 2x2 system per point (`sum_c g_c g_c^T`, `sum_c g_c r_c`), so the cost per point does
-//! not grow with the Jacobian's size: O(D) for the sums, O(1) for the 6x6 update.
+//! channels); points with `|r|` above the outlier cutoff cost the cutoff's Huber cost and add
+//! nothing to the normal equations; points projecting outside the image (2 px margin) are skipped.
+//! Without the affine terms the D channels reduce to a 2x2 system per point (`sum_c g_c g_c^T`,
+//! `sum_c g_c r_c`), so the cost per point does not grow with the Jacobian's size: O(D) for the
+//! sums, O(1) for the 6x6 update.
 //!
-//! Levenberg-Marquardt per level, coarse to fine (lambda x0.5 on success, x4 on failure, as DSO);
-//! the result converged when, at the finest level, enough points are in view and enough of those
-//! are inliers.
+//! The schedule is DSO's coarse tracker (`CoarseTracker::trackNewestCoarse`): coarse to fine, per
+//! level the cutoff doubled while more than 60 % of the points in view are outliers, then LM
+//! (lambda 0.01, x0.5 on success, x4 on failure, steps lengthened below lambda 1e-3), a step
+//! accepted when it lowers the mean energy over the points in view, the level left when an
+//! increment is at most 1e-3 or after its iterations (10, 20, 50, 50, 50 fine to coarse), and the
+//! first level that needed a relaxed cutoff tracked once more. The result converged when, at the
+//! finest level, enough points are in view and enough of those are inliers.
 
 use nalgebra::{Matrix2, Matrix2x6, Point2, SVector, Vector2, Vector6};
 use relockit_core::camera::PinholeCamera;
@@ -26,18 +31,18 @@ use relockit_core::pose::Pose;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian};
 
 use crate::planes::{Planes, Sampler};
-use crate::points::PointConfig;
-use crate::points::{RefPoints, depth_pyramid, select};
+use crate::points::{PointConfig, RefPoints, select};
 use crate::{Result, TrackError};
 
-pub use crate::config::TrackConfig;
+pub use crate::config::{Thresholds, TrackConfig};
 pub use crate::result::TrackResult;
 
-/// What is tracked on: gray images (optionally with affine brightness) or feature maps.
+/// What is tracked on: gray images (optionally with affine brightness) or feature maps, with the
+/// feature model's thresholds (`TrackConfig::feature_thresholds`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Mode {
     Gray,
-    Features,
+    Features(Thresholds),
 }
 
 /// An image pyramid with its per-level intrinsics.
@@ -69,7 +74,8 @@ impl Pyramid {
         })
     }
 
-    /// The gray pyramid of an RGB image (at most `levels`, the coarsest at least 16 pixels wide).
+    /// The gray pyramid of an RGB image with `levels` levels (fewer where a side would turn odd
+    /// or the coarsest be under 8 pixels); `TrackConfig::levels_for` gives DSO's depth.
     pub fn gray(rgb: &image::RgbImage, cam: &PinholeCamera, levels: usize) -> Result<Pyramid> {
         let (w, h) = rgb.dimensions();
         if (w, h) != (cam.width, cam.height) {
@@ -79,7 +85,11 @@ impl Pyramid {
             )));
         }
         let mut n = 1;
-        while n < levels && (w.min(h) >> n) >= 16 {
+        while n < levels
+            && (w >> (n - 1)) % 2 == 0
+            && (h >> (n - 1)) % 2 == 0
+            && (w.min(h) >> n) >= 8
+        {
             n += 1;
         }
         Pyramid::new(Planes::gray(rgb).pyramid(n), cam)
@@ -97,7 +107,8 @@ pub struct Reference {
 }
 
 impl Reference {
-    /// Selects the reference points of every level; an error if no level has any.
+    /// Selects the reference points of every level on `pyramid` (in gray units: the reference gray
+    /// image); an error if the finest level has fewer than 10.
     pub fn new(pyramid: Pyramid, depth: &DepthMap, cfg: &PointConfig) -> Result<Reference> {
         let c0 = &pyramid.cams[0];
         if (depth.width, depth.height) != (c0.width, c0.height) {
@@ -106,19 +117,7 @@ impl Reference {
                 depth.width, depth.height, c0.width, c0.height
             )));
         }
-        let depths = depth_pyramid(depth, pyramid.levels());
-        let points: Vec<RefPoints> = (0..pyramid.levels())
-            .map(|l| {
-                let (w, h, d) = &depths[l];
-                select(
-                    &pyramid.planes[l],
-                    &pyramid.samplers[l],
-                    (*w, *h, d),
-                    l,
-                    cfg,
-                )
-            })
-            .collect();
+        let points = select(&pyramid.planes, &pyramid.samplers, depth, cfg);
         if points[0].len() < 10 {
             return Err(TrackError::Points(format!(
                 "the reference has {} usable points (valid depth and gradient) at the finest level",
@@ -172,12 +171,34 @@ struct Linear {
     inlier_sq: f64,
 }
 
-/// How residuals are scored: affine brightness or not, the Huber threshold, the outlier cutoff.
+impl Linear {
+    /// DSO's acceptance measure: the mean energy over the points in view (outliers included).
+    fn mean_energy(&self) -> f64 {
+        if self.in_view == 0 {
+            f64::INFINITY
+        } else {
+            self.energy / self.in_view as f64
+        }
+    }
+
+    /// The fraction of the points in view that are outliers.
+    fn outlier_fraction(&self) -> f64 {
+        if self.in_view == 0 {
+            1.0
+        } else {
+            1.0 - self.inliers as f64 / self.in_view as f64
+        }
+    }
+}
+
+/// How residuals are scored: affine brightness or not, the Huber threshold, the outlier cutoff,
+/// the border margin.
 #[derive(Clone, Copy, Debug)]
 struct Scoring {
     affine: bool,
     huber: f64,
     cutoff: f64,
+    border: f64,
 }
 
 fn linearize(
@@ -192,6 +213,7 @@ fn linearize(
         affine,
         huber,
         cutoff,
+        border,
     } = sc;
     let c = pts.channels;
     buf.resize(3 * c, 0.0);
@@ -210,8 +232,7 @@ fn linearize(
         let p = cam.unproject(&Point2::new(pts.u[i], pts.v[i]), pts.z[i]);
         let q = s.t * p;
         let uv = if q.z > 1e-3 { cam.project(&q) } else { None };
-        let Some(uv) = uv.filter(|uv| query.inside(uv.x, uv.y, 0.0)) else {
-            lin.energy += out_cost;
+        let Some(uv) = uv.filter(|uv| query.inside(uv.x, uv.y, border)) else {
             continue;
         };
         lin.in_view += 1;
@@ -281,7 +302,7 @@ fn pose_only(eq: &NormalEquationsN<8>) -> NormalEquationsN<6> {
 }
 
 /// Tracks `query` against `reference` from `init` (`querycam_from_refcam`; identity in the paper's
-/// protocol). Both pyramids must have the same levels.
+/// protocol) on the levels both pyramids have.
 pub fn track(
     reference: &Reference,
     query: &Pyramid,
@@ -290,9 +311,9 @@ pub fn track(
     cfg: &TrackConfig,
 ) -> TrackResult {
     let affine = mode == Mode::Gray && cfg.affine;
-    let (huber, base_cutoff) = match mode {
-        Mode::Gray => (cfg.huber_gray, cfg.cutoff_gray),
-        Mode::Features => (cfg.huber_features, cfg.cutoff_features),
+    let base = match mode {
+        Mode::Gray => cfg.gray_thresholds(),
+        Mode::Features(t) => t,
     };
     let mut levels = reference.pyramid.levels().min(query.levels());
     if cfg.max_levels > 0 {
@@ -306,70 +327,91 @@ pub fn track(
     let mut iterations = vec![0; levels];
     let mut buf = Vec::new();
     let mut last: Option<Linear> = None;
-    for l in (0..levels).rev() {
-        let pts = &reference.points[l];
+    let mut repeated = false;
+    let mut l = levels;
+    while l > 0 {
+        let lvl = l - 1;
+        let pts = &reference.points[lvl];
         if pts.is_empty() {
+            l -= 1;
             continue;
         }
-        let cam = &query.cams[l];
-        let sampler = &query.samplers[l];
+        let cam = &query.cams[lvl];
+        let sampler = &query.samplers[lvl];
         let mut lin_at = |st: &State, cutoff: f64| {
             let sc = Scoring {
                 affine,
-                huber,
+                huber: base.huber,
                 cutoff,
+                border: cfg.border_px,
             };
             linearize(pts, cam, sampler, st, sc, &mut buf)
         };
-        // As DSO: where most points are outliers at the start of a coarse level, relax the cutoff.
-        let mut cutoff = base_cutoff;
-        let mut lin = lin_at(&s, cutoff);
-        for _ in 0..2 {
-            if l == 0 || lin.inliers * 10 >= lin.in_view.max(1) * 4 {
-                break;
-            }
-            cutoff *= 2.0;
-            lin = lin_at(&s, cutoff);
+        // DSO: while most points in view are outliers, relax this level's cutoff.
+        let mut factor = 1.0;
+        let mut lin = lin_at(&s, base.cutoff);
+        while lin.outlier_fraction() > cfg.cutoff_relax_fraction && factor < cfg.cutoff_relax_max {
+            factor *= 2.0;
+            lin = lin_at(&s, base.cutoff * factor);
         }
+        let cutoff = base.cutoff * factor;
         let max_it = cfg
             .iterations
-            .get(l)
+            .get(lvl)
             .or(cfg.iterations.last())
             .copied()
             .unwrap_or(20);
+        let limit = cfg.lambda_extrapolation_limit;
         let mut lambda = cfg.lambda_initial;
-        for it in 0..max_it {
-            iterations[l] = it + 1;
-            let step: Option<(Vector6<f64>, f64, f64)> = if affine {
-                lm_step(&lin.eq, lambda).map(|d| (d.fixed_rows::<6>(0).into_owned(), d[6], d[7]))
+        for _ in 0..max_it {
+            iterations[lvl] += 1;
+            let step: Option<SVector<f64, 8>> = if affine {
+                lm_step(&lin.eq, lambda)
             } else {
-                lm_step(&pose_only(&lin.eq), lambda).map(|d| (d, 0.0, 0.0))
+                lm_step(&pose_only(&lin.eq), lambda).map(|d| {
+                    let mut v = SVector::<f64, 8>::zeros();
+                    v.fixed_rows_mut::<6>(0).copy_from(&d);
+                    v
+                })
             };
-            let Some((d6, da, db)) = step else { break };
+            let Some(mut inc) = step else { break };
+            if lambda < limit {
+                inc *= (limit / lambda).sqrt().sqrt();
+            }
+            if !inc.iter().all(|v| v.is_finite()) {
+                inc.fill(0.0);
+            }
+            let d6: Vector6<f64> = inc.fixed_rows::<6>(0).into_owned();
             let trial = State {
                 t: apply_left(&d6, &s.t),
-                a: s.a + da,
-                b: s.b + db,
+                a: s.a + inc[6],
+                b: s.b + inc[7],
             };
             let new = lin_at(&trial, cutoff);
-            if new.energy < lin.energy {
+            if new.mean_energy() < lin.mean_energy() {
                 s = trial;
                 lin = new;
-                lambda = (lambda * 0.5).max(1e-4);
-                if d6.norm() < cfg.step_tolerance {
-                    break;
-                }
+                lambda *= 0.5;
             } else {
                 lambda *= 4.0;
-                if lambda > 1e4 {
-                    break;
+                if lambda < limit {
+                    lambda = limit;
                 }
             }
+            if !(inc.norm() > cfg.step_tolerance) {
+                break;
+            }
         }
-        if l == 0 && cutoff != base_cutoff {
-            lin = lin_at(&s, base_cutoff);
+        if lvl == 0 && factor > 1.0 {
+            lin = lin_at(&s, base.cutoff);
         }
         last = Some(lin);
+        if factor > 1.0 && !repeated {
+            // DSO repeats the first level that needed a relaxed cutoff, once.
+            repeated = true;
+            continue;
+        }
+        l -= 1;
     }
     let points = reference.points.first().map_or(0, RefPoints::len);
     let (in_view, inliers, rms) = last.as_ref().map_or((0, 0, f64::NAN), |l| {

@@ -25,7 +25,6 @@ use serde::Serialize;
 
 use crate::direct::{Mode, Pyramid, Reference, TrackConfig, TrackResult, track};
 use crate::planes::Planes;
-use crate::points::PointSource;
 use crate::{Result, TrackError};
 
 use relockit_core::outputs::evaluation as outputs;
@@ -42,6 +41,8 @@ pub enum MethodKind<'a> {
     Features(Box<FeatureFn<'a>>),
     /// FAST + BRIEF + PnP RANSAC (`indirect.rs`).
     Indirect,
+    /// No tracking: the start (identity) is the answer, so its error is the start distance.
+    Identity,
 }
 
 pub struct Method<'a> {
@@ -53,6 +54,9 @@ pub struct Method<'a> {
     pub model: Option<String>,
     /// This method's `TrackConfig::max_levels` (else the shared config's).
     pub max_levels: Option<usize>,
+    /// A feature model's feature-to-gray spread ratio on its training split (its checkpoint's
+    /// `feature_stats.json`): scales gray's thresholds into its feature units.
+    pub feature_scale: Option<f64>,
 }
 
 impl Method<'_> {
@@ -63,6 +67,28 @@ impl Method<'_> {
             c.max_levels = l;
         }
         c
+    }
+
+    /// The tracking mode and thresholds of this method; an error for a feature method whose
+    /// thresholds are neither configured nor known from its checkpoint.
+    pub fn mode(&self, cfg: &TrackConfig) -> Result<Mode> {
+        match self.kind {
+            MethodKind::Features(_) => cfg
+                .feature_thresholds(self.feature_scale)
+                .map(Mode::Features)
+                .ok_or_else(|| {
+                    TrackError::Features(format!(
+                        "{}: the checkpoint has no feature_stats.json (the feature scale its thresholds come from); train it again with this version, or set huber_features and cutoff_features in the tracker config",
+                        self.name
+                    ))
+                }),
+            _ => Ok(Mode::Gray),
+        }
+    }
+
+    /// Whether this method runs the direct tracker (and so tracks the shared reference points).
+    pub fn is_direct(&self) -> bool {
+        matches!(self.kind, MethodKind::Gray | MethodKind::Features(_))
     }
 }
 
@@ -106,6 +132,7 @@ enum Prepared {
         query_rgb: image::RgbImage,
         query_cam: relockit_core::camera::PinholeCamera,
     },
+    Identity,
 }
 
 fn prepare(ds: &Dataset, p: &Pair, kind: &MethodKind, cfg: &TrackConfig) -> Result<Prepared> {
@@ -117,53 +144,59 @@ fn prepare(ds: &Dataset, p: &Pair, kind: &MethodKind, cfg: &TrackConfig) -> Resu
     let qc = rig
         .camera(&p.query_camera)
         .ok_or_else(|| no_camera(&p.query_camera))?;
+    if matches!(kind, MethodKind::Identity) {
+        return Ok(Prepared::Identity);
+    }
     let rgb_r = ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
     let depth = ds.depth(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
     let rgb_q = ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?;
-    let (rp, qp) = match kind {
-        MethodKind::Gray => (
-            Pyramid::gray(&rgb_r, &rc.intrinsics, cfg.gray_levels)?,
-            Pyramid::gray(&rgb_q, &qc.intrinsics, cfg.gray_levels)?,
-        ),
+    if matches!(kind, MethodKind::Indirect) {
+        return Ok(Prepared::Indirect {
+            ref_rgb: rgb_r,
+            depth,
+            ref_cam: rc.intrinsics,
+            query_rgb: rgb_q,
+            query_cam: qc.intrinsics,
+        });
+    }
+    // Every direct method tracks the points DSO's selector chooses on the reference gray image.
+    let levels = cfg.levels_for(rc.intrinsics.width, rc.intrinsics.height);
+    let gray = Reference::new(
+        Pyramid::gray(&rgb_r, &rc.intrinsics, levels)?,
+        &depth,
+        &cfg.points,
+    )?;
+    let (reference, query) = match kind {
         MethodKind::Features(f) => (
-            Pyramid::new(f(&rgb_r)?, &rc.intrinsics)?,
+            Reference::with_points_of(Pyramid::new(f(&rgb_r)?, &rc.intrinsics)?, &gray)?,
             Pyramid::new(f(&rgb_q)?, &qc.intrinsics)?,
         ),
-        MethodKind::Indirect => {
-            return Ok(Prepared::Indirect {
-                ref_rgb: rgb_r,
-                depth,
-                ref_cam: rc.intrinsics,
-                query_rgb: rgb_q,
-                query_cam: qc.intrinsics,
-            });
-        }
+        _ => (
+            gray,
+            Pyramid::gray(
+                &rgb_q,
+                &qc.intrinsics,
+                cfg.levels_for(qc.intrinsics.width, qc.intrinsics.height),
+            )?,
+        ),
     };
-    let reference = match (kind, cfg.points.source) {
-        (MethodKind::Features(_), PointSource::Gray) => {
-            // The points gray tracking uses (chosen on the gray image), with feature values.
-            let gray = Pyramid::gray(&rgb_r, &rc.intrinsics, rp.levels())?;
-            let selected = Reference::new(gray, &depth, &cfg.points)?;
-            Reference::with_points_of(rp, &selected)?
-        }
-        _ => Reference::new(rp, &depth, &cfg.points)?,
-    };
-    Ok(Prepared::Direct {
-        reference,
-        query: qp,
-    })
-}
-
-fn mode_of(kind: &MethodKind) -> Mode {
-    match kind {
-        MethodKind::Features(_) => Mode::Features,
-        _ => Mode::Gray,
-    }
+    Ok(Prepared::Direct { reference, query })
 }
 
 /// Tracks a prepared pair from identity.
 fn run_prepared(prep: &Prepared, mode: Mode, cfg: &TrackConfig) -> TrackResult {
     match prep {
+        Prepared::Identity => TrackResult {
+            refcam_from_querycam: Pose::identity(),
+            affine: (0.0, 0.0),
+            rms: f64::NAN,
+            inliers: 0,
+            points: 0,
+            in_view: 0,
+            iterations: Vec::new(),
+            converged: true,
+            reason: String::new(),
+        },
         Prepared::Direct { reference, query } => {
             track(reference, query, mode, &Pose::identity(), cfg)
         }
@@ -302,13 +335,15 @@ pub fn evaluate(
             &format!("tracked ({})", m.name),
             "pairs",
         );
+        // A feature method without thresholds fails here, before any pair.
+        m.mode(cfg)?;
         for chunk in todo.chunks(32) {
             // Features come from one network call at a time; tracking runs pairs in parallel.
             let prepared: Vec<(usize, Result<Prepared>)> = chunk
                 .iter()
                 .map(|&i| (i, prepare(ds, &pairs[i], &m.kind, cfg)))
                 .collect();
-            let mode = mode_of(&m.kind);
+            let mode = m.mode(cfg)?;
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
                 .map(|(i, prep)| run_pair(ds, &pairs[*i], *i, prep, mode, cfg))
@@ -328,27 +363,50 @@ pub fn evaluate(
         all.insert(m.name.clone(), done.into_values().collect());
     }
     rec.finish()?;
+    let summary = summarize(split, &pairs, &all);
+    outputs::write_summary(out, &summary)?;
+    relockit_core::atomic::write_bytes(&out.join("summary.md"), markdown(&summary).as_bytes())?;
+    crate::plot::cumulative(&all, &out.join("cumulative"))?;
+    Ok(summary)
+}
+
+/// Scores per method and weather pair, per start-distance bin, every two methods compared.
+pub fn summarize(split: &str, pairs: &[Pair], all: &BTreeMap<String, Vec<PairResult>>) -> Summary {
     let mut scores = BTreeMap::new();
-    for (name, results) in &all {
+    let mut by_distance = BTreeMap::new();
+    for (name, results) in all {
         let mut by: BTreeMap<String, Vec<&PairResult>> = BTreeMap::new();
+        let mut bins: BTreeMap<String, Vec<&PairResult>> = BTreeMap::new();
         for r in results {
             by.entry(r.weather_pair.clone()).or_default().push(r);
             by.entry("all".into()).or_default().push(r);
+            if let Some(b) = outputs::distance_bin(r.start_distance_m) {
+                bins.entry(b).or_default().push(r);
+            }
         }
         scores.insert(
             name.clone(),
             by.into_iter().map(|(k, v)| (k, score(&v))).collect(),
         );
+        by_distance.insert(
+            name.clone(),
+            bins.into_iter().map(|(k, v)| (k, score(&v))).collect(),
+        );
     }
-    let summary = Summary {
+    let bootstrap = outputs::Bootstrap::default();
+    let distances: Vec<f64> = pairs
+        .iter()
+        .filter_map(|p| p.refcam_from_querycam.map(|t| t.translation.vector.norm()))
+        .collect();
+    Summary {
         split: split.to_string(),
         pairs: pairs.len(),
         scores,
-    };
-    outputs::write_summary(out, &summary)?;
-    relockit_core::atomic::write_bytes(&out.join("summary.md"), markdown(&summary).as_bytes())?;
-    crate::plot::cumulative(&all, &out.join("cumulative"))?;
-    Ok(summary)
+        by_distance,
+        comparisons: outputs::compare(all, bootstrap),
+        bootstrap,
+        start_distance: outputs::DistanceSpread::of(&distances),
+    }
 }
 
 fn run_pair(
@@ -379,6 +437,9 @@ fn run_pair(
     r.in_view = t.in_view;
     r.points = t.points;
     r.iterations = t.iterations.iter().sum();
+    if let Prepared::Direct { reference, .. } = prep {
+        r.point_set = reference.points[0].fingerprint();
+    }
     r.reason.clone_from(&t.reason);
     // A pair that did not converge counts as failed: its error is infinite.
     if t.converged {
@@ -407,7 +468,7 @@ pub fn track_pair(
     let cfg = &method.config(cfg);
     let prep = prepare(ds, p, &method.kind, cfg)?;
     let t0 = Instant::now();
-    let result = run_prepared(&prep, mode_of(&method.kind), cfg);
+    let result = run_prepared(&prep, method.mode(cfg)?, cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let truth = p.refcam_from_querycam;
     Ok(SinglePair {
@@ -424,22 +485,64 @@ fn write_results(out: &Path, method: &str, done: &BTreeMap<usize, PairResult>) -
     Ok(outputs::write_results(out, method, &rows)?)
 }
 
-/// The summary as a Markdown table.
+/// The summary as Markdown tables: per method and weather pair, per start-distance bin, the AUC
+/// differences with their block-bootstrap intervals, the start distances.
 pub fn markdown(s: &Summary) -> String {
     let mut t = format!(
-        "Relocalization tracking on split `{}` ({} pairs); translation error of `refcam_from_querycam`, failed pairs count as errors.\n\n",
+        "Relocalization tracking on split `{}` ({} pairs); translation error of `refcam_from_querycam`, failed pairs count as errors; closer / farther: the fraction of pairs that ended closer to / (converged) farther from the truth than their start.\n\n",
         s.split, s.pairs
     );
-    t.push_str("| method | weathers | pairs | failed | < 0.05 m | < 0.1 m | < 0.25 m | < 0.5 m | < 1 m | AUC 0..1 m | ms/pair |\n");
-    t.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
-    for (m, by) in &s.scores {
-        for (w, sc) in by {
-            let _ = write!(t, "| {m} | {w} | {} | {} |", sc.pairs, sc.failed);
-            for u in &sc.under {
-                let _ = write!(t, " {:.3} |", u);
+    let table = |t: &mut String, key: &str, by: &BTreeMap<String, BTreeMap<String, Score>>| {
+        let _ = writeln!(
+            t,
+            "| method | {key} | pairs | failed | < 0.05 m | < 0.1 m | < 0.25 m | < 0.5 m | < 1 m | AUC 0..1 m | closer | farther | ms/pair |"
+        );
+        t.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+        for (m, by) in by {
+            for (w, sc) in by {
+                let _ = write!(t, "| {m} | {w} | {} | {} |", sc.pairs, sc.failed);
+                for u in &sc.under {
+                    let _ = write!(t, " {u:.3} |");
+                }
+                let _ = writeln!(
+                    t,
+                    " {:.3} | {:.3} | {:.3} | {:.1} |",
+                    sc.auc, sc.closer, sc.farther, sc.median_ms
+                );
             }
-            let _ = writeln!(t, " {:.3} | {:.1} |", sc.auc, sc.median_ms);
         }
+    };
+    table(&mut t, "weathers", &s.scores);
+    t.push_str("\nBy start distance (the distance of the identity start from the truth):\n\n");
+    table(&mut t, "start distance", &s.by_distance);
+    let b = &s.bootstrap;
+    let _ = writeln!(
+        t,
+        "\nAUC differences (a - b) on the same pairs, 95 % moving-block bootstrap intervals (blocks of {} consecutive pairs, {} resamples, seed {}):\n\n| a | b | AUC a - b | 95 % interval |\n| --- | --- | ---: | --- |",
+        b.block, b.resamples, b.seed
+    );
+    for c in &s.comparisons {
+        let _ = writeln!(
+            t,
+            "| {} | {} | {:+.3} | [{:+.3}, {:+.3}] |",
+            c.a, c.b, c.difference, c.low, c.high
+        );
     }
+    let d = &s.start_distance;
+    let _ = writeln!(
+        t,
+        "\nStart distances: 5 % {:.2} m, 25 % {:.2} m, median {:.2} m, 75 % {:.2} m, 95 % {:.2} m, max {:.2} m; pairs per bin: {}.",
+        d.p5,
+        d.p25,
+        d.median,
+        d.p75,
+        d.p95,
+        d.max,
+        d.bins
+            .iter()
+            .map(|(k, v)| format!("{k}: {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     t
 }

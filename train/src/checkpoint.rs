@@ -4,7 +4,7 @@
 //! <run>/config.json                     resolved config + benchmark + tool version
 //! <run>/metrics.csv                     one row per step (losses, learning rate, pairs/s)
 //! <run>/validation.csv                  one row per validation
-//! <run>/checkpoints/step-NNNNNN/        model.bpk, optimizer.bpk, config.json, state.json
+//! <run>/checkpoints/step-NNNNNN/        model.bpk, optimizer.bpk, config.json, feature_stats.json, state.json
 //! <run>/best/                           copy of the checkpoint with the lowest validation metric
 //! <run>/recording.rrd                   Rerun recording (losses, validation, feature pictures)
 //! ```
@@ -100,6 +100,7 @@ pub fn save(
     optim: &ModuleOptimizer,
     config_json: &[u8],
     state: &CheckpointState,
+    stats: &crate::feature_stats::FeatureStats,
 ) -> Result<PathBuf> {
     let dir = step_dir(run, state.step);
     let model_bytes = model
@@ -111,12 +112,14 @@ pub fn save(
         .into_bytes()
         .map_err(|e| ck_err(&dir, e.to_string()))?;
     let state_bytes = serde_json::to_vec_pretty(state).map_err(|e| ck_err(&dir, e.to_string()))?;
+    let stats_bytes = serde_json::to_vec_pretty(stats).map_err(|e| ck_err(&dir, e.to_string()))?;
     write_dir(
         &dir,
         &[
             ("model.bpk", model_bytes.to_vec()),
             ("optimizer.bpk", optim_bytes.to_vec()),
             ("config.json", config_json.to_vec()),
+            (crate::feature_stats::FILE, stats_bytes),
             ("state.json", state_bytes),
         ],
     )?;
@@ -126,8 +129,16 @@ pub fn save(
 /// Copies checkpoint `from` to `<run>/best` (atomically).
 pub fn mark_best(run: &Path, from: &Path) -> Result<()> {
     let mut files = Vec::new();
-    for name in ["model.bpk", "config.json", "state.json"] {
+    for name in [
+        "model.bpk",
+        "config.json",
+        crate::feature_stats::FILE,
+        "state.json",
+    ] {
         let p = from.join(name);
+        if name == crate::feature_stats::FILE && !p.exists() {
+            continue; // a checkpoint made before feature statistics were stored
+        }
         files.push((name, std::fs::read(&p).map_err(|e| io(&p, e))?));
     }
     write_dir(&best_dir(run), &files)

@@ -9,6 +9,7 @@
 //! | `loss.rs` | the contrastive and Gauss-Newton losses |
 //! | `data.rs` | which pairs and matches a batch holds, read from an alignment's correspondences |
 //! | `checkpoint.rs` | the run folder: checkpoints, resume, the best checkpoint |
+//! | `feature_stats.rs` | a model's feature scale on training images, stored with each checkpoint (the tracker's thresholds) |
 //! | `training.rs` | the optimisation loop, validation, progress |
 //! | `pca.rs` | features to RGB for looking at them |
 //! | `inference.rs` | a checkpoint applied to an image (`relockit features`) |
@@ -18,6 +19,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod feature_stats;
 pub mod inference;
 pub mod loss;
 pub mod model;

@@ -293,6 +293,19 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         )),
     }
     let steps = cfg.run.steps;
+    // The images each checkpoint's feature scale is measured on: 8 reference images spread over
+    // the training pairs.
+    let stat_images: Vec<image::RgbImage> = {
+        let n = train_set.entries.len();
+        let k = n.min(8);
+        let mut picked: Vec<&(String, usize, String)> =
+            (0..k).map(|i| &train_set.entries[i * n / k].a).collect();
+        picked.dedup();
+        picked
+            .into_iter()
+            .map(|(seq, frame, cam)| ds.rgb(seq, cam, *frame))
+            .collect::<std::result::Result<_, _>>()?
+    };
     let val_batches = data::validation_batches(&ds, &val_set, &spec, cfg.run.seed)?;
     let mut metrics = outputs::read_metrics_before(&opts.out, start)?;
     let mut val_rows = outputs::read_validation_before(&opts.out, start + 1)?;
@@ -353,7 +366,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         *window = (0.0, 0);
         outputs::write_metrics(&opts.out, metrics)?;
         outputs::write_validation(&opts.out, &val_rows)?;
-        let dir = checkpoint::save(&opts.out, model, optim, &config_json, &state)?;
+        let stats =
+            crate::feature_stats::measure(&valid, &stat_images, cfg.model.in_channels, &plain)?;
+        let dir = checkpoint::save(&opts.out, model, optim, &config_json, &state, &stats)?;
         if best.is_none_or(|(_, m)| metric < m) {
             *best = Some((step, metric));
             checkpoint::mark_best(&opts.out, &dir)?;

@@ -33,6 +33,8 @@ pub struct ResultRow {
     pub query_camera: String,
     /// `reference weather -> query weather`.
     pub weather_pair: String,
+    /// The distance of the start (identity) from the truth: `|t|` of the true `refcam_from_querycam`.
+    pub start_distance_m: f64,
     pub converged: bool,
     /// Errors of the tracked `refcam_from_querycam` (infinite for a failed pair).
     pub translation_error_m: f64,
@@ -42,6 +44,9 @@ pub struct ResultRow {
     pub points: usize,
     pub iterations: usize,
     pub ms: f64,
+    /// The fingerprint of the reference points tracked (`RefPoints::fingerprint`, level 0):
+    /// equal for every direct method of a pair; empty for the others.
+    pub point_set: String,
     pub reason: String,
 }
 
@@ -55,6 +60,7 @@ impl Row for ResultRow {
         "query_frame",
         "query_camera",
         "weather_pair",
+        "start_distance_m",
         "converged",
         "translation_error_m",
         "rotation_error_deg",
@@ -63,6 +69,7 @@ impl Row for ResultRow {
         "points",
         "iterations",
         "ms",
+        "point_set",
         "reason",
     ];
 }
@@ -79,6 +86,9 @@ impl ResultRow {
             query_frame: p.query_frame,
             query_camera: p.query_camera.clone(),
             weather_pair,
+            start_distance_m: p
+                .refcam_from_querycam
+                .map_or(f64::NAN, |t| t.translation.vector.norm()),
             converged: false,
             translation_error_m: f64::INFINITY,
             rotation_error_deg: f64::INFINITY,
@@ -87,8 +97,14 @@ impl ResultRow {
             points: 0,
             iterations: 0,
             ms: 0.0,
+            point_set: String::new(),
             reason: String::new(),
         }
+    }
+
+    /// This pair's share of the AUC: `1 - min(error, 1 m)`.
+    pub fn auc_term(&self) -> f64 {
+        1.0 - self.translation_error_m.min(1.0)
     }
 
     /// Whether this row is the one of pair `p` (the split or the subset may have changed).
@@ -111,6 +127,11 @@ pub struct Score {
     pub under: Vec<f64>,
     pub auc: f64,
     pub median_ms: f64,
+    /// Fraction of pairs that ended closer to the truth than their start, and (converged) farther.
+    #[serde(default)]
+    pub closer: f64,
+    #[serde(default)]
+    pub farther: f64,
 }
 
 impl Score {
@@ -137,17 +158,127 @@ pub fn score(results: &[&ResultRow]) -> Score {
                 / n
         })
         .collect();
-    let auc = results
-        .iter()
-        .map(|r| 1.0 - r.translation_error_m.min(1.0))
-        .sum::<f64>()
-        / n;
+    let auc = results.iter().map(|r| r.auc_term()).sum::<f64>() / n;
+    let share = |f: &dyn Fn(&ResultRow) -> bool| results.iter().filter(|r| f(r)).count() as f64 / n;
     Score {
         pairs: results.len(),
         failed: results.iter().filter(|r| !r.converged).count(),
         under,
         auc,
         median_ms: crate::stats::median(results.iter().map(|r| r.ms).collect()),
+        closer: share(&|r| r.translation_error_m < r.start_distance_m),
+        farther: share(&|r| r.converged && r.translation_error_m > r.start_distance_m),
+    }
+}
+
+/// The start-distance bins of the summary, metres: `[lo, hi)`.
+pub const DISTANCE_BINS_M: [(f64, f64); 4] =
+    [(0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, f64::INFINITY)];
+
+/// The name of the bin holding `d` (`"0-0.5 m"`, ..., `"> 2 m"`); `None` for NaN.
+pub fn distance_bin(d: f64) -> Option<String> {
+    DISTANCE_BINS_M
+        .iter()
+        .find(|(lo, hi)| d >= *lo && d < *hi)
+        .map(|(lo, hi)| {
+            if hi.is_finite() {
+                format!("{lo}-{hi} m")
+            } else {
+                format!("> {lo} m")
+            }
+        })
+}
+
+/// The block bootstrap behind [`Comparison`]: moving blocks of `block` consecutive pairs (pairs
+/// are in route order, so neighbours are correlated), `resamples` resamples, a fixed seed.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Bootstrap {
+    pub block: usize,
+    pub resamples: usize,
+    pub seed: u64,
+}
+
+impl Default for Bootstrap {
+    fn default() -> Self {
+        Bootstrap {
+            block: 20,
+            resamples: 2000,
+            seed: 1,
+        }
+    }
+}
+
+/// AUC of `a` minus AUC of `b` on the same pairs, with its 95 % block-bootstrap interval.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    pub a: String,
+    pub b: String,
+    pub difference: f64,
+    pub low: f64,
+    pub high: f64,
+}
+
+/// Compares every two methods (`a` before `b` in name order) on the pairs both have, by index.
+pub fn compare(all: &BTreeMap<String, Vec<ResultRow>>, boot: Bootstrap) -> Vec<Comparison> {
+    let names: Vec<&String> = all.keys().collect();
+    let mut out = Vec::new();
+    for (i, a) in names.iter().enumerate() {
+        for b in &names[i + 1..] {
+            let bmap: BTreeMap<usize, &ResultRow> = all[*b].iter().map(|r| (r.index, r)).collect();
+            let mut d: Vec<(usize, f64)> = all[*a]
+                .iter()
+                .filter_map(|r| {
+                    bmap.get(&r.index)
+                        .map(|q| (r.index, r.auc_term() - q.auc_term()))
+                })
+                .collect();
+            d.sort_by_key(|x| x.0);
+            let d: Vec<f64> = d.into_iter().map(|x| x.1).collect();
+            let (lo, hi) =
+                crate::stats::block_bootstrap_mean(&d, boot.block, boot.resamples, boot.seed);
+            out.push(Comparison {
+                a: (*a).clone(),
+                b: (*b).clone(),
+                difference: crate::stats::mean(&d),
+                low: lo,
+                high: hi,
+            });
+        }
+    }
+    out
+}
+
+/// Quantiles of the start distances and the number of pairs per bin.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct DistanceSpread {
+    pub p5: f64,
+    pub p25: f64,
+    pub median: f64,
+    pub p75: f64,
+    pub p95: f64,
+    pub max: f64,
+    pub bins: BTreeMap<String, usize>,
+}
+
+impl DistanceSpread {
+    pub fn of(distances: &[f64]) -> DistanceSpread {
+        let s = crate::stats::sorted(distances.iter().copied().filter(|d| !d.is_nan()).collect());
+        let q = |x| crate::stats::quantile_sorted(&s, x);
+        let mut bins = BTreeMap::new();
+        for d in &s {
+            if let Some(b) = distance_bin(*d) {
+                *bins.entry(b).or_insert(0) += 1;
+            }
+        }
+        DistanceSpread {
+            p5: q(0.05),
+            p25: q(0.25),
+            median: q(0.5),
+            p75: q(0.75),
+            p95: q(0.95),
+            max: s.last().copied().unwrap_or(f64::NAN),
+            bins,
+        }
     }
 }
 
@@ -158,6 +289,17 @@ pub struct Summary {
     pub pairs: usize,
     /// method -> weather pair (and "all") -> score.
     pub scores: BTreeMap<String, BTreeMap<String, Score>>,
+    /// method -> start-distance bin ([`distance_bin`]) -> score.
+    #[serde(default)]
+    pub by_distance: BTreeMap<String, BTreeMap<String, Score>>,
+    /// Every two methods' AUC difference with its block-bootstrap interval.
+    #[serde(default)]
+    pub comparisons: Vec<Comparison>,
+    #[serde(default)]
+    pub bootstrap: Bootstrap,
+    /// How far the pairs start from the truth.
+    #[serde(default)]
+    pub start_distance: DistanceSpread,
 }
 
 impl Summary {
@@ -259,6 +401,46 @@ mod tests {
     use super::*;
     use crate::outputs::table::check_columns;
 
+    #[test]
+    fn distance_bins_by_hand() {
+        assert_eq!(distance_bin(0.0).as_deref(), Some("0-0.5 m"));
+        assert_eq!(distance_bin(0.5).as_deref(), Some("0.5-1 m"));
+        assert_eq!(distance_bin(1.99).as_deref(), Some("1-2 m"));
+        assert_eq!(distance_bin(2.0).as_deref(), Some("> 2 m"));
+        assert_eq!(distance_bin(f64::NAN), None);
+    }
+
+    /// Method a is 0.1 better than b on every pair: the difference and its whole interval are 0.1;
+    /// a method against itself gives exactly zero.
+    #[test]
+    fn comparisons_by_hand() {
+        let a: Vec<ResultRow> = (0..50)
+            .map(|i| row(i, 0.1 + 0.01 * (i % 7) as f64, ""))
+            .collect();
+        let b: Vec<ResultRow> = a
+            .iter()
+            .map(|r| ResultRow {
+                translation_error_m: r.translation_error_m + 0.1,
+                ..r.clone()
+            })
+            .collect();
+        let all: BTreeMap<String, Vec<ResultRow>> = [
+            ("a".to_string(), a.clone()),
+            ("b".to_string(), b),
+            ("c".to_string(), a),
+        ]
+        .into();
+        let c = compare(&all, Bootstrap::default());
+        assert_eq!(c.len(), 3);
+        let ab = &c[0];
+        assert_eq!((ab.a.as_str(), ab.b.as_str()), ("a", "b"));
+        for v in [ab.difference, ab.low, ab.high] {
+            assert!((v - 0.1).abs() < 1e-9, "{ab:?}");
+        }
+        let ac = &c[1];
+        assert_eq!((ac.difference, ac.low, ac.high), (0.0, 0.0, 0.0));
+    }
+
     fn row(index: usize, error: f64, reason: &str) -> ResultRow {
         ResultRow {
             index,
@@ -269,6 +451,7 @@ mod tests {
             query_frame: 4,
             query_camera: "front".into(),
             weather_pair: "wet_noon -> fog".into(),
+            start_distance_m: 0.2,
             converged: error.is_finite(),
             translation_error_m: error,
             rotation_error_deg: error,
@@ -277,6 +460,7 @@ mod tests {
             points: 20,
             iterations: 7,
             ms: 1.5,
+            point_set: "00ff".into(),
             reason: reason.into(),
         }
     }
@@ -317,11 +501,19 @@ mod tests {
         assert!((s.auc - (0.95 + 0.7 + 0.0) / 3.0).abs() < 1e-12);
         assert!((s.under_at(0.05) - 1.0 / 3.0).abs() < 1e-12);
         assert!((s.under_at(0.5) - 2.0 / 3.0).abs() < 1e-12);
+        // Start 0.2 m away: 0.05 ends closer, 0.3 farther, the failed pair neither.
+        assert!((s.closer - 1.0 / 3.0).abs() < 1e-12 && (s.farther - 1.0 / 3.0).abs() < 1e-12);
         let summary = Summary {
             split: "test".into(),
             pairs: 3,
             scores: [("gray".to_string(), [("all".to_string(), s)].into())].into(),
+            by_distance: BTreeMap::new(),
+            comparisons: Vec::new(),
+            bootstrap: Bootstrap::default(),
+            start_distance: DistanceSpread::of(&[0.2, 0.7, 1.5, 2.5, f64::NAN]),
         };
+        assert_eq!(summary.start_distance.bins.len(), 4);
+        assert_eq!(summary.start_distance.median, 1.5);
         let dir = tempfile::tempdir().expect("tmp");
         write_summary(dir.path(), &summary).expect("write");
         assert_eq!(read_summary(dir.path()).expect("read"), summary);
