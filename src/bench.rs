@@ -9,14 +9,24 @@ use crate::rayon_threads;
 /// Direct tracking of a synthetic pair: time per pair and error, by mode and channels.
 pub fn bench_track(size: u32, dims: &[usize], points: &[usize], repeats: usize) -> Result<()> {
     println!(
-        "direct tracking of a synthetic {size}x{size} pair (5 levels, known motion 0.14 m), {} threads:",
+        "direct tracking of a synthetic {size}x{size} pair (DSO's levels, known motion 0.14 m), {} threads:",
         rayon_threads()
     );
-    println!("  mode      D  points  ms (1 core)  ms/pair (all cores)  error [m]");
+    println!(
+        "  mode      D  points  all levels  levels  iterations  ms (1 core)  ms/pair (all cores)  error [m]"
+    );
     for t in relockit_track::bench::run(size, dims, points, repeats) {
         println!(
-            "  {:<8} {:>2}  {:>6}  {:>11.2}  {:>19.2}  {:.5}",
-            t.mode, t.channels, t.points, t.ms_single, t.ms_parallel, t.translation_error_m
+            "  {:<8} {:>2}  {:>6}  {:>10}  {:>6}  {:>10}  {:>11.2}  {:>19.2}  {:.5}",
+            t.mode,
+            t.channels,
+            t.points,
+            t.points_all_levels,
+            t.levels,
+            t.iterations,
+            t.ms_single,
+            t.ms_parallel,
+            t.translation_error_m
         );
     }
     Ok(())

@@ -72,7 +72,9 @@ fn gray_tracking_recovers_a_known_motion_and_knows_when_it_failed() {
     let p = pair(&cfg, (0, 2));
     let motion = p.truth.translation.vector.norm();
     assert!(motion > 0.2, "the test pair barely moves ({motion} m)");
-    // From identity (the paper's protocol).
+    // From identity (the paper's protocol). DSO's schedule (10 iterations at the finest level, stop
+    // at a 1e-3 increment) and its dilated points (depth interpolated from their neighbours) end
+    // about a centimetre from the truth on this 0.39 m motion (1.1 cm when this bound was set).
     let r = track(
         &p.reference,
         &p.query,
@@ -83,7 +85,7 @@ fn gray_tracking_recovers_a_known_motion_and_knows_when_it_failed() {
     let (te, re) = errors(&r.refcam_from_querycam, &p.truth);
     eprintln!("motion {motion:.3} m; from identity: {te:.4} m, {re:.4} deg, {r:?}");
     assert!(
-        r.converged && te < 0.01 && re < 0.1,
+        r.converged && te < 0.02 && re < 0.1,
         "{te} m {re} deg {r:?}"
     );
     // From a perturbed start inside the basin.
@@ -94,7 +96,7 @@ fn gray_tracking_recovers_a_known_motion_and_knows_when_it_failed() {
     let r = track(&p.reference, &p.query, Mode::Gray, &(kick * p.truth), &cfg);
     let (te, re) = errors(&r.refcam_from_querycam, &p.truth);
     assert!(
-        r.converged && te < 0.01 && re < 0.1,
+        r.converged && te < 0.02 && re < 0.1,
         "perturbed: {te} m {re} deg {r:?}"
     );
     // Far outside: no confident wrong answer.

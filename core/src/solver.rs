@@ -95,8 +95,9 @@ impl<const N: usize> NormalEquationsN<N> {
     /// Adds `w j j^T` and `w j r` with a weight chosen by the caller (e.g. one robust weight for all
     /// channels of a multi-channel residual); the cost is the caller's to add.
     pub fn add_weighted(&mut self, j: &SVector<f64, N>, r: f64, w: f64) {
-        self.h += j * j.transpose() * w;
-        self.g += j * (w * r);
+        // In place, one pass: h += w j j^T, g += w r j.
+        self.h.ger(w, j, j, 1.0);
+        self.g.axpy(w * r, j, 1.0);
         self.count += 1;
     }
 

@@ -48,7 +48,12 @@ fn render(cam: &PinholeCamera, cam_from_ref: &Pose, channels: usize) -> Planes {
 pub struct TrackTiming {
     pub mode: String,
     pub channels: usize,
+    /// Reference points at level 0 and on all levels together.
     pub points: usize,
+    pub points_all_levels: usize,
+    /// Pyramid levels tracked (DSO's rule) and LM iterations of the last run, all levels.
+    pub levels: usize,
+    pub iterations: usize,
     /// Median milliseconds of one `track` call on one core.
     pub ms_single: f64,
     /// Milliseconds per pair with pairs tracked in parallel on all cores.
@@ -90,11 +95,13 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
         let query = pyr(&truth);
         let mut times = Vec::new();
         let mut err = f64::NAN;
+        let mut iterations = 0;
         for _ in 0..repeats.max(1) {
             let t0 = Instant::now();
             let r = track(&reference, &query, mode, &Pose::identity(), &cfg);
             times.push(t0.elapsed().as_secs_f64() * 1e3);
             err = translation_error(&r.refcam_from_querycam, &truth.inverse());
+            iterations = r.iterations.iter().sum();
         }
         times.sort_by(f64::total_cmp);
         let jobs = 4 * rayon::current_num_threads();
@@ -111,6 +118,9 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
             },
             channels: d,
             points: reference.points[0].len(),
+            points_all_levels: reference.points.iter().map(|p| p.len()).sum(),
+            levels,
+            iterations,
             ms_single: times[times.len() / 2],
             ms_parallel: par,
             translation_error_m: err,

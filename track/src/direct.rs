@@ -228,9 +228,14 @@ fn linearize(
         inlier_sq: 0.0,
     };
     let (mut h6, mut g6) = (nalgebra::Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
+    // A rotation matrix is cheaper per point than the quaternion.
+    let (rot, tr) = (
+        s.t.rotation.to_rotation_matrix().into_inner(),
+        s.t.translation.vector,
+    );
     for i in 0..pts.len() {
         let p = cam.unproject(&Point2::new(pts.u[i], pts.v[i]), pts.z[i]);
-        let q = s.t * p;
+        let q = nalgebra::Point3::from(rot * p.coords + tr);
         let uv = if q.z > 1e-3 { cam.project(&q) } else { None };
         let Some(uv) = uv.filter(|uv| query.inside(uv.x, uv.y, border)) else {
             continue;
@@ -398,7 +403,8 @@ pub fn track(
                     lambda = limit;
                 }
             }
-            if !(inc.norm() > cfg.step_tolerance) {
+            // (A non-finite increment was zeroed above.)
+            if inc.norm() <= cfg.step_tolerance {
                 break;
             }
         }

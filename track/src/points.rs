@@ -183,8 +183,7 @@ pub struct Selected {
 /// aligns with a random direction; where a `2 pot` cell got none, the best pixel whose level-1
 /// gradient exceeds `0.75` of the threshold, and likewise for `4 pot` cells on level 2.
 fn select_with_potential(
-    g: [&[f32]; 3],
-    dims: [(usize, usize); 3],
+    (g, dims): ([&[f32]; 3], [(usize, usize); 3]),
     grad0: &Planes,
     ths: (&[f32], usize),
     usable: &dyn Fn(usize, usize) -> bool,
@@ -317,8 +316,7 @@ pub fn select_dso(
     let mut pot = cfg.potential.max(1);
     let run = |pot: usize, rng: &mut rand_chacha::ChaCha8Rng| {
         select_with_potential(
-            [&g0, &g1, &g2],
-            dims,
+            ([&g0, &g1, &g2], dims),
             image,
             (&ths, bw),
             usable,
