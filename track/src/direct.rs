@@ -192,13 +192,15 @@ impl Linear {
 }
 
 /// How residuals are scored: affine brightness or not, the Huber threshold, the outlier cutoff,
-/// the border margin.
+/// the border margin; `system: false` computes the energy and counts only (a trial step, as DSO's
+/// `calcRes`), `true` the normal equations too (DSO's `calcGSSSE`, after an accepted step).
 #[derive(Clone, Copy, Debug)]
 struct Scoring {
     affine: bool,
     huber: f64,
     cutoff: f64,
     border: f64,
+    system: bool,
 }
 
 fn linearize(
@@ -214,6 +216,7 @@ fn linearize(
         huber,
         cutoff,
         border,
+        system,
     } = sc;
     let c = pts.channels;
     buf.resize(3 * c, 0.0);
@@ -261,6 +264,9 @@ fn linearize(
         lin.inliers += 1;
         lin.inlier_sq += sq;
         lin.energy += kernel.cost(norm);
+        if !system {
+            continue;
+        }
         let w = kernel.weight(norm);
         let jgeo: Matrix2x6<f64> = cam.project_jacobian(&q) * point_jacobian(&q.coords);
         if affine {
@@ -343,23 +349,25 @@ pub fn track(
         }
         let cam = &query.cams[lvl];
         let sampler = &query.samplers[lvl];
-        let mut lin_at = |st: &State, cutoff: f64| {
+        let mut lin_at = |st: &State, cutoff: f64, system: bool| {
             let sc = Scoring {
                 affine,
                 huber: base.huber,
                 cutoff,
                 border: cfg.border_px,
+                system,
             };
             linearize(pts, cam, sampler, st, sc, &mut buf)
         };
         // DSO: while most points in view are outliers, relax this level's cutoff.
         let mut factor = 1.0;
-        let mut lin = lin_at(&s, base.cutoff);
+        let mut lin = lin_at(&s, base.cutoff, false);
         while lin.outlier_fraction() > cfg.cutoff_relax_fraction && factor < cfg.cutoff_relax_max {
             factor *= 2.0;
-            lin = lin_at(&s, base.cutoff * factor);
+            lin = lin_at(&s, base.cutoff * factor, false);
         }
         let cutoff = base.cutoff * factor;
+        lin = lin_at(&s, cutoff, true);
         let max_it = cfg
             .iterations
             .get(lvl)
@@ -392,10 +400,10 @@ pub fn track(
                 a: s.a + inc[6],
                 b: s.b + inc[7],
             };
-            let new = lin_at(&trial, cutoff);
+            let new = lin_at(&trial, cutoff, false);
             if new.mean_energy() < lin.mean_energy() {
                 s = trial;
-                lin = new;
+                lin = lin_at(&s, cutoff, true);
                 lambda *= 0.5;
             } else {
                 lambda *= 4.0;
@@ -409,7 +417,7 @@ pub fn track(
             }
         }
         if lvl == 0 && factor > 1.0 {
-            lin = lin_at(&s, base.cutoff);
+            lin = lin_at(&s, base.cutoff, false);
         }
         last = Some(lin);
         if factor > 1.0 && !repeated {
