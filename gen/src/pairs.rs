@@ -174,3 +174,28 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod preset_tests {
+    /// The medium and paper presets plan (routes long enough, separate splits) and pair every
+    /// ordered weather combination on every val and test route.
+    #[test]
+    fn medium_and_paper_presets_plan_and_pair() {
+        for (name, routes) in [("medium", 6), ("paper", 9)] {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join(format!("../scenes/{name}.toml"));
+            let scene = crate::config::load_scene(&path).expect("scene");
+            assert_eq!(scene.config.routes.len(), routes, "{name}");
+            let plan = crate::plan::build_plan(&scene, &[]).expect("plan");
+            let pairs =
+                super::build_pairs(&plan, &scene.config.pairs, scene.config.reference_weather());
+            for split in ["val", "test"] {
+                let combos: std::collections::BTreeSet<(&str, &str)> = pairs[split]
+                    .iter()
+                    .map(|p| (p.ref_sequence.as_str(), p.query_sequence.as_str()))
+                    .collect();
+                assert_eq!(combos.len(), 6 * routes / 3, "{name} {split}: {combos:?}");
+            }
+        }
+    }
+}
