@@ -173,10 +173,7 @@ mod tests {
             }
         }
     }
-}
 
-#[cfg(test)]
-mod preset_tests {
     /// The medium and paper presets plan (routes long enough, separate splits) and pair every
     /// ordered weather combination on every val and test route.
     #[test]
@@ -187,8 +184,7 @@ mod preset_tests {
             let scene = crate::config::load_scene(&path).expect("scene");
             assert_eq!(scene.config.routes.len(), routes, "{name}");
             let plan = crate::plan::build_plan(&scene, &[]).expect("plan");
-            let pairs =
-                super::build_pairs(&plan, &scene.config.pairs, scene.config.reference_weather());
+            let pairs = build_pairs(&plan, &scene.config.pairs, scene.config.reference_weather());
             for split in ["val", "test"] {
                 let combos: std::collections::BTreeSet<(&str, &str)> = pairs[split]
                     .iter()

@@ -85,11 +85,6 @@ impl Method<'_> {
             _ => Ok(Mode::Gray),
         }
     }
-
-    /// Whether this method runs the direct tracker (and so tracks the shared reference points).
-    pub fn is_direct(&self) -> bool {
-        matches!(self.kind, MethodKind::Gray | MethodKind::Features(_))
-    }
 }
 
 /// The pairs of a split with their truth (from `ground_truth/<split>.csv` when withheld).
@@ -336,14 +331,13 @@ pub fn evaluate(
             "pairs",
         );
         // A feature method without thresholds fails here, before any pair.
-        m.mode(cfg)?;
+        let mode = m.mode(cfg)?;
         for chunk in todo.chunks(32) {
             // Features come from one network call at a time; tracking runs pairs in parallel.
             let prepared: Vec<(usize, Result<Prepared>)> = chunk
                 .iter()
                 .map(|&i| (i, prepare(ds, &pairs[i], &m.kind, cfg)))
                 .collect();
-            let mode = m.mode(cfg)?;
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
                 .map(|(i, prep)| run_pair(ds, &pairs[*i], *i, prep, mode, cfg))

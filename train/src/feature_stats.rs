@@ -88,13 +88,10 @@ pub fn measure(
             .try_to_vec::<f32>()
             .map_err(|e| Error::Other(format!("feature readback: {e:?}")))?;
         feats.add(d, &data);
-        let g: Vec<f32> = rgb
-            .pixels()
-            .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
-            .collect();
-        gray.add(1, &g);
+        // The training input's gray (0..1), in gray units below.
+        gray.add(1, &crate::data::image_to_chw(rgb, 1));
     }
-    let (feature_spread, gray_spread) = (feats.spread(), gray.spread());
+    let (feature_spread, gray_spread) = (feats.spread(), 255.0 * gray.spread());
     if !(feature_spread > 0.0 && gray_spread > 0.0) {
         return Err(Error::Other(format!(
             "feature statistics on {} images: features spread {feature_spread}, gray {gray_spread} (constant images or features)",
