@@ -13,11 +13,11 @@ pub fn bench_track(size: u32, dims: &[usize], points: &[usize], repeats: usize) 
         rayon_threads()
     );
     println!(
-        "  mode      D  points  all levels  levels  iterations  ms (1 core)  ms/pair (all cores)  error [m]"
+        "  mode      D  points  all levels  levels  iterations  ms (1 core)  fastest  ms/pair (all cores)  error [m]"
     );
     for t in relockit_track::bench::run(size, dims, points, repeats) {
         println!(
-            "  {:<8} {:>2}  {:>6}  {:>10}  {:>6}  {:>10}  {:>11.2}  {:>19.2}  {:.5}",
+            "  {:<8} {:>2}  {:>6}  {:>10}  {:>6}  {:>10}  {:>11.2}  {:>7.2}  {:>19.2}  {:.5}",
             t.mode,
             t.channels,
             t.points,
@@ -25,6 +25,7 @@ pub fn bench_track(size: u32, dims: &[usize], points: &[usize], repeats: usize) 
             t.levels,
             t.iterations,
             t.ms_single,
+            t.ms_single_min,
             t.ms_parallel,
             t.translation_error_m
         );

@@ -24,6 +24,7 @@ pub enum Kernel {
 
 impl Kernel {
     /// `rho(r)`, the robust cost of residual `r`.
+    #[inline]
     pub fn cost(&self, r: f64) -> f64 {
         match *self {
             Kernel::L2 => 0.5 * r * r,
@@ -41,6 +42,7 @@ impl Kernel {
     }
 
     /// The IRLS weight `rho'(r) / r`.
+    #[inline]
     pub fn weight(&self, r: f64) -> f64 {
         match *self {
             Kernel::L2 => 1.0,

@@ -56,6 +56,8 @@ pub struct TrackTiming {
     pub iterations: usize,
     /// Median milliseconds of one `track` call on one core.
     pub ms_single: f64,
+    /// The fastest call on one core (the least disturbed by other load on a shared machine).
+    pub ms_single_min: f64,
     /// Milliseconds per pair with pairs tracked in parallel on all cores.
     pub ms_parallel: f64,
     pub translation_error_m: f64,
@@ -122,6 +124,7 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
             levels,
             iterations,
             ms_single: times[times.len() / 2],
+            ms_single_min: times[0],
             ms_parallel: par,
             translation_error_m: err,
         });

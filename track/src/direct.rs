@@ -14,7 +14,13 @@
 //! nothing to the normal equations; points projecting outside the image (2 px margin) are skipped.
 //! Without the affine terms the D channels reduce to a 2x2 system per point (`sum_c g_c g_c^T`,
 //! `sum_c g_c r_c`), so the cost per point does not grow with the Jacobian's size: O(D) for the
-//! sums, O(1) for the 6x6 update.
+//! sums, O(1) for the 6x6 update (two rows of the 2x2 system's Cholesky factor).
+//!
+//! Speed (DSO's `calcRes` / `calcGSSSE` split): an energy evaluation samples values only and keeps
+//! each inlier's bilinear corners, query-camera point, weight and residuals; the normal equations
+//! of an accepted state are built from that buffer (gradients sampled at the kept corners, no
+//! second projection) as rows of `sqrt(w) J` in f32 columns whose dot products (f32 lanes, f64
+//! per block of 256) give `H`. Gray, with one channel, has its own unrolled instance.
 //!
 //! The schedule is DSO's coarse tracker (`CoarseTracker::trackNewestCoarse`): coarse to fine, per
 //! level the cutoff doubled while more than 60 % of the points in view are outliers, then LM
@@ -24,13 +30,13 @@
 //! first level that needed a relaxed cutoff tracked once more. The result converged when, at the
 //! finest level, enough points are in view and enough of those are inliers.
 
-use nalgebra::{Matrix2, Matrix2x6, Point2, SVector, Vector2, Vector6};
+use nalgebra::{SVector, Vector6};
 use relockit_core::camera::PinholeCamera;
 use relockit_core::depth::DepthMap;
 use relockit_core::pose::Pose;
-use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian};
+use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step};
 
-use crate::planes::{Planes, Sampler};
+use crate::planes::{Corners, Planes, Sampler};
 use crate::points::{PointConfig, RefPoints, select};
 use crate::{Result, TrackError};
 
@@ -162,16 +168,16 @@ struct State {
     b: f64,
 }
 
-/// One linearisation at a state: energy, normal equations and counts.
-struct Linear {
+/// The energy of one state: its sum and counts (DSO's `calcRes`).
+#[derive(Clone, Copy, Debug)]
+struct Energy {
     energy: f64,
-    eq: NormalEquationsN<8>,
     in_view: usize,
     inliers: usize,
     inlier_sq: f64,
 }
 
-impl Linear {
+impl Energy {
     /// DSO's acceptance measure: the mean energy over the points in view (outliers included).
     fn mean_energy(&self) -> f64 {
         if self.in_view == 0 {
@@ -192,114 +198,261 @@ impl Linear {
 }
 
 /// How residuals are scored: affine brightness or not, the Huber threshold, the outlier cutoff,
-/// the border margin; `system: false` computes the energy and counts only (a trial step, as DSO's
-/// `calcRes`), `true` the normal equations too (DSO's `calcGSSSE`, after an accepted step).
+/// the border margin.
 #[derive(Clone, Copy, Debug)]
 struct Scoring {
     affine: bool,
     huber: f64,
     cutoff: f64,
     border: f64,
-    system: bool,
 }
 
-fn linearize(
+/// An inlier of the last energy evaluation: what its normal-equation terms need (DSO's
+/// `buf_warped_*`), so that an accepted state's system is built without projecting again.
+#[derive(Clone, Copy, Debug)]
+struct Warped {
+    /// The reference point's index.
+    point: usize,
+    corners: Corners,
+    /// The point in the query camera.
+    q: [f64; 3],
+    /// Huber weight of the residual norm.
+    w: f64,
+}
+
+/// The inliers of the last energy evaluation and their residuals (`C` per inlier).
+#[derive(Default)]
+struct WarpBuffer {
+    warped: Vec<Warped>,
+    residuals: Vec<f32>,
+    scratch: Vec<f32>,
+    /// `sqrt(w) J` per parameter, for [`system`].
+    columns: [Vec<f32>; 8],
+}
+
+/// The energy of state `s` on `pts`; `buf` keeps its inliers for [`system`].
+fn energy(
     pts: &RefPoints,
     cam: &PinholeCamera,
     query: &Sampler,
     s: &State,
     sc: Scoring,
-    buf: &mut Vec<f32>,
-) -> Linear {
-    let Scoring {
-        affine,
-        huber,
-        cutoff,
-        border,
-        system,
-    } = sc;
-    let c = pts.channels;
-    buf.resize(3 * c, 0.0);
-    let kernel = Kernel::Huber(huber);
-    let out_cost = kernel.cost(cutoff);
-    let ea = s.a.exp();
-    let mut lin = Linear {
+    buf: &mut WarpBuffer,
+) -> Energy {
+    // Gray (one channel) gets its own instance, with the channel loops unrolled.
+    if pts.channels == 1 {
+        energy_n::<1>(pts, cam, query, s, sc, buf)
+    } else {
+        energy_n::<0>(pts, cam, query, s, sc, buf)
+    }
+}
+
+/// [`energy`] for `N` channels (`0`: as many as `pts` has).
+#[inline(always)]
+fn energy_n<const N: usize>(
+    pts: &RefPoints,
+    cam: &PinholeCamera,
+    query: &Sampler,
+    s: &State,
+    sc: Scoring,
+    buf: &mut WarpBuffer,
+) -> Energy {
+    let c = if N > 0 { N } else { pts.channels };
+    buf.warped.clear();
+    buf.residuals.clear();
+    buf.scratch.resize(3 * c, 0.0);
+    let kernel = Kernel::Huber(sc.huber);
+    let out_cost = kernel.cost(sc.cutoff);
+    let (ea, b) = if sc.affine {
+        (s.a.exp() as f32, s.b as f32)
+    } else {
+        (1.0, 0.0)
+    };
+    let mut e = Energy {
         energy: 0.0,
-        eq: NormalEquationsN::default(),
         in_view: 0,
         inliers: 0,
         inlier_sq: 0.0,
     };
-    let (mut h6, mut g6) = (nalgebra::Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
     // A rotation matrix is cheaper per point than the quaternion.
-    let (rot, tr) = (
-        s.t.rotation.to_rotation_matrix().into_inner(),
-        s.t.translation.vector,
-    );
+    let r = s.t.rotation.to_rotation_matrix().into_inner();
+    let t = s.t.translation.vector;
+    let (fx, fy, cx, cy) = (cam.fx, cam.fy, cam.cx, cam.cy);
+    let (ifx, ify) = (1.0 / fx, 1.0 / fy);
+    let vals = &mut buf.scratch[..c];
     for i in 0..pts.len() {
-        let p = cam.unproject(&Point2::new(pts.u[i], pts.v[i]), pts.z[i]);
-        let q = nalgebra::Point3::from(rot * p.coords + tr);
-        let uv = if q.z > 1e-3 { cam.project(&q) } else { None };
-        let Some(uv) = uv.filter(|uv| query.inside(uv.x, uv.y, border)) else {
+        let z = pts.z[i];
+        let (x, y) = ((pts.u[i] - cx) * ifx * z, (pts.v[i] - cy) * ify * z);
+        let qx = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x;
+        let qy = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y;
+        let qz = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
+        if qz <= 1e-3 {
             continue;
-        };
-        lin.in_view += 1;
-        query.sample(uv.x, uv.y, buf);
+        }
+        let iz = 1.0 / qz;
+        let (u, v) = (fx * qx * iz + cx, fy * qy * iz + cy);
+        if !query.inside(u, v, sc.border) {
+            continue;
+        }
+        e.in_view += 1;
+        let corners = query.corners(u, v);
+        query.values_n(&corners, c, vals);
         let refv = &pts.values[i * c..(i + 1) * c];
-        let mut sq = 0.0f64;
+        let mut sq = 0.0f32;
         for ch in 0..c {
-            let r = f64::from(buf[3 * ch])
-                - if affine {
-                    ea * f64::from(refv[ch]) + s.b
-                } else {
-                    f64::from(refv[ch])
-                };
-            sq += r * r;
+            vals[ch] -= ea * refv[ch] + b;
+            sq += vals[ch] * vals[ch];
         }
+        let sq = f64::from(sq);
         let norm = sq.sqrt();
-        if norm > cutoff {
-            lin.energy += out_cost;
+        if norm > sc.cutoff {
+            e.energy += out_cost;
             continue;
         }
-        lin.inliers += 1;
-        lin.inlier_sq += sq;
-        lin.energy += kernel.cost(norm);
-        if !system {
-            continue;
+        e.inliers += 1;
+        e.inlier_sq += sq;
+        e.energy += kernel.cost(norm);
+        buf.warped.push(Warped {
+            point: i,
+            corners,
+            q: [qx, qy, qz],
+            w: kernel.weight(norm),
+        });
+        if N == 1 {
+            buf.residuals.push(vals[0]);
+        } else {
+            buf.residuals.extend_from_slice(vals);
         }
-        let w = kernel.weight(norm);
-        let jgeo: Matrix2x6<f64> = cam.project_jacobian(&q) * point_jacobian(&q.coords);
-        if affine {
-            for ch in 0..c {
-                let g = Vector2::new(f64::from(buf[3 * ch + 1]), f64::from(buf[3 * ch + 2]));
-                let r = f64::from(buf[3 * ch]) - (ea * f64::from(refv[ch]) + s.b);
-                let j6 = jgeo.transpose() * g;
-                let mut j = SVector::<f64, 8>::zeros();
-                j.fixed_rows_mut::<6>(0).copy_from(&j6);
-                j[6] = -ea * f64::from(refv[ch]);
-                j[7] = -1.0;
-                lin.eq.add_weighted(&j, r, w);
+    }
+    e
+}
+
+/// The rows of `d u' / d delta` (2x6) at the query-camera point `q`: `d pi / d P' [I | -[P']_x]`.
+#[inline]
+fn projection_rows(cam: &PinholeCamera, q: &[f64; 3]) -> ([f64; 6], [f64; 6]) {
+    let [x, y, z] = *q;
+    let iz = 1.0 / z;
+    let (xi, yi) = (x * iz, y * iz);
+    let (fx, fy) = (cam.fx * iz, cam.fy * iz);
+    (
+        [fx, 0.0, -fx * xi, -fx * xi * y, fx * (z + x * xi), -fx * y],
+        [0.0, fy, -fy * yi, -fy * (z + y * yi), fy * x * yi, fy * x],
+    )
+}
+
+/// The normal equations (`sum w J^T J`, `sum w J^T r`) of the inliers the last [`energy`] call
+/// kept; `s` must be the state it evaluated.
+fn system(
+    pts: &RefPoints,
+    cam: &PinholeCamera,
+    query: &Sampler,
+    s: &State,
+    affine: bool,
+    buf: &mut WarpBuffer,
+) -> NormalEquationsN<8> {
+    match (pts.channels, affine) {
+        (1, true) => system_n::<1, true>(pts, cam, query, s, buf),
+        (1, false) => system_n::<1, false>(pts, cam, query, s, buf),
+        (_, true) => system_n::<0, true>(pts, cam, query, s, buf),
+        (_, false) => system_n::<0, false>(pts, cam, query, s, buf),
+    }
+}
+
+/// [`system`] for `N` channels (`0`: as many as `pts` has), with or without the affine terms.
+#[inline(always)]
+fn system_n<const N: usize, const AFFINE: bool>(
+    pts: &RefPoints,
+    cam: &PinholeCamera,
+    query: &Sampler,
+    s: &State,
+    buf: &mut WarpBuffer,
+) -> NormalEquationsN<8> {
+    let c = if N > 0 { N } else { pts.channels };
+    let n = if AFFINE { 8 } else { 6 };
+    // Rows of sqrt(w) J, one column per parameter (two rows per point in feature mode: the
+    // Cholesky factor of sum_c g_c g_c^T), then H = the columns' dot products.
+    let rows = if AFFINE { 1 } else { 2 } * buf.warped.len();
+    for col in buf.columns.iter_mut().take(n) {
+        col.resize(rows, 0.0);
+    }
+    buf.scratch.resize(3 * c, 0.0);
+    let grads = &mut buf.scratch[..2 * c];
+    let mut g = [0.0f64; 8];
+    let ea = s.a.exp();
+    for (k, wp) in buf.warped.iter().enumerate() {
+        query.gradients_n(&wp.corners, c, grads);
+        let (r0, r1) = projection_rows(cam, &wp.q);
+        let res = &buf.residuals[k * c..(k + 1) * c];
+        let (gx, gy) = grads.split_at(c);
+        if AFFINE {
+            // One channel (gray): J = [g^T d u'/d delta, -e^a I_r, -1].
+            let (dx, dy) = (f64::from(gx[0]), f64::from(gy[0]));
+            let mut j = [0.0f64; 8];
+            for m in 0..6 {
+                j[m] = dx * r0[m] + dy * r1[m];
+            }
+            j[6] = -ea * f64::from(pts.values[wp.point * c]);
+            j[7] = -1.0;
+            let sw = wp.w.sqrt();
+            let wr = wp.w * f64::from(res[0]);
+            for m in 0..8 {
+                buf.columns[m][k] = (sw * j[m]) as f32;
+                g[m] += wr * j[m];
             }
         } else {
-            // sum_c g_c g_c^T and sum_c g_c r_c, then one 6x6 update.
-            let (mut a2, mut b2) = (Matrix2::<f64>::zeros(), Vector2::<f64>::zeros());
+            let (mut axx, mut axy, mut ayy, mut bx, mut by) =
+                (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
             for ch in 0..c {
-                let g = Vector2::new(f64::from(buf[3 * ch + 1]), f64::from(buf[3 * ch + 2]));
-                let r = f64::from(buf[3 * ch]) - f64::from(refv[ch]);
-                a2 += g * g.transpose();
-                b2 += g * r;
+                let (dx, dy, r) = (gx[ch], gy[ch], res[ch]);
+                axx += dx * dx;
+                axy += dx * dy;
+                ayy += dy * dy;
+                bx += dx * r;
+                by += dy * r;
             }
-            h6 += jgeo.transpose() * a2 * jgeo * w;
-            g6 += jgeo.transpose() * b2 * w;
-            lin.eq.count += 1;
+            let w = wp.w;
+            let (axx, axy, ayy) = (w * f64::from(axx), w * f64::from(axy), w * f64::from(ayy));
+            let (bx, by) = (w * f64::from(bx), w * f64::from(by));
+            // [[axx, axy], [axy, ayy]] = L L^T.
+            let l11 = axx.sqrt();
+            let l21 = if l11 > 0.0 { axy / l11 } else { 0.0 };
+            let l22 = (ayy - l21 * l21).max(0.0).sqrt();
+            for m in 0..6 {
+                buf.columns[m][2 * k] = (l11 * r0[m] + l21 * r1[m]) as f32;
+                buf.columns[m][2 * k + 1] = (l22 * r1[m]) as f32;
+                g[m] += bx * r0[m] + by * r1[m];
+            }
         }
     }
-    if !affine {
-        lin.eq.h.fixed_view_mut::<6, 6>(0, 0).copy_from(&h6);
-        lin.eq.g.fixed_rows_mut::<6>(0).copy_from(&g6);
+    let mut eq = NormalEquationsN::<8>::default();
+    for (a, ga) in g.iter().enumerate().take(n) {
+        for bb in a..n {
+            let v = dot(&buf.columns[a][..rows], &buf.columns[bb][..rows]);
+            eq.h[(a, bb)] = v;
+            eq.h[(bb, a)] = v;
+        }
+        eq.g[a] = *ga;
     }
-    lin.eq.cost = lin.energy;
-    lin
+    eq.count = buf.warped.len();
+    eq
+}
+
+/// `sum_k a_k b_k`: eight f32 lanes over blocks of 256, each block's sum added in f64.
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    let mut total = 0.0f64;
+    for (ba, bb) in a.chunks(256).zip(b.chunks(256)) {
+        let mut lanes = [0.0f32; 8];
+        let ((ea, ra), (eb, rb)) = (ba.as_chunks::<8>(), bb.as_chunks::<8>());
+        let mut sum: f64 = ra.iter().zip(rb).map(|(x, y)| f64::from(x * y)).sum();
+        for (x, y) in ea.iter().zip(eb) {
+            for l in 0..8 {
+                lanes[l] += x[l] * y[l];
+            }
+        }
+        sum += lanes.iter().map(|&v| f64::from(v)).sum::<f64>();
+        total += sum;
+    }
+    total
 }
 
 /// The 6-parameter system inside an 8-parameter one (no affine terms).
@@ -336,8 +489,8 @@ pub fn track(
         b: 0.0,
     };
     let mut iterations = vec![0; levels];
-    let mut buf = Vec::new();
-    let mut last: Option<Linear> = None;
+    let mut buf = WarpBuffer::default();
+    let mut last: Option<Energy> = None;
     let mut repeated = false;
     let mut l = levels;
     while l > 0 {
@@ -349,25 +502,21 @@ pub fn track(
         }
         let cam = &query.cams[lvl];
         let sampler = &query.samplers[lvl];
-        let mut lin_at = |st: &State, cutoff: f64, system: bool| {
-            let sc = Scoring {
-                affine,
-                huber: base.huber,
-                cutoff,
-                border: cfg.border_px,
-                system,
-            };
-            linearize(pts, cam, sampler, st, sc, &mut buf)
+        let score = |cutoff: f64| Scoring {
+            affine,
+            huber: base.huber,
+            cutoff,
+            border: cfg.border_px,
         };
         // DSO: while most points in view are outliers, relax this level's cutoff.
         let mut factor = 1.0;
-        let mut lin = lin_at(&s, base.cutoff, false);
-        while lin.outlier_fraction() > cfg.cutoff_relax_fraction && factor < cfg.cutoff_relax_max {
+        let mut e = energy(pts, cam, sampler, &s, score(base.cutoff), &mut buf);
+        while e.outlier_fraction() > cfg.cutoff_relax_fraction && factor < cfg.cutoff_relax_max {
             factor *= 2.0;
-            lin = lin_at(&s, base.cutoff * factor, false);
+            e = energy(pts, cam, sampler, &s, score(base.cutoff * factor), &mut buf);
         }
         let cutoff = base.cutoff * factor;
-        lin = lin_at(&s, cutoff, true);
+        let mut eq = system(pts, cam, sampler, &s, affine, &mut buf);
         let max_it = cfg
             .iterations
             .get(lvl)
@@ -379,9 +528,9 @@ pub fn track(
         for _ in 0..max_it {
             iterations[lvl] += 1;
             let step: Option<SVector<f64, 8>> = if affine {
-                lm_step(&lin.eq, lambda)
+                lm_step(&eq, lambda)
             } else {
-                lm_step(&pose_only(&lin.eq), lambda).map(|d| {
+                lm_step(&pose_only(&eq), lambda).map(|d| {
                     let mut v = SVector::<f64, 8>::zeros();
                     v.fixed_rows_mut::<6>(0).copy_from(&d);
                     v
@@ -400,10 +549,11 @@ pub fn track(
                 a: s.a + inc[6],
                 b: s.b + inc[7],
             };
-            let new = lin_at(&trial, cutoff, false);
-            if new.mean_energy() < lin.mean_energy() {
+            let new = energy(pts, cam, sampler, &trial, score(cutoff), &mut buf);
+            if new.mean_energy() < e.mean_energy() {
                 s = trial;
-                lin = lin_at(&s, cutoff, true);
+                e = new;
+                eq = system(pts, cam, sampler, &s, affine, &mut buf);
                 lambda *= 0.5;
             } else {
                 lambda *= 4.0;
@@ -417,9 +567,9 @@ pub fn track(
             }
         }
         if lvl == 0 && factor > 1.0 {
-            lin = lin_at(&s, base.cutoff, false);
+            e = energy(pts, cam, sampler, &s, score(base.cutoff), &mut buf);
         }
-        last = Some(lin);
+        last = Some(e);
         if factor > 1.0 && !repeated {
             // DSO repeats the first level that needed a relaxed cutoff, once.
             repeated = true;
@@ -471,7 +621,8 @@ mod tests {
         );
         let p = Point3::new(0.7, -0.4, 5.0);
         let q = t * p;
-        let j = cam.project_jacobian(&q) * point_jacobian(&q.coords);
+        let (r0, r1) = projection_rows(&cam, &[q.x, q.y, q.z]);
+        let j = nalgebra::Matrix2x6::from_row_slice(&[r0, r1].concat());
         for i in 0..6 {
             let mut d = Vector6::zeros();
             d[i] = 1e-6;

@@ -1,8 +1,9 @@
 //! Multi-channel float images for direct alignment: a gray image is one channel, a feature map D.
 //!
 //! [`Planes`] is the planar layout in which images and network features arrive (`[C, H, W]`);
-//! [`Sampler`] re-packs a level as `(value, d/dx, d/dy)` per channel and pixel, interleaved, so
-//! that a bilinear lookup of all channels with their gradients touches four contiguous runs.
+//! [`Sampler`] re-packs a level pixel by pixel as the `C` values, the `C` d/dx and the `C` d/dy, so
+//! that a bilinear lookup of the values alone, or of the gradients alone, touches four contiguous
+//! runs.
 //! Gradients are central differences (one-sided at the border), as in DSO.
 
 /// A `[C, H, W]` float image.
@@ -93,8 +94,17 @@ pub struct Sampler {
     pub channels: usize,
     pub width: usize,
     pub height: usize,
-    /// `[(y * W + x) * C + c] * 3 + {0: value, 1: d/dx, 2: d/dy}`.
+    /// Per pixel `y * W + x`, `3 C` floats: the `C` values, then the `C` d/dx, then the `C` d/dy.
     data: Vec<f32>,
+}
+
+/// The four pixels around a sub-pixel position and their bilinear weights (`Sampler::corners`).
+#[derive(Clone, Copy, Debug)]
+pub struct Corners {
+    /// Offset of the top-left pixel's floats.
+    base: usize,
+    /// `w00, w01, w10, w11` (top-left, top-right, bottom-left, bottom-right).
+    w: [f32; 4],
 }
 
 impl Sampler {
@@ -105,11 +115,13 @@ impl Sampler {
             let (ym, yp) = (y.saturating_sub(1), (y + 1).min(h - 1));
             for x in 0..w {
                 let (xm, xp) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                let i = (y * w + x) * c * 3;
                 for ch in 0..c {
-                    let i = ((y * w + x) * c + ch) * 3;
-                    data[i] = p.at(ch, x, y);
-                    data[i + 1] = (p.at(ch, xp, y) - p.at(ch, xm, y)) / (xp - xm).max(1) as f32;
-                    data[i + 2] = (p.at(ch, x, yp) - p.at(ch, x, ym)) / (yp - ym).max(1) as f32;
+                    data[i + ch] = p.at(ch, x, y);
+                    data[i + c + ch] =
+                        (p.at(ch, xp, y) - p.at(ch, xm, y)) / (xp - xm).max(1) as f32;
+                    data[i + 2 * c + ch] =
+                        (p.at(ch, x, yp) - p.at(ch, x, ym)) / (yp - ym).max(1) as f32;
                 }
             }
         }
@@ -130,37 +142,67 @@ impl Sampler {
             && v <= self.height as f64 - 1.0 - margin
     }
 
-    /// Bilinear `(value, d/dx, d/dy)` of every channel at `(u, v)` into `out` (`3 C` values);
-    /// `(u, v)` must be [`inside`](Self::inside) with margin 0.
-    #[inline]
-    pub fn sample(&self, u: f64, v: f64, out: &mut [f32]) {
-        let x0 = (u.floor() as usize).min(self.width.saturating_sub(2));
-        let y0 = (v.floor() as usize).min(self.height.saturating_sub(2));
+    /// The bilinear corners of `(u, v)`, which must be [`inside`](Self::inside) with margin 0.
+    #[inline(always)]
+    pub fn corners(&self, u: f64, v: f64) -> Corners {
+        // Truncation is the floor for the non-negative coordinates inside the image.
+        let x0 = (u as usize).min(self.width.saturating_sub(2));
+        let y0 = (v as usize).min(self.height.saturating_sub(2));
         let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
-        let k = self.channels * 3;
-        let i00 = (y0 * self.width + x0) * k;
-        let i01 = i00 + k;
-        let i10 = i00 + self.width * k;
-        let i11 = i10 + k;
-        let (w00, w01, w10, w11) = (
-            (1.0 - fx) * (1.0 - fy),
-            fx * (1.0 - fy),
-            (1.0 - fx) * fy,
-            fx * fy,
-        );
-        let d = &self.data;
-        for (j, o) in out.iter_mut().enumerate().take(k) {
-            *o = w00 * d[i00 + j] + w01 * d[i01 + j] + w10 * d[i10 + j] + w11 * d[i11 + j];
+        Corners {
+            base: (y0 * self.width + x0) * self.channels * 3,
+            w: [
+                (1.0 - fx) * (1.0 - fy),
+                fx * (1.0 - fy),
+                (1.0 - fx) * fy,
+                fx * fy,
+            ],
         }
+    }
+
+    /// Bilinear interpolation of the `n` floats that start `offset` floats into each of the four
+    /// corner pixels, into `out[..n]`.
+    #[inline(always)]
+    fn interpolate(&self, c: &Corners, offset: usize, n: usize, out: &mut [f32]) {
+        let k = self.channels * 3;
+        let i00 = c.base + offset;
+        let i10 = i00 + self.width * k;
+        let d = &self.data;
+        let (a, b) = (&d[i00..i00 + n], &d[i00 + k..i00 + k + n]);
+        let (e, f) = (&d[i10..i10 + n], &d[i10 + k..i10 + k + n]);
+        let out = &mut out[..n];
+        let [w00, w01, w10, w11] = c.w;
+        for j in 0..n {
+            out[j] = w00 * a[j] + w01 * b[j] + w10 * e[j] + w11 * f[j];
+        }
+    }
+
+    /// The `C` bilinear values at `c` into `out[..C]`; `C` is `channels` (a constant where the
+    /// caller knows it, so that the loop unrolls).
+    #[inline(always)]
+    pub fn values_n(&self, c: &Corners, channels: usize, out: &mut [f32]) {
+        debug_assert_eq!(channels, self.channels);
+        self.interpolate(c, 0, channels, out);
+    }
+
+    /// The bilinear gradients at `c` into `out[..2 C]`: the `C` d/dx, then the `C` d/dy.
+    #[inline(always)]
+    pub fn gradients_n(&self, c: &Corners, channels: usize, out: &mut [f32]) {
+        debug_assert_eq!(channels, self.channels);
+        self.interpolate(c, channels, 2 * channels, out);
+    }
+
+    /// Bilinear values, d/dx and d/dy of every channel at `(u, v)` into `out[..3 C]` (the `C`
+    /// values, the `C` d/dx, the `C` d/dy); `(u, v)` must be [`inside`](Self::inside).
+    pub fn sample(&self, u: f64, v: f64, out: &mut [f32]) {
+        let c = self.corners(u, v);
+        self.interpolate(&c, 0, 3 * self.channels, out);
     }
 
     /// The values (no gradients) of every channel at an integer pixel.
     pub fn values_at(&self, x: usize, y: usize, out: &mut [f32]) {
-        let k = self.channels * 3;
-        let i = (y * self.width + x) * k;
-        for (c, o) in out.iter_mut().enumerate().take(self.channels) {
-            *o = self.data[i + 3 * c];
-        }
+        let i = (y * self.width + x) * self.channels * 3;
+        out[..self.channels].copy_from_slice(&self.data[i..i + self.channels]);
     }
 }
 
@@ -187,7 +229,7 @@ mod tests {
         let s = Sampler::new(&Planes::new(2, w, h, data));
         let mut out = [0.0f32; 6];
         s.sample(3.25, 2.5, &mut out);
-        let expect = [2.0 * 3.25 + 3.0 * 2.5, 2.0, 3.0, 5.0 - 2.5, 0.0, -1.0];
+        let expect = [2.0 * 3.25 + 3.0 * 2.5, 5.0 - 2.5, 2.0, 0.0, 3.0, -1.0];
         for (a, b) in out.iter().zip(expect) {
             assert!((a - b).abs() < 1e-5, "{out:?}");
         }
