@@ -39,7 +39,7 @@ pub type FeatureFn<'a> = dyn Fn(&image::RgbImage) -> Result<Vec<Planes>> + 'a;
 pub enum MethodKind<'a> {
     Gray,
     Features(Box<FeatureFn<'a>>),
-    /// FAST + BRIEF + PnP RANSAC (`indirect.rs`).
+    /// ORB + P3P RANSAC + LM (`orb.rs`, `indirect.rs`).
     Indirect,
     /// No tracking: the start (identity) is the answer, so its error is the start distance.
     Identity,

@@ -1,15 +1,16 @@
-//! The indirect baseline: FAST corners with BRIEF descriptors (imageproc; ORB's detector and
-//! descriptor without the rotation steering, as the pairs have small in-plane rotations),
-//! brute-force Hamming matching with a ratio test, and PnP with RANSAC against the reference depth.
+//! The indirect baseline, as ORB-SLAM's front end: ORB keypoints on a scale pyramid with a grid
+//! budget and steered BRIEF (`orb.rs`), mutual Hamming matching with a ratio test, PnP in RANSAC
+//! with a minimal P3P solver against the reference depth, and Levenberg-Marquardt on the inliers'
+//! reprojection errors with Huber weights (`core::solver`), re-selecting the inliers between
+//! rounds (ORB-SLAM's `PoseOptimization`).
 //!
-//! PnP: RANSAC over 6-point samples solved by the linear DLT on normalised coordinates (the
-//! rotation projected onto SO(3)), then Levenberg-Marquardt on the inliers' reprojection errors
-//! with Huber weights (`core::solver`). A P3P crate exists (`lambda-twist`), but it is from 2020 and
-//! pulls nalgebra 0.21 and cv-core; the DLT is 40 lines.
+//! P3P is written here (Grunert's formulation: the law of cosines on the three viewing rays,
+//! reduced to a quartic by polynomial arithmetic, its real roots from the companion matrix, the
+//! pose from the three camera points by Kabsch): the P3P crate that exists (`lambda-twist`) is from
+//! 2020 and pulls nalgebra 0.21 and cv-core. Errors are in level-0 pixels divided by the
+//! keypoint's level scale, as ORB-SLAM weights a keypoint by its octave.
 
 use image::GrayImage;
-use imageproc::binary_descriptors::brief::{BriefDescriptor, TestPair, brief};
-use imageproc::point::Point;
 use nalgebra::{
     DMatrix, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
     Vector6,
@@ -21,186 +22,226 @@ use relockit_core::pose::Pose;
 use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_jacobian};
 use serde::{Deserialize, Serialize};
 
+use crate::orb::{OrbConfig, detect, match_mutual};
 use crate::result::TrackResult;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct IndirectConfig {
-    /// FAST-9 intensity threshold.
-    pub fast_threshold: u8,
-    /// Keypoints kept per image (strongest first).
-    pub max_keypoints: usize,
-    /// Lowe's ratio: best Hamming distance < ratio * second best.
+    /// The detector and descriptor.
+    pub orb: OrbConfig,
+    /// Lowe's ratio: best Hamming distance < ratio * second best (0.9: smoke val AUC 0.814, 0.8:
+    /// 0.731, 0.95: 0.818, with the mutual check in both).
     pub ratio: f64,
+    /// Matches farther apart than this are dropped (ORB-SLAM's `TH_HIGH` is 100, OpenCV's
+    /// cross-checked matcher has none).
     pub max_hamming: u32,
+    /// RANSAC: at most this many P3P samples, fewer once `confidence` is reached.
     pub ransac_iterations: usize,
-    /// Inlier reprojection error, pixels.
+    pub confidence: f64,
+    /// Inlier reprojection error, pixels at the keypoint's level.
     pub inlier_px: f64,
+    /// Refinement rounds on the inliers (each re-selects them).
+    pub refine_rounds: usize,
     /// Converged: at least this many inliers.
     pub min_inliers: usize,
+    /// Reference points farther than this are not used, metres.
+    pub max_depth_m: f64,
     pub seed: u64,
 }
 
 impl Default for IndirectConfig {
     fn default() -> Self {
         IndirectConfig {
-            fast_threshold: 15,
-            max_keypoints: 1500,
-            ratio: 0.8,
-            max_hamming: 80,
-            ransac_iterations: 400,
+            orb: OrbConfig::default(),
+            ratio: 0.9,
+            max_hamming: 100,
+            ransac_iterations: 1000,
+            confidence: 0.999,
             inlier_px: 2.0,
+            refine_rounds: 4,
             min_inliers: 15,
+            max_depth_m: 80.0,
             seed: 0,
         }
     }
 }
 
-/// BRIEF's patch is 31x31 (radius 15) in imageproc.
-const PATCH: u32 = 15;
-
-/// The BRIEF test pairs (seeded, so descriptors are comparable across images and runs).
-fn test_pairs(seed: u64) -> Vec<TestPair> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut coord = || {
-        let v = f64::from(PATCH) + 6.6 * relockit_core::standard_normal(&mut rng);
-        v.round().clamp(0.0, f64::from(2 * PATCH)) as u32
-    };
-    (0..256)
-        .map(|_| TestPair {
-            p0: Point::new(coord(), coord()),
-            p1: Point::new(coord(), coord()),
-        })
-        .collect()
+/// A correspondence: a 3D point in the reference camera, the query pixel (level 0), and the
+/// query keypoint's level scale.
+#[derive(Clone, Copy, Debug)]
+struct Corr {
+    p: Point3<f64>,
+    uv: Point2<f64>,
+    scale: f64,
 }
 
-/// Keypoints (FAST-9, strongest first, away from the border) and their descriptors.
-fn features(img: &GrayImage, cfg: &IndirectConfig, pairs: &Vec<TestPair>) -> Vec<BriefDescriptor> {
-    let (w, h) = img.dimensions();
-    let margin = PATCH + 6;
-    let mut corners: Vec<_> = imageproc::corners::corners_fast9(img, cfg.fast_threshold)
-        .into_iter()
-        .filter(|c| c.x >= margin && c.y >= margin && c.x + margin < w && c.y + margin < h)
-        .collect();
-    corners.sort_by(|a, b| b.score.total_cmp(&a.score));
-    corners.truncate(cfg.max_keypoints);
-    let pts: Vec<Point<u32>> = corners.iter().map(|c| Point::new(c.x, c.y)).collect();
-    brief(img, &pts, 256, Some(pairs))
-        .map(|r| r.0)
-        .unwrap_or_default()
-}
-
-fn hamming(a: &BriefDescriptor, b: &BriefDescriptor) -> u32 {
-    a.bits
-        .iter()
-        .zip(&b.bits)
-        .map(|(x, y)| (x ^ y).count_ones())
-        .sum()
-}
-
-/// `(reference index, query index)` of matches passing the ratio test.
-fn match_descriptors(
-    r: &[BriefDescriptor],
-    q: &[BriefDescriptor],
-    cfg: &IndirectConfig,
-) -> Vec<(usize, usize)> {
-    let mut out = Vec::new();
-    for (qi, qd) in q.iter().enumerate() {
-        let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, 0);
-        for (ri, rd) in r.iter().enumerate() {
-            let d = hamming(rd, qd);
-            if d < best {
-                second = best;
-                best = d;
-                bi = ri;
-            } else if d < second {
-                second = d;
-            }
-        }
-        if best <= cfg.max_hamming && (f64::from(best) < cfg.ratio * f64::from(second)) {
-            out.push((bi, qi));
+/// `p(x) q(x)`, coefficients from the constant term up.
+fn poly_mul(p: &[f64], q: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; p.len() + q.len() - 1];
+    for (i, a) in p.iter().enumerate() {
+        for (j, b) in q.iter().enumerate() {
+            out[i + j] += a * b;
         }
     }
     out
 }
 
-/// `querycam_from_refcam` from >= 6 correspondences (3D in the reference camera, normalised query
-/// coordinates) by the DLT.
-fn dlt(points: &[(Point3<f64>, Point2<f64>)]) -> Option<Pose> {
-    let n = points.len();
-    let mut a = DMatrix::<f64>::zeros(2 * n, 12);
-    for (i, (p, x)) in points.iter().enumerate() {
-        let hp = [p.x, p.y, p.z, 1.0];
-        for k in 0..4 {
-            a[(2 * i, k)] = hp[k];
-            a[(2 * i, 8 + k)] = -x.x * hp[k];
-            a[(2 * i + 1, 4 + k)] = hp[k];
-            a[(2 * i + 1, 8 + k)] = -x.y * hp[k];
+fn poly_add(p: &[f64], q: &[f64], k: f64) -> Vec<f64> {
+    let mut out = vec![0.0; p.len().max(q.len())];
+    for (i, a) in p.iter().enumerate() {
+        out[i] += a;
+    }
+    for (i, b) in q.iter().enumerate() {
+        out[i] += k * b;
+    }
+    out
+}
+
+fn poly_eval(p: &[f64], x: f64) -> f64 {
+    p.iter().rev().fold(0.0, |acc, c| acc * x + c)
+}
+
+/// The real roots of a polynomial of degree <= 4 (companion-matrix eigenvalues, each polished by
+/// Newton steps).
+fn real_roots(p: &[f64]) -> Vec<f64> {
+    let scale = p.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    if scale == 0.0 || !scale.is_finite() {
+        return Vec::new();
+    }
+    let mut deg = p.len() - 1;
+    while deg > 0 && p[deg].abs() <= 1e-12 * scale {
+        deg -= 1;
+    }
+    if deg == 0 {
+        return Vec::new();
+    }
+    let lead = p[deg];
+    let mut m = DMatrix::<f64>::zeros(deg, deg);
+    for i in 0..deg {
+        m[(0, i)] = -p[deg - 1 - i] / lead;
+        if i + 1 < deg {
+            m[(i + 1, i)] = 1.0;
         }
     }
-    let svd = a.svd(false, true);
-    let vt = svd.v_t?;
-    let (imin, _) = svd
-        .singular_values
+    let dp: Vec<f64> = (1..=deg).map(|i| i as f64 * p[i]).collect();
+    m.complex_eigenvalues()
         .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))?;
-    let v = vt.row(imin);
-    let mut m = Matrix3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
-    let mut t = Vector3::new(v[3], v[7], v[11]);
-    // The sign that puts the points in front of the camera.
-    let front = points
-        .iter()
-        .filter(|(p, _)| (m.row(2) * p.coords)[0] + t.z > 0.0)
-        .count();
-    if 2 * front < n {
-        m = -m;
-        t = -t;
+        .filter(|z| z.im.abs() <= 1e-6 * (1.0 + z.re.abs()))
+        .map(|z| {
+            let mut x = z.re;
+            for _ in 0..3 {
+                let d = poly_eval(&dp, x);
+                if d != 0.0 {
+                    x -= poly_eval(&p[..=deg], x) / d;
+                }
+            }
+            x
+        })
+        .filter(|x| x.is_finite())
+        .collect()
+}
+
+/// `T` with `c_i = T x_i` (least squares, Kabsch) from at least three non-collinear pairs.
+fn kabsch(x: &[Point3<f64>], c: &[Point3<f64>]) -> Option<Pose> {
+    let n = x.len() as f64;
+    let cx = x.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let cc = c.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let mut h = Matrix3::zeros();
+    for (a, b) in x.iter().zip(c) {
+        h += (a.coords - cx) * (b.coords - cc).transpose();
     }
-    let s = m.svd(true, true);
-    let (u, vt3) = (s.u?, s.v_t?);
-    let mut r = u * vt3;
-    let scale = s.singular_values.mean();
-    if r.determinant() < 0.0 || scale <= 0.0 {
-        r = -r;
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let v = vt.transpose();
+    let d = (v * u.transpose()).determinant().signum();
+    let r = v * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
+    if !r.iter().all(|e| e.is_finite()) {
+        return None;
     }
     let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Some(Isometry3::from_parts(Translation3::from(t / scale), rot))
+    Some(Isometry3::from_parts(
+        Translation3::from(cc - rot * cx),
+        rot,
+    ))
 }
 
-fn reprojection(cam: &PinholeCamera, t: &Pose, p: &Point3<f64>, uv: &Point2<f64>) -> Option<f64> {
-    cam.project(&(t * p)).map(|q| (q - uv).norm())
+/// The poses `querycam_from_refcam` (up to four) that map three reference points onto three
+/// query viewing rays (unit vectors).
+fn p3p(x: [Point3<f64>; 3], f: [Vector3<f64>; 3]) -> Vec<Pose> {
+    let (d12, d13, d23) = (
+        (x[0] - x[1]).norm_squared(),
+        (x[0] - x[2]).norm_squared(),
+        (x[1] - x[2]).norm_squared(),
+    );
+    if d12.min(d13).min(d23) < 1e-12 {
+        return Vec::new();
+    }
+    let (c12, c13, c23) = (f[0].dot(&f[1]), f[0].dot(&f[2]), f[1].dot(&f[2]));
+    // Depths s_i along the rays, s2 = u s1, s3 = v s1:
+    //   s1^2 (1 + u^2 - 2 u c12) = d12, s1^2 q(v) = d13 with q(v) = 1 + v^2 - 2 v c13,
+    //   s1^2 (u^2 + v^2 - 2 u v c23) = d23.
+    // With a = d23 / d13, b = d12 / d13, the difference of the first and third gives
+    //   u = N(v) / D(v), N = (a - b) q(v) + 1 - v^2, D = 2 (c12 - c23 v),
+    // and the first becomes N^2 - 2 c12 N D + (1 - b q(v)) D^2 = 0, a quartic in v.
+    let (a, b) = (d23 / d13, d12 / d13);
+    let q = [1.0, -2.0 * c13, 1.0];
+    let n = poly_add(&[1.0, 0.0, -1.0], &q, a - b);
+    let d = [2.0 * c12, -2.0 * c23];
+    let quartic = poly_add(
+        &poly_add(&poly_mul(&n, &n), &poly_mul(&n, &d), -2.0 * c12),
+        &poly_mul(&poly_add(&[1.0], &q, -b), &poly_mul(&d, &d)),
+        1.0,
+    );
+    let mut out = Vec::new();
+    for v in real_roots(&quartic) {
+        let (dv, qv) = (poly_eval(&d, v), poly_eval(&q, v));
+        if v <= 0.0 || dv.abs() < 1e-12 || qv <= 0.0 {
+            continue;
+        }
+        let u = poly_eval(&n, v) / dv;
+        if u <= 0.0 {
+            continue;
+        }
+        let s1 = (d13 / qv).sqrt();
+        let c = [
+            Point3::from(f[0] * s1),
+            Point3::from(f[1] * (u * s1)),
+            Point3::from(f[2] * (v * s1)),
+        ];
+        if let Some(t) = kabsch(&x, &c) {
+            out.push(t);
+        }
+    }
+    out
 }
 
-/// LM on the reprojection errors of `points` (3D in the reference camera, query pixels).
-fn refine(
-    cam: &PinholeCamera,
-    init: Pose,
-    points: &[(Point3<f64>, Point2<f64>)],
-    huber: f64,
-) -> Pose {
+/// The reprojection error of `c` under `t`, in pixels of the keypoint's level.
+fn error(cam: &PinholeCamera, t: &Pose, c: &Corr) -> Option<f64> {
+    cam.project(&(t * c.p)).map(|q| (q - c.uv).norm() / c.scale)
+}
+
+/// LM on the level-scaled reprojection errors of `corr` with Huber weights.
+fn refine(cam: &PinholeCamera, init: Pose, corr: &[Corr], huber: f64) -> Pose {
+    let kernel = Kernel::Huber(huber);
     let mut t = init;
     let mut lambda = 1e-3;
     let cost = |t: &Pose| -> f64 {
-        points
-            .iter()
-            .map(|(p, uv)| {
-                reprojection(cam, t, p, uv)
-                    .map_or(huber * huber * 10.0, |e| Kernel::Huber(huber).cost(e))
-            })
+        corr.iter()
+            .map(|c| error(cam, t, c).map_or(huber * huber * 10.0, |e| kernel.cost(e)))
             .sum()
     };
-    let mut c = cost(&t);
+    let mut current = cost(&t);
     for _ in 0..20 {
         let mut eq = NormalEquations::default();
-        for (p, uv) in points {
-            let q = t * p;
+        for c in corr {
+            let q = t * c.p;
             let Some(proj) = cam.project(&q) else {
                 continue;
             };
-            let j = cam.project_jacobian(&q) * point_jacobian(&q.coords);
-            let r = proj - uv;
-            let w = Kernel::Huber(huber).weight(r.norm());
+            let j = cam.project_jacobian(&q) * point_jacobian(&q.coords) / c.scale;
+            let r = (proj - c.uv) / c.scale;
+            let w = kernel.weight(r.norm());
             for k in 0..2 {
                 let row: Vector6<f64> = j.row(k).transpose();
                 eq.add_weighted(&row, r[k], w);
@@ -209,21 +250,45 @@ fn refine(
         let Some(d) = lm_step(&eq, lambda) else { break };
         let trial = apply_left(&d, &t);
         let ct = cost(&trial);
-        if ct < c {
+        if ct < current {
             t = trial;
-            c = ct;
+            current = ct;
             lambda *= 0.5;
-            if d.norm() < 1e-9 {
+            if d.norm() < 1e-10 {
                 break;
             }
         } else {
             lambda *= 4.0;
+            if lambda > 1e8 {
+                break;
+            }
         }
     }
     t
 }
 
-/// Tracks the query image against the reference image and depth.
+/// A pair that could not be tracked, with its reason.
+fn failed(points: usize, reason: String) -> TrackResult {
+    TrackResult {
+        refcam_from_querycam: Pose::identity(),
+        affine: (0.0, 0.0),
+        rms: f64::NAN,
+        inliers: 0,
+        points,
+        in_view: points,
+        iterations: vec![0],
+        converged: false,
+        reason,
+    }
+}
+
+fn gray(rgb: &image::RgbImage) -> GrayImage {
+    image::DynamicImage::ImageRgb8(rgb.clone()).to_luma8()
+}
+
+/// Tracks the query image against the reference image and depth: ORB matches, P3P RANSAC, LM.
+/// Bad input (sizes that disagree with the cameras, too few matches) is a failed result with its
+/// reason.
 pub fn track_indirect(
     ref_rgb: &image::RgbImage,
     ref_depth: &DepthMap,
@@ -232,74 +297,98 @@ pub fn track_indirect(
     query_cam: &PinholeCamera,
     cfg: &IndirectConfig,
 ) -> TrackResult {
-    let pairs = test_pairs(cfg.seed);
-    let gr = image::DynamicImage::ImageRgb8(ref_rgb.clone()).to_luma8();
-    let gq = image::DynamicImage::ImageRgb8(query_rgb.clone()).to_luma8();
-    let fr = features(&gr, cfg, &pairs);
-    let fq = features(&gq, cfg, &pairs);
-    let matches = match_descriptors(&fr, &fq, cfg);
-    let corr: Vec<(Point3<f64>, Point2<f64>)> = matches
+    let dims = |w: u32, h: u32| format!("{w}x{h}");
+    for (what, (w, h), cam) in [
+        ("reference image", ref_rgb.dimensions(), ref_cam),
+        (
+            "reference depth",
+            (ref_depth.width, ref_depth.height),
+            ref_cam,
+        ),
+        ("query image", query_rgb.dimensions(), query_cam),
+    ] {
+        if (w, h) != (cam.width, cam.height) {
+            return failed(
+                0,
+                format!(
+                    "the {what} is {}, its camera {}",
+                    dims(w, h),
+                    dims(cam.width, cam.height)
+                ),
+            );
+        }
+    }
+    let (kr, dr) = detect(&gray(ref_rgb), &cfg.orb);
+    let (kq, dq) = detect(&gray(query_rgb), &cfg.orb);
+    let corr: Vec<Corr> = match_mutual(&dr, &dq, cfg.ratio, cfg.max_hamming)
         .iter()
         .filter_map(|&(ri, qi)| {
-            let (c, d) = (fr[ri].corner, fq[qi].corner);
-            let z = f64::from(ref_depth.at(c.x, c.y));
-            (z > 0.0).then(|| {
-                (
-                    ref_cam.unproject(&Point2::new(f64::from(c.x), f64::from(c.y)), z),
-                    Point2::new(f64::from(d.x), f64::from(d.y)),
-                )
+            let (r, q) = (kr[ri], kq[qi]);
+            let (x, y) = (r.x.round() as u32, r.y.round() as u32);
+            if x >= ref_depth.width || y >= ref_depth.height {
+                return None;
+            }
+            let z = f64::from(ref_depth.at(x, y));
+            (z > 0.0 && z <= cfg.max_depth_m).then(|| Corr {
+                p: ref_cam.unproject(&Point2::new(r.x, r.y), z),
+                uv: Point2::new(q.x, q.y),
+                scale: q.scale,
             })
         })
         .collect();
-    let mut result = TrackResult {
-        refcam_from_querycam: Pose::identity(),
-        affine: (0.0, 0.0),
-        rms: f64::NAN,
-        inliers: 0,
-        points: corr.len(),
-        in_view: corr.len(),
-        iterations: vec![0],
-        converged: false,
-        reason: String::new(),
-    };
-    if corr.len() < 6 {
-        result.reason = format!("{} matches with depth (fewer than 6)", corr.len());
-        return result;
+    if corr.len() < 4 {
+        return failed(
+            corr.len(),
+            format!(
+                "{} matches with depth (P3P RANSAC needs at least 4; {} and {} keypoints)",
+                corr.len(),
+                kr.len(),
+                kq.len()
+            ),
+        );
     }
-    let normalised: Vec<(Point3<f64>, Point2<f64>)> = corr
+    let mut result = failed(corr.len(), String::new());
+    let rays: Vec<Vector3<f64>> = corr
         .iter()
-        .map(|(p, uv)| {
-            let r = query_cam.ray(uv);
-            (*p, Point2::new(r.x, r.y))
-        })
+        .map(|c| query_cam.ray(&c.uv).normalize())
         .collect();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
     let inliers_of = |t: &Pose| -> Vec<usize> {
         (0..corr.len())
-            .filter(|&i| {
-                reprojection(query_cam, t, &corr[i].0, &corr[i].1)
-                    .is_some_and(|e| e < cfg.inlier_px)
-            })
+            .filter(|&i| error(query_cam, t, &corr[i]).is_some_and(|e| e < cfg.inlier_px))
             .collect()
     };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut best: (Vec<usize>, Pose) = (Vec::new(), Pose::identity());
-    for it in 0..cfg.ransac_iterations {
-        result.iterations[0] = it + 1;
-        let mut idx: Vec<usize> = Vec::with_capacity(6);
-        while idx.len() < 6 {
-            let k = rng.random_range(0..corr.len());
-            if !idx.contains(&k) {
-                idx.push(k);
+    let mut needed = cfg.ransac_iterations;
+    let mut it = 0;
+    while it < needed.min(cfg.ransac_iterations) {
+        it += 1;
+        let mut idx = [0usize; 3];
+        let mut k = 0;
+        while k < 3 {
+            let c = rng.random_range(0..corr.len());
+            if !idx[..k].contains(&c) {
+                idx[k] = c;
+                k += 1;
             }
         }
-        let sample: Vec<(Point3<f64>, Point2<f64>)> = idx.iter().map(|&k| normalised[k]).collect();
-        let Some(t) = dlt(&sample) else { continue };
-        let inl = inliers_of(&t);
-        if inl.len() > best.0.len() {
-            best = (inl, t);
+        for t in p3p(idx.map(|i| corr[i].p), idx.map(|i| rays[i])) {
+            let inl = inliers_of(&t);
+            if inl.len() > best.0.len() {
+                best = (inl, t);
+                // Samples needed to draw three inliers once with probability `confidence`.
+                let w = best.0.len() as f64 / corr.len() as f64;
+                let miss = 1.0 - w.powi(3);
+                needed = if miss <= 0.0 {
+                    it
+                } else {
+                    ((1.0 - cfg.confidence).ln() / miss.ln()).ceil().max(1.0) as usize
+                };
+            }
         }
     }
-    if best.0.len() < 6 {
+    result.iterations[0] = it;
+    if best.0.len() < 4 {
         result.reason = format!(
             "RANSAC found {} inliers of {} matches",
             best.0.len(),
@@ -307,18 +396,28 @@ pub fn track_indirect(
         );
         return result;
     }
-    let pts: Vec<(Point3<f64>, Point2<f64>)> = best.0.iter().map(|&i| corr[i]).collect();
-    let t = refine(query_cam, best.1, &pts, cfg.inlier_px);
-    let inl = inliers_of(&t);
+    let (mut inl, mut t) = best;
+    for _ in 0..cfg.refine_rounds.max(1) {
+        let pts: Vec<Corr> = inl.iter().map(|&i| corr[i]).collect();
+        t = refine(query_cam, t, &pts, cfg.inlier_px);
+        let next = inliers_of(&t);
+        let same = next == inl;
+        inl = next;
+        if same || inl.len() < 4 {
+            break;
+        }
+    }
     let sq: f64 = inl
         .iter()
-        .filter_map(|&i| reprojection(query_cam, &t, &corr[i].0, &corr[i].1))
+        .filter_map(|&i| error(query_cam, &t, &corr[i]))
         .map(|e| e * e)
         .sum();
     result.rms = (sq / inl.len().max(1) as f64).sqrt();
     result.inliers = inl.len();
     result.refcam_from_querycam = t.inverse();
-    if inl.len() < cfg.min_inliers {
+    if !t.translation.vector.iter().all(|v| v.is_finite()) {
+        result.reason = "the pose is not finite".into();
+    } else if inl.len() < cfg.min_inliers {
         result.reason = format!("{} inliers of {} matches", inl.len(), corr.len());
     } else {
         result.converged = true;
@@ -330,23 +429,120 @@ pub fn track_indirect(
 mod tests {
     use super::*;
 
-    #[test]
-    fn dlt_recovers_an_exact_pose() {
-        let t = Isometry3::new(Vector3::new(0.3, -0.1, 0.5), Vector3::new(0.05, -0.1, 0.02));
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-        let pts: Vec<(Point3<f64>, Point2<f64>)> = (0..8)
+    fn random_points(n: usize, seed: u64) -> Vec<Point3<f64>> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
             .map(|_| {
-                let p = Point3::new(
+                Point3::new(
                     rng.random_range(-3.0..3.0),
                     rng.random_range(-2.0..2.0),
                     rng.random_range(4.0..12.0),
-                );
-                let q = t * p;
-                (p, Point2::new(q.x / q.z, q.y / q.z))
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn quartic_roots_are_found_and_polished() {
+        // (x - 1)(x + 2)(x - 0.5)(x^2 + 1) has degree 5: use (x - 1)(x + 2)(x - 0.5)(x - 3).
+        let p = poly_mul(
+            &poly_mul(&[-1.0, 1.0], &[2.0, 1.0]),
+            &poly_mul(&[-0.5, 1.0], &[-3.0, 1.0]),
+        );
+        let mut r = real_roots(&p);
+        r.sort_by(f64::total_cmp);
+        let want = [-2.0, 0.5, 1.0, 3.0];
+        assert_eq!(r.len(), 4, "{r:?}");
+        for (a, b) in r.iter().zip(want) {
+            assert!((a - b).abs() < 1e-10, "{r:?}");
+        }
+        // x^2 + 1 has none; a zero leading coefficient lowers the degree.
+        assert!(real_roots(&[1.0, 0.0, 1.0]).is_empty());
+        assert_eq!(real_roots(&[-2.0, 1.0, 0.0, 0.0]).len(), 1);
+    }
+
+    #[test]
+    fn p3p_has_the_true_pose_among_its_solutions() {
+        for seed in 0..20 {
+            let t = Isometry3::new(
+                Vector3::new(0.3, -0.1, 0.5) * (1.0 + seed as f64 * 0.1),
+                Vector3::new(0.05, -0.1, 0.02 * seed as f64),
+            );
+            let x = random_points(3, seed);
+            let f = [0, 1, 2].map(|i| (t * x[i]).coords.normalize());
+            let sols = p3p([x[0], x[1], x[2]], f);
+            assert!(
+                !sols.is_empty() && sols.len() <= 4,
+                "seed {seed}: {}",
+                sols.len()
+            );
+            let best = sols
+                .iter()
+                .map(|s| {
+                    (s.translation.vector - t.translation.vector).norm()
+                        + s.rotation.angle_to(&t.rotation)
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert!(best < 1e-6, "seed {seed}: {best}");
+        }
+    }
+
+    #[test]
+    fn kabsch_recovers_a_rigid_motion() {
+        let t = Isometry3::new(Vector3::new(1.0, 2.0, -0.5), Vector3::new(0.3, -0.2, 0.1));
+        let x = random_points(5, 9);
+        let c: Vec<Point3<f64>> = x.iter().map(|p| t * p).collect();
+        let est = kabsch(&x, &c).expect("kabsch");
+        assert!((est.translation.vector - t.translation.vector).norm() < 1e-9);
+        assert!(est.rotation.angle_to(&t.rotation) < 1e-9);
+    }
+
+    /// RANSAC + refinement on exact correspondences with 40 % gross outliers.
+    #[test]
+    fn ransac_and_refinement_reject_outliers() {
+        let cam = PinholeCamera::from_hfov(320, 240, 70.0);
+        let t = Isometry3::new(
+            Vector3::new(0.2, 0.05, -0.3),
+            Vector3::new(0.02, 0.04, -0.01),
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let corr: Vec<Corr> = random_points(200, 5)
+            .into_iter()
+            .enumerate()
+            .filter_map(|(i, p)| {
+                let mut uv = cam.project(&(t * p))?;
+                if i % 5 < 2 {
+                    uv += nalgebra::Vector2::new(
+                        rng.random_range(-60.0..60.0),
+                        rng.random_range(-60.0..60.0),
+                    );
+                }
+                Some(Corr { p, uv, scale: 1.0 })
             })
             .collect();
-        let est = dlt(&pts).expect("dlt");
+        let cfg = IndirectConfig::default();
+        let rays: Vec<Vector3<f64>> = corr.iter().map(|c| cam.ray(&c.uv).normalize()).collect();
+        // The sample of three true correspondences gives the pose; refinement keeps it.
+        let good: Vec<usize> = (0..corr.len()).filter(|i| i % 5 >= 2).take(3).collect();
+        let sols = p3p(
+            [0, 1, 2].map(|k| corr[good[k]].p),
+            [0, 1, 2].map(|k| rays[good[k]]),
+        );
+        let init = sols
+            .into_iter()
+            .max_by_key(|s| {
+                corr.iter()
+                    .filter(|c| error(&cam, s, c).is_some_and(|e| e < 2.0))
+                    .count()
+            })
+            .expect("a solution");
+        let inliers: Vec<Corr> = corr
+            .iter()
+            .copied()
+            .filter(|c| error(&cam, &init, c).is_some_and(|e| e < cfg.inlier_px))
+            .collect();
+        assert!(inliers.len() >= 100, "{}", inliers.len());
+        let est = refine(&cam, init, &inliers, cfg.inlier_px);
         assert!((est.translation.vector - t.translation.vector).norm() < 1e-6);
-        assert!(est.rotation.angle_to(&t.rotation) < 1e-6);
     }
 }

@@ -18,6 +18,7 @@ pub mod config;
 pub mod direct;
 pub mod evaluate;
 pub mod indirect;
+pub mod orb;
 pub mod planes;
 pub mod plot;
 pub mod points;
