@@ -30,8 +30,8 @@ use crate::result::TrackResult;
 pub struct IndirectConfig {
     /// The detector and descriptor.
     pub orb: OrbConfig,
-    /// Lowe's ratio: best Hamming distance < ratio * second best (0.9: smoke val AUC 0.814, 0.8:
-    /// 0.731, 0.95: 0.818, with the mutual check in both).
+    /// Lowe's ratio: best Hamming distance < ratio * second best (with the mutual check; smoke
+    /// val AUC 0.588 at 0.9, 0.531 at 0.8, 0.585 at 0.95).
     pub ratio: f64,
     /// Matches farther apart than this are dropped (ORB-SLAM's `TH_HIGH` is 100, OpenCV's
     /// cross-checked matcher has none).

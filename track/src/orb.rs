@@ -22,15 +22,19 @@ pub struct OrbConfig {
     pub levels: usize,
     pub scale_factor: f64,
     /// FAST-9 threshold, and the lower one tried in a cell with no corner (ORB-SLAM: 20 and 7 on
-    /// real 640x480 images; 10, OpenCV's default, gave val AUC 0.814 against 0.606 at 20 on the
-    /// smoke benchmark's validation split).
+    /// real 640x480 images; 10 gave AUC 0.588 against 0.548 at 20 and 0.554 at 8 on the smoke
+    /// benchmark's validation split).
     pub fast_threshold: u8,
     pub min_fast_threshold: u8,
-    /// Side of the descriptor and orientation patch, pixels (odd; 0: 31 on images of at least
-    /// 384 px, 15 below, as a 31-px patch covers too much of a 128-px image).
+    /// Side of the descriptor and orientation patch, pixels (odd; 0: 31, ORB's, on images of at
+    /// least 384 px, 15 below, as a 31-px patch covers too much of a 128-px image: smoke val AUC
+    /// 0.588 at 15, 0.583 at 21, 0.538 at 25 and 31).
     pub patch_size: usize,
     /// Side of the grid cells that spread the budget, pixels at each level.
     pub cell_px: usize,
+    /// Rank a cell's corners by the Harris measure (ORB's and OpenCV's choice) instead of the
+    /// FAST score (ORB-SLAM's; smoke val AUC 0.588 against 0.568 with Harris).
+    pub harris: bool,
     /// Seed of the descriptor's test pairs.
     pub seed: u64,
 }
@@ -45,6 +49,7 @@ impl Default for OrbConfig {
             min_fast_threshold: 7,
             patch_size: 0,
             cell_px: 30,
+            harris: false,
             seed: 0,
         }
     }
@@ -186,6 +191,25 @@ fn fast(img: &GrayImage, threshold: u8, margin: u32) -> Vec<(u32, u32, f32)> {
         .collect()
 }
 
+/// The Harris corner measure `det M - 0.04 tr(M)^2` of the 7x7 block around `(x, y)` (Sobel
+/// gradients), ORB's ranking of FAST corners. `(x, y)` must be at least 4 pixels inside.
+fn harris(img: &GrayImage, x: u32, y: u32) -> f32 {
+    let at = |u: i32, v: i32| f32::from(img.get_pixel(u as u32, v as u32)[0]);
+    let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
+    for v in y as i32 - 3..=y as i32 + 3 {
+        for u in x as i32 - 3..=x as i32 + 3 {
+            let gx = (at(u + 1, v - 1) + 2.0 * at(u + 1, v) + at(u + 1, v + 1))
+                - (at(u - 1, v - 1) + 2.0 * at(u - 1, v) + at(u - 1, v + 1));
+            let gy = (at(u - 1, v + 1) + 2.0 * at(u, v + 1) + at(u + 1, v + 1))
+                - (at(u - 1, v - 1) + 2.0 * at(u, v - 1) + at(u + 1, v - 1));
+            a += gx * gx;
+            b += gy * gy;
+            c += gx * gy;
+        }
+    }
+    a * b - c * c - 0.04 * (a + b) * (a + b)
+}
+
 /// Keypoints of one level spread over cells of `cell` pixels: corners at the normal threshold,
 /// at the low one in cells without any, then the strongest of each cell in turn until `budget`.
 fn spread(img: &GrayImage, cfg: &OrbConfig, margin: u32, budget: usize) -> Vec<(u32, u32, f32)> {
@@ -208,6 +232,11 @@ fn spread(img: &GrayImage, cfg: &OrbConfig, margin: u32, budget: usize) -> Vec<(
         }
     }
     for c in cells.iter_mut() {
+        if cfg.harris {
+            for k in c.iter_mut() {
+                k.2 = harris(img, k.0, k.1);
+            }
+        }
         c.sort_by(|a, b| b.2.total_cmp(&a.2));
     }
     let mut out = Vec::with_capacity(budget);
@@ -235,8 +264,8 @@ pub fn detect(img: &GrayImage, cfg: &OrbConfig) -> (Vec<Keypoint>, Vec<Descripto
     let (w, h) = img.dimensions();
     let patch = cfg.patch_for(w, h);
     let radius = (patch / 2) as i32;
-    // Room for the patch and FAST's circle of radius 3.
-    let margin = (radius as u32 + 1).max(4);
+    // Room for the patch, FAST's circle of radius 3 and Harris' 7x7 block of Sobel gradients.
+    let margin = (radius as u32 + 1).max(5);
     let pairs = test_pairs(patch, cfg.seed);
     let budget = budgets(cfg.features, cfg.levels.max(1), cfg.scale_factor);
     let (mut kps, mut descs) = (Vec::new(), Vec::new());
