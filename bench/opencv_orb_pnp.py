@@ -16,8 +16,9 @@ relockit's `min_inliers`.
 
 Scoring, for both: the translation error of the estimated `refcam_from_querycam` against the truth
 in `pairs/SPLIT.csv`, failures infinite; AUC = mean over pairs of 1 - min(error, 1 m); the
-fractions under 0.1 and 0.25 m; per weather pair. relockit's rows are matched to the pairs by
-(sequence, frame, camera) of reference and query.
+fractions under 0.1 and 0.25 m; per weather pair; with `--relockit`, the AUC difference and its
+95 % moving-block bootstrap interval. relockit's rows are matched to the pairs by (sequence,
+frame, camera) of reference and query.
 """
 import argparse
 import csv
@@ -115,12 +116,29 @@ def figures(errors):
     }
 
 
+def bootstrap_difference(a, b, block=20, resamples=2000, seed=1):
+    """AUC(a) - AUC(b) on the same pairs and its 95 % moving-block bootstrap interval (blocks of
+    consecutive pairs, as `relockit evaluate` computes its intervals)."""
+    d = np.array([(1 - min(x, 1.0)) - (1 - min(y, 1.0)) for x, y in zip(a, b)])
+    n = len(d)
+    block = max(1, min(block, n))
+    rng = np.random.default_rng(seed)
+    starts = np.arange(n - block + 1)
+    means = []
+    for _ in range(resamples):
+        idx = np.concatenate([np.arange(s, s + block) for s in rng.choice(starts, size=-(-n // block))])[:n]
+        means.append(d[idx].mean())
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("benchmark", type=Path)
     ap.add_argument("--split", default="test")
     ap.add_argument("--relockit", type=Path, help="relockit's results.csv of the same split (indirect)")
     ap.add_argument("--limit", type=int, default=0)
+    ap.add_argument("--write", type=Path, help="write OpenCV's per-pair errors (CSV) here")
     a = ap.parse_args()
     manifest = json.loads((a.benchmark / "benchmark.json").read_text())
     rows = list(csv.DictReader(open(a.benchmark / "pairs" / f"{a.split}.csv")))
@@ -144,6 +162,12 @@ def main():
         err = math.inf if est is None else float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
         methods["OpenCV ORB + solvePnPRansac"][key(row)] = err
     per_pair_ms = 1e3 * (time.perf_counter() - t0) / len(rows)
+    if a.write:
+        with open(a.write, "w", newline="") as f:
+            out = csv.writer(f)
+            out.writerow(["ref_sequence", "ref_frame", "ref_camera", "query_sequence", "query_frame", "query_camera", "translation_error_m"])
+            for k, e in methods["OpenCV ORB + solvePnPRansac"].items():
+                out.writerow([*k, e])
     if a.relockit:
         got = {key(r): float(r["translation_error_m"]) for r in csv.DictReader(open(a.relockit))}
         missing = [k for k in methods["OpenCV ORB + solvePnPRansac"] if k not in got]
@@ -159,6 +183,11 @@ def main():
         f = figures(list(errs.values()))
         by = [figures([e for k, e in errs.items() if pairs[k] == n])["auc"] for n in names]
         print(f"| {m} | {f['auc']:.3f} | {f['lt_0.1']:.3f} | {f['lt_0.25']:.3f} | {f['failed']} | " + " | ".join(f"{v:.3f}" for v in by) + " |")
+    if len(methods) == 2:
+        (na, ea), (nb, eb) = list(methods.items())[::-1]
+        keys = list(ea)
+        diff, lo, hi = bootstrap_difference([ea[k] for k in keys], [eb[k] for k in keys])
+        print(f"\nAUC {na} - {nb}: {diff:+.3f}, 95 % interval [{lo:+.3f}, {hi:+.3f}] (moving blocks of 20 pairs, 2000 resamples, seed 1)")
 
 
 if __name__ == "__main__":

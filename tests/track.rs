@@ -272,7 +272,7 @@ fn the_indirect_baseline_recovers_a_known_pose() {
         "indirect: {te:.4} m, {re:.3} deg, {} inliers of {}",
         r.inliers, r.points
     );
-    // Measured 0.049 m / 0.10 deg (196 of 224 matches inliers): ORB keypoints are integer pixels of
+    // Measured 0.048 m / 0.22 deg (255 of 322 matches inliers): ORB keypoints are integer pixels of
     // their level, which at 160x120 limits PnP to a few centimetres; a wrong pose is off by
     // decimetres or more.
     assert!(

@@ -7,8 +7,9 @@
 //! P3P is written here (Grunert's formulation: the law of cosines on the three viewing rays,
 //! reduced to a quartic by polynomial arithmetic, its real roots from the companion matrix, the
 //! pose from the three camera points by Kabsch): the P3P crate that exists (`lambda-twist`) is from
-//! 2020 and pulls nalgebra 0.21 and cv-core. Errors are in level-0 pixels divided by the
-//! keypoint's level scale, as ORB-SLAM weights a keypoint by its octave.
+//! 2020 and pulls nalgebra 0.21 and cv-core. Errors are in full-resolution pixels by default, or
+//! divided by the keypoint's level scale (`level_scaled_errors`), as ORB-SLAM weights a keypoint by
+//! its octave.
 
 use image::GrayImage;
 use nalgebra::{
@@ -39,7 +40,8 @@ pub struct IndirectConfig {
     /// RANSAC: at most this many P3P samples, fewer once `confidence` is reached.
     pub ransac_iterations: usize,
     pub confidence: f64,
-    /// Inlier reprojection error, pixels at the keypoint's level.
+    /// Inlier reprojection error, pixels (at the keypoint's level with `level_scaled_errors`;
+    /// smoke val AUC at full resolution: 0.581 at 2.5 px, 0.593 at 3, 0.567 at 4).
     pub inlier_px: f64,
     /// Refinement rounds on the inliers (each re-selects them).
     pub refine_rounds: usize,
@@ -47,6 +49,10 @@ pub struct IndirectConfig {
     pub min_inliers: usize,
     /// Reference points farther than this are not used, metres.
     pub max_depth_m: f64,
+    /// Measure a match's reprojection error in pixels of its query keypoint's level (ORB-SLAM's
+    /// octave weighting) rather than in full-resolution pixels (OpenCV's `solvePnPRansac`; smoke
+    /// val AUC 0.593 at 3 px against 0.588 level-scaled at 2 px).
+    pub level_scaled_errors: bool,
     pub seed: u64,
 }
 
@@ -58,10 +64,11 @@ impl Default for IndirectConfig {
             max_hamming: 100,
             ransac_iterations: 1000,
             confidence: 0.999,
-            inlier_px: 2.0,
+            inlier_px: 3.0,
             refine_rounds: 4,
             min_inliers: 15,
             max_depth_m: 80.0,
+            level_scaled_errors: false,
             seed: 0,
         }
     }
@@ -332,7 +339,11 @@ pub fn track_indirect(
             (z > 0.0 && z <= cfg.max_depth_m).then(|| Corr {
                 p: ref_cam.unproject(&Point2::new(r.x, r.y), z),
                 uv: Point2::new(q.x, q.y),
-                scale: q.scale,
+                scale: if cfg.level_scaled_errors {
+                    q.scale
+                } else {
+                    1.0
+                },
             })
         })
         .collect();
@@ -359,6 +370,7 @@ pub fn track_indirect(
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut best: (Vec<usize>, Pose) = (Vec::new(), Pose::identity());
+
     let mut needed = cfg.ransac_iterations;
     let mut it = 0;
     while it < needed.min(cfg.ransac_iterations) {
