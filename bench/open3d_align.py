@@ -1,10 +1,19 @@
 #!/usr/bin/env python3
-"""Open3D's standard registration pipeline on the clouds `relockit bench align` wrote.
+"""Open3D's standard registration pipeline on the clouds `relockit bench align` wrote, or on the
+very windows `align-sequences` registered.
 
     apt-get install libusb-1.0-0    # Debian: open3d's module imports it
     python3 -m venv /tmp/o3d && /tmp/o3d/bin/pip install open3d-cpu numpy
     relockit bench align --out bench-out/align
     /tmp/o3d/bin/python bench/open3d_align.py bench-out/align
+
+    relockit align-sequences BENCH --reference R --query Q --export-windows WIN
+    /tmp/o3d/bin/python bench/open3d_align.py --windows WIN/R__Q
+
+With `--windows`, each `window_NNNN/` (reference.ply, query.ply, truth.txt, relockit.json) is
+registered by Open3D from scratch (global registration + ICP: the paper's procedure) and its
+error against the truth is printed beside relockit's on the same clouds, with the time per window
+of both, and the fraction of windows where relockit's translation error is the lower.
 
 The same schedule as relockit's defaults: 1 m voxels, normals within 2 m, FPFH within 5 m, mutual
 filter, RANSAC (edge-length 0.9 and distance 1.5 m checkers), then point-to-plane ICP at 0.6 / 0.3 /
@@ -12,6 +21,7 @@ filter, RANSAC (edge-length 0.9 and distance 1.5 m checkers), then point-to-plan
 known transform in truth.txt, and relockit's figures from relockit.json beside them.
 """
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -94,5 +104,41 @@ def main(folder):
         print(f"  right in {o['successes']} of {o['trials']} trials")
 
 
+def windows(folder):
+    folder = Path(folder)
+    dirs = sorted(d for d in folder.glob("window_*") if (d / "truth.txt").exists())
+    if not dirs:
+        sys.exit(f"{folder}: no window_*/truth.txt (run align-sequences --export-windows on a benchmark with truth)")
+    o3d.utility.random.seed(1)
+    print(f"open3d {o3d.__version__} against relockit on the {len(dirs)} windows of {folder}:")
+    print("| window | frames (ref, query) | Open3D t [m] | Open3D r [deg] | Open3D [s] | relockit t [m] | relockit r [deg] | relockit [s] | relockit path |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    ours_better, o3d_t, our_t, o3d_s, our_s = 0, [], [], [], []
+    for d in dirs:
+        src = o3d.io.read_point_cloud(str(d / "query.ply"))
+        tgt = o3d.io.read_point_cloud(str(d / "reference.ply"))
+        truth = np.loadtxt(d / "truth.txt")
+        _, t, t_global, t_icp, _ = register(src, tgt)
+        te, rerr = errors(t, truth)
+        o = json.loads((d / "relockit.json").read_text())
+        rt = o["translation_error_m"]
+        rr = o["rotation_error_deg"]
+        rt_v = math.inf if rt is None else rt
+        ours_better += rt_v < te
+        o3d_t.append(te)
+        our_t.append(rt_v)
+        o3d_s.append(t_global + t_icp)
+        our_s.append(o["seconds"])
+        fmt = lambda v, p: "failed" if v is None else f"{v:.{p}f}"
+        print(f"| {d.name} | {o['ref_frame']}, {o['query_frame']} | {te:.3f} | {rerr:.3f} | {t_global + t_icp:.2f} | "
+              f"{fmt(rt, 3)} | {fmt(rr, 3)} | {o['seconds']:.2f} | {o['path']} |")
+    print(f"relockit's translation error is the lower in {ours_better} of {len(dirs)} windows; "
+          f"median error Open3D {np.median(o3d_t):.3f} m, relockit {np.median(our_t):.3f} m; "
+          f"median time per window Open3D {np.median(o3d_s):.2f} s, relockit {np.median(our_s):.2f} s")
+
+
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "bench-out/align")
+    if len(sys.argv) > 2 and sys.argv[1] == "--windows":
+        windows(sys.argv[2])
+    else:
+        main(sys.argv[1] if len(sys.argv) > 1 else "bench-out/align")

@@ -49,6 +49,7 @@ pub fn align(
     correspondences_from: CorrespondencesFrom,
     odometry: OdometrySource,
     out: Option<&std::path::Path>,
+    export_windows: Option<&std::path::Path>,
 ) -> Result<()> {
     use relockit_align::pipeline::{AlignConfig, align_sequences};
     let ds = relockit_core::dataset::Dataset::open(benchmark)
@@ -65,7 +66,8 @@ pub fn align(
     let say = |m: &str| eprintln!("{m}");
     for (r, q) in pairs {
         let dir = root.join(format!("{r}__{q}"));
-        let s = align_sequences(&ds, r, q, init, &cfg, &dir, &say)
+        let export = export_windows.map(|e| e.join(format!("{r}__{q}")));
+        let s = align_sequences(&ds, r, q, init, &cfg, &dir, export.as_deref(), &say)
             .with_context(|| format!("aligning {q} to {r}"))?;
         println!(
             "{q} -> {r}: {} frame pairs, {} could not be aligned; output in {}",
@@ -73,7 +75,12 @@ pub fn align(
             s.failed,
             s.out.display()
         );
-        if let Some(e) = &s.errors {
+        if let Some(e) = s.errors.as_ref().filter(|e| e.aligned == 0) {
+            println!(
+                "  error against the exact truth: none of the {} camera pairs could be aligned (see the reasons in poses.csv)",
+                e.pairs
+            );
+        } else if let Some(e) = &s.errors {
             println!(
                 "  error against the exact truth ({} of {} camera pairs aligned): translation median {:.3} m, p95 {:.3} m, max {:.3} m; rotation median {:.3} deg, p95 {:.3}, max {:.3}",
                 e.aligned,
@@ -169,6 +176,7 @@ pub fn align_benchmark(
     correspondences_from: CorrespondencesFrom,
     odometry: OdometrySource,
     out: Option<&Path>,
+    export_windows: Option<&Path>,
 ) -> Result<()> {
     let Some(benchmark) = benchmark else {
         bail!("give a benchmark folder, or --reference-dir, --query-dir and --out")
@@ -183,7 +191,15 @@ pub fn align_benchmark(
             _ => bail!("give --reference and --query, or --all"),
         }
     };
-    align(benchmark, &pairs, init, correspondences_from, odometry, out)
+    align(
+        benchmark,
+        &pairs,
+        init,
+        correspondences_from,
+        odometry,
+        out,
+        export_windows,
+    )
 }
 
 /// `align-sequences --reference-dir A --query-dir B --out OUT`: two drives in the generic format.

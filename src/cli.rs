@@ -77,6 +77,10 @@ pub enum Command {
         /// Output folder (default: BENCHMARK/alignment).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also write every window's two accumulated clouds (PLY), the exact truth and
+        /// relockit's result to DIR/REF__QUERY/window_NNNN/ (for bench/open3d_align.py --windows).
+        #[arg(long, value_name = "DIR")]
+        export_windows: Option<PathBuf>,
     },
     /// Train a GN-Net feature network (Siamese U-Net, Gauss-Newton + contrastive loss) on the
     /// benchmark's training split, using the correspondences of `align-sequences`.

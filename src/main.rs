@@ -182,6 +182,7 @@ fn run(cli: &Cli) -> Result<()> {
             correspondences_from,
             odometry,
             out,
+            export_windows,
             ..
         } => align::align_benchmark(
             benchmark.as_deref(),
@@ -192,6 +193,7 @@ fn run(cli: &Cli) -> Result<()> {
             *correspondences_from,
             *odometry,
             out.as_deref(),
+            export_windows.as_deref(),
         ),
         Command::GenerateBenchmark {
             scene,

@@ -25,20 +25,97 @@ fn align(bench: &std::path::Path, args: &[&str]) -> std::process::Output {
         .expect("run")
 }
 
+/// `--export-windows`: every window has both clouds (readable PLY, the counts relockit.json
+/// states), the exact truth from the renderer's poses of its frames, and relockit's error as
+/// computed from its pose against that truth.
+fn check_exported_windows(bench: &std::path::Path, dir: &std::path::Path) {
+    use relockit_core::pose::translation_error;
+    let ds = Dataset::open(bench).expect("open");
+    let (rp, qp) = (
+        ds.poses("r__clear_noon").expect("poses"),
+        ds.poses("r__wet_noon").expect("poses"),
+    );
+    let mut n = 0;
+    for w in std::fs::read_dir(dir).expect("windows folder") {
+        let w = w.expect("entry").path();
+        n += 1;
+        let j: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(w.join("relockit.json")).expect("relockit.json"))
+                .expect("json");
+        let count = |f: &str| {
+            relockit_core::pointcloud::read_ply_cloud(&w.join(f))
+                .expect("ply")
+                .len()
+        };
+        assert_eq!(
+            count("reference.ply") as u64,
+            j["reference_points"].as_u64().expect("n")
+        );
+        assert_eq!(
+            count("query.ply") as u64,
+            j["query_points"].as_u64().expect("n")
+        );
+        let m: Vec<f64> = std::fs::read_to_string(w.join("truth.txt"))
+            .expect("truth.txt")
+            .split_whitespace()
+            .map(|v| v.parse().expect("number"))
+            .collect();
+        let (rf, qf) = (
+            j["ref_frame"].as_u64().expect("frame") as usize,
+            j["query_frame"].as_u64().expect("frame") as usize,
+        );
+        let truth = rp[rf].pose.inverse() * qp[qf].pose;
+        let h = truth.to_homogeneous();
+        assert!(
+            (0..16).all(|i| (m[i] - h[(i / 4, i % 4)]).abs() < 1e-9),
+            "{}",
+            w.display()
+        );
+        let p: Vec<f64> = j["pose"]
+            .as_array()
+            .expect("aligned")
+            .iter()
+            .map(|v| v.as_f64().expect("number"))
+            .collect();
+        let est = nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(p[3], p[7], p[11]),
+            nalgebra::UnitQuaternion::from_matrix(&nalgebra::Matrix3::new(
+                p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10],
+            )),
+        );
+        let te = j["translation_error_m"].as_f64().expect("error");
+        assert!(
+            (translation_error(&est, &truth) - te).abs() < 1e-6,
+            "{}",
+            w.display()
+        );
+    }
+    assert!(n >= 2, "{n} windows exported");
+}
+
 #[test]
 fn lidar_alignment_agrees_with_the_exact_truth() {
     let dir = tempfile::tempdir().expect("tempdir");
     let scene = common::write_scene(dir.path(), &scene());
     let bench = dir.path().join("bench");
     common::assert_ok(&common::generate(&scene, &bench, &[]));
+    let windows = dir.path().join("windows");
     let out = align(
         &bench,
-        &["--reference", "r__clear_noon", "--query", "r__wet_noon"],
+        &[
+            "--reference",
+            "r__clear_noon",
+            "--query",
+            "r__wet_noon",
+            "--export-windows",
+            windows.to_str().expect("utf-8"),
+        ],
     );
     common::assert_ok(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     eprintln!("{stdout}");
     let adir = bench.join("alignment/r__clear_noon__r__wet_noon");
+    check_exported_windows(&bench, &windows.join("r__clear_noon__r__wet_noon"));
     let errors = alignment::read_errors(&adir).expect("errors.json");
     assert_eq!(
         errors.aligned, errors.pairs,

@@ -5,8 +5,8 @@
 use std::path::Path;
 use std::time::Instant;
 
+use crate::windows::{write_cloud, write_matrix};
 use nalgebra::{Isometry3, Point3, Vector3};
-use relockit_core::pointcloud::{PointCloud, write_ply_cloud};
 use relockit_core::pose::{rotation_error_deg, translation_error};
 use serde::Serialize;
 
@@ -63,14 +63,6 @@ pub fn fixed_pair(k: usize) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>, Isometry3<
     (source, target, truth)
 }
 
-fn write_cloud(path: &Path, pts: &[Vector3<f64>]) -> Result<()> {
-    let mut c = PointCloud::default();
-    for p in pts {
-        c.push([p.x as f32, p.y as f32, p.z as f32], 1.0, 0);
-    }
-    Ok(write_ply_cloud(path, &c)?)
-}
-
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -87,20 +79,7 @@ fn write_trial(
         write_cloud(&out.join("target.ply"), target)?;
     }
     write_cloud(&out.join(format!("source_{k}.ply")), source)?;
-    let m = truth.to_homogeneous();
-    let rows: Vec<String> = (0..4)
-        .map(|r| {
-            (0..4)
-                .map(|c| format!("{:.12}", m[(r, c)]))
-                .collect::<Vec<_>>()
-                .join(" ")
-        })
-        .collect();
-    relockit_core::atomic::write_bytes(
-        &out.join(format!("truth_{k}.txt")),
-        format!("{}\n", rows.join("\n")).as_bytes(),
-    )?;
-    Ok(())
+    write_matrix(&out.join(format!("truth_{k}.txt")), truth)
 }
 
 /// Runs `trials` trials (different known transforms of the same street); writes `target.ply`,

@@ -24,6 +24,7 @@ pub mod recording;
 pub mod register;
 pub mod robotcar;
 pub mod synthetic;
+pub mod windows;
 
 /// Errors of the alignment stage; each names the file or the step.
 #[derive(Debug, thiserror::Error)]

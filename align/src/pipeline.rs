@@ -90,7 +90,9 @@ fn pairs_between(ds: &Dataset, reference: &str, query: &str) -> Result<Vec<Pair>
     Ok(out)
 }
 
-/// Aligns `query` to `reference` and writes `out`.
+/// Aligns `query` to `reference` and writes `out`; with `export`, every window's clouds, truth and
+/// result go to `export/window_NNNN/` as well (`crate::windows`).
+#[allow(clippy::too_many_arguments)]
 pub fn align_sequences(
     ds: &Dataset,
     reference: &str,
@@ -98,8 +100,10 @@ pub fn align_sequences(
     init: Option<Pose>,
     cfg: &AlignConfig,
     out: &Path,
+    export: Option<&Path>,
     say: &dyn Fn(&str),
 ) -> Result<AlignSummary> {
+    let truth = crate::windows::Truth::of(ds, reference, query);
     let pairs = pairs_between(ds, reference, query)?;
     let lidar = pick_lidar(ds, cfg)?;
     let rs = load_along_odometry(ds, reference, &lidar, cfg, say)?;
@@ -120,6 +124,7 @@ pub fn align_sequences(
             (None, Some(i)) => Some((i, AlignPath::Init)),
             (None, None) => None,
         };
+        let t0 = std::time::Instant::now();
         let r = solve_frame_pair(
             (rf, qf),
             &rc,
@@ -130,6 +135,10 @@ pub fn align_sequences(
             (k, frames.len()),
             say,
         )?;
+        if let Some(dir) = export {
+            let seconds = t0.elapsed().as_secs_f64();
+            crate::windows::export(dir, k, &rc, &qc, truth.at(rf, qf), &r, seconds)?;
+        }
         if let Some(p) = r.solution.pose {
             last_good = Some((rf, qf, p));
         }

@@ -32,17 +32,19 @@ pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
     let e = relockit_core::outputs::alignment::read_errors(
         &bench.join("alignment").join(format!("{r}__{q}")),
     )?;
+    // Nothing aligned: no statistics (NaN, null in report.json), not zeros.
+    let stat = |v: f64| if e.aligned == 0 { f64::NAN } else { v };
     Ok(AlignRow {
         reference: r.into(),
         query: q.into(),
         camera_pairs: e.pairs,
         aligned: e.aligned,
-        translation_median_m: e.translation_m.median,
-        translation_p95_m: e.translation_m.p95,
-        translation_max_m: e.translation_m.max,
-        rotation_median_deg: e.rotation_deg.median,
-        rotation_p95_deg: e.rotation_deg.p95,
-        rotation_max_deg: e.rotation_deg.max,
+        translation_median_m: stat(e.translation_m.median),
+        translation_p95_m: stat(e.translation_m.p95),
+        translation_max_m: stat(e.translation_m.max),
+        rotation_median_deg: stat(e.rotation_deg.median),
+        rotation_p95_deg: stat(e.rotation_deg.p95),
+        rotation_max_deg: stat(e.rotation_deg.max),
     })
 }
 
@@ -235,6 +237,15 @@ pub(super) fn write_report(
     md.push_str("| reference | query | camera pairs | aligned | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] |\n");
     md.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for a in &align_rows {
+        if a.aligned == 0 {
+            // No error statistics without an aligned pair (not zeros).
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | 0 | - | - | - | - | - | - |",
+                a.reference, a.query, a.camera_pairs
+            );
+            continue;
+        }
         let _ = writeln!(
             md,
             "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",

@@ -95,6 +95,7 @@ pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((
             relockit_align::config::CorrespondencesFrom::Aligned,
             relockit_align::config::OdometrySource::Odometry,
             Some(&root),
+            None,
         )?;
         if let Some(why) = alignment_problem(&dir) {
             bail!("alignment {r}__{q} wrote an unusable folder: {why}");
