@@ -17,6 +17,9 @@ pub enum OdometrySource {
     Odometry,
     /// Lidar odometry (KISS-ICP style, `odometry/`) from the 3D lidar `odometry_lidar`.
     Lidar,
+    /// The renderer's exact poses: a diagnostic that separates the registration's own error from
+    /// the accumulation's (a generated benchmark only).
+    Truth,
 }
 
 /// The pose the pixel correspondences are computed from.

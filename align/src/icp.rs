@@ -5,9 +5,11 @@
 //! the stage's distance), residual `r = n_q . (p' - q)`, Jacobian `[n_q^T, (p' x n_q)^T]` for the
 //! left perturbation; one Gauss-Newton step of the Huber-weighted normal equations.
 
-use nalgebra::{Isometry3, Matrix3, Vector3};
+use nalgebra::{Isometry3, Matrix3, SVector, Vector3, Vector6};
 use rayon::prelude::*;
-use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_jacobian_along};
+use relockit_core::solver::{
+    Kernel, NormalEquations, NormalEquationsN, apply_left, lm_step, point_jacobian_along,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::grid::{Grid, voxel_downsample};
@@ -33,6 +35,12 @@ pub struct IcpConfig {
     pub huber_fraction: f64,
     /// Stop a stage when the update is below this (metres / radians).
     pub min_update: f64,
+    /// Also estimate a scale between the clouds about the source origin (a similarity, 7 DoF):
+    /// two windows accumulated along odometries with different scale drift are stretched
+    /// differently about their frames, which biases a rigid fit; the pose is the rigid part. On
+    /// the smoke benchmark it changed the six sequence pairs' median errors by -0.018 to +0.003 m
+    /// (the drift there is not a stretch about the frame), so it is off by default.
+    pub estimate_scale: bool,
 }
 
 impl Default for IcpConfig {
@@ -57,6 +65,7 @@ impl Default for IcpConfig {
             ],
             huber_fraction: 0.3,
             min_update: 1e-5,
+            estimate_scale: false,
         }
     }
 }
@@ -73,6 +82,8 @@ pub struct IcpResult {
     /// Smallest eigenvalue of the translational block of `J^T J` per correspondence: how well the
     /// translation is constrained (near 0 for a bare corridor, which slides along itself).
     pub translation_constraint: f64,
+    /// The estimated scale of the source about its origin (1 unless `estimate_scale`).
+    pub scale: f64,
 }
 
 /// A target cloud with normals and its index, at one voxel size.
@@ -97,6 +108,7 @@ pub fn icp(
     cfg: &IcpConfig,
 ) -> IcpResult {
     let mut t = *init;
+    let mut scale = 1.0f64;
     let mut iterations = 0;
     let mut last = (0.0, 0.0, 0.0);
     for stage in &cfg.stages {
@@ -115,19 +127,41 @@ pub fn icp(
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
         for _ in 0..stage.iterations {
             iterations += 1;
-            let eq = build_system(&src, &tgt, &grid, &t, stage.max_correspondence_m, kernel);
-            if eq.count < 6 {
+            let eq = build_system(
+                &src,
+                &tgt,
+                &grid,
+                &t,
+                scale,
+                stage.max_correspondence_m,
+                kernel,
+            );
+            if eq.count < if cfg.estimate_scale { 7 } else { 6 } {
                 break;
             }
-            let Some(delta) = lm_step(&eq, 1e-9) else {
-                break;
+            let delta: SVector<f64, 7> = if cfg.estimate_scale {
+                let Some(d) = lm_step(&eq, 1e-9) else { break };
+                d
+            } else {
+                let eq6 = NormalEquations {
+                    h: eq.h.fixed_view::<6, 6>(0, 0).into_owned(),
+                    g: eq.g.fixed_rows::<6>(0).into_owned(),
+                    cost: eq.cost,
+                    count: eq.count,
+                };
+                let Some(d) = lm_step(&eq6, 1e-9) else { break };
+                let mut v = SVector::<f64, 7>::zeros();
+                v.fixed_rows_mut::<6>(0).copy_from(&d);
+                v
             };
-            t = apply_left(&delta, &t);
+            let d6: Vector6<f64> = delta.fixed_rows::<6>(0).into_owned();
+            t = apply_left(&d6, &t);
+            scale *= delta[6].exp();
             if delta.norm() < cfg.min_update {
                 break;
             }
         }
-        last = evaluate(&src, &tgt, &grid, &t, stage.max_correspondence_m);
+        last = evaluate(&src, &tgt, &grid, &t, scale, stage.max_correspondence_m);
     }
     IcpResult {
         target_from_source: t,
@@ -135,29 +169,37 @@ pub fn icp(
         inlier_rmse: last.1,
         iterations,
         translation_constraint: last.2,
+        scale,
     }
 }
 
+/// The 7-parameter system (left SE(3) perturbation, then the log-scale) of `p' = T (s p)`: the
+/// scale's Jacobian is `n . (p' - t)`.
 fn build_system(
     src: &[Vector3<f64>],
     tgt: &Target,
     grid: &Grid,
     t: &Isometry3<f64>,
+    scale: f64,
     max_d: f64,
     kernel: Kernel,
-) -> NormalEquations {
+) -> NormalEquationsN<7> {
     src.par_iter()
-        .fold(NormalEquations::default, |mut eq, p| {
-            let pt = t * nalgebra::Point3::from(*p);
+        .fold(NormalEquationsN::<7>::default, |mut eq, p| {
+            let pt = t * nalgebra::Point3::from(p * scale);
             if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
                 && let Some(n) = tgt.normals[j]
             {
                 let r = n.dot(&(pt.coords - tgt.points[j]));
-                eq.add(&point_jacobian_along(&pt.coords, &n), r, kernel);
+                let j6 = point_jacobian_along(&pt.coords, &n);
+                let mut jac = SVector::<f64, 7>::zeros();
+                jac.fixed_rows_mut::<6>(0).copy_from(&j6);
+                jac[6] = n.dot(&(pt.coords - t.translation.vector));
+                eq.add(&jac, r, kernel);
             }
             eq
         })
-        .reduce(NormalEquations::default, |a, b| a.merge(&b))
+        .reduce(NormalEquationsN::<7>::default, |a, b| a.merge(&b))
 }
 
 /// (fitness, inlier RMSE, translation constraint) at `t`.
@@ -166,13 +208,14 @@ fn evaluate(
     tgt: &Target,
     grid: &Grid,
     t: &Isometry3<f64>,
+    scale: f64,
     max_d: f64,
 ) -> (f64, f64, f64) {
     let mut n = 0usize;
     let mut se = 0.0;
     let mut info = Matrix3::zeros();
     for p in src {
-        let pt = t * nalgebra::Point3::from(*p);
+        let pt = t * nalgebra::Point3::from(p * scale);
         if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
             && let Some(nq) = tgt.normals[j]
         {
@@ -238,5 +281,33 @@ mod tests {
         );
         assert!(res.fitness > 0.95 && res.inlier_rmse < 1e-3, "{res:?}");
         assert!(res.translation_constraint > 0.01, "{res:?}");
+    }
+
+    /// A source 2 % smaller about its origin: the similarity recovers the scale and the pose,
+    /// the rigid fit does not.
+    #[test]
+    fn estimated_scale_undoes_a_stretch_about_the_source_origin() {
+        let target = street_cloud(60.0, 0.1, 3, 3);
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.4, -0.3, 0.02),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.05)),
+        );
+        let s = 1.02;
+        // target = truth * (s * source).
+        let source: Vec<Vector3<f64>> = target
+            .iter()
+            .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords / s)
+            .collect();
+        let mut cfg = IcpConfig::default();
+        let rigid = icp(&source, &target, &truth, &cfg);
+        cfg.estimate_scale = true;
+        let sim = icp(&source, &target, &truth, &cfg);
+        let te = |r: &IcpResult| translation_error(&r.target_from_source, &truth);
+        assert!((sim.scale - s).abs() < 1e-4, "scale {}", sim.scale);
+        assert!(te(&sim) < 2e-3, "{} m", te(&sim));
+        assert!(
+            rigid.scale == 1.0 && rigid.inlier_rmse > 10.0 * sim.inlier_rmse,
+            "{rigid:?} {sim:?}"
+        );
     }
 }

@@ -157,6 +157,23 @@ fn load_along_odometry(
 ) -> Result<SequenceScans> {
     match cfg.odometry {
         OdometrySource::Odometry => load_scans(ds, seq, lidar, None),
+        OdometrySource::Truth => {
+            let truth = ds.poses(seq)?;
+            let exact = |frames: &[relockit_core::pose_io::StampedPose]| {
+                if frames.len() != truth.len() {
+                    return Err(AlignError::from(relockit_core::Error::format(
+                        ds.layout.poses(seq),
+                        format!(
+                            "{} poses, the odometry has {} frames",
+                            truth.len(),
+                            frames.len()
+                        ),
+                    )));
+                }
+                Ok(truth.clone())
+            };
+            load_scans(ds, seq, lidar, Some(&exact))
+        }
         OdometrySource::Lidar => {
             let run = crate::odometry::run_benchmark(
                 ds,
