@@ -7,11 +7,11 @@
 //! `distinct_m` or `distinct_deg` away); `uniqueness` = its inliers / the best's. Near 1 means the
 //! solution is ambiguous (a 180-degree flip or a shift along the street) and should not be trusted.
 
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use relockit_core::pose::{rotation_error_deg, translation_error};
+use relockit_core::pose::{kabsch, rotation_error_deg, translation_error};
 use serde::{Deserialize, Serialize};
 
 use crate::fpfh::{Feature, compute_fpfh};
@@ -60,31 +60,6 @@ pub struct GlobalResult {
     pub correspondences: usize,
     /// Inliers of the best distinct hypothesis / inliers of the best (0 = unique, 1 = ambiguous).
     pub uniqueness: f64,
-}
-
-/// The rigid transform that best maps `src` onto `dst` in the least-squares sense (Kabsch).
-pub fn kabsch(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Isometry3<f64>> {
-    if src.len() < 3 || src.len() != dst.len() {
-        return None;
-    }
-    let n = src.len() as f64;
-    let cs = src.iter().sum::<Vector3<f64>>() / n;
-    let cd = dst.iter().sum::<Vector3<f64>>() / n;
-    let mut h = Matrix3::zeros();
-    for (s, d) in src.iter().zip(dst) {
-        h += (s - cs) * (d - cd).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u?, svd.v_t?);
-    let mut v = vt.transpose();
-    if (v * u.transpose()).determinant() < 0.0 {
-        let mut c = v.column_mut(2);
-        c *= -1.0;
-    }
-    let r = v * u.transpose();
-    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let t = cd - rot * cs;
-    Some(Isometry3::from_parts(Translation3::from(t), rot))
 }
 
 fn features(points: &[Vector3<f64>], cfg: &GlobalConfig) -> (Vec<Vector3<f64>>, Vec<Feature>) {
@@ -196,20 +171,6 @@ mod tests {
     use super::*;
     use crate::icp::{IcpConfig, icp};
     use crate::synthetic::street_cloud;
-
-    #[test]
-    fn kabsch_recovers_a_rigid_transform() {
-        let t = Isometry3::new(Vector3::new(1.0, 2.0, -3.0), Vector3::new(0.2, -0.4, 1.0));
-        let src: Vec<_> = (0..10)
-            .map(|i| Vector3::new(i as f64, (i * i) as f64 * 0.1, (i % 3) as f64))
-            .collect();
-        let dst: Vec<_> = src
-            .iter()
-            .map(|p| (t * nalgebra::Point3::from(*p)).coords)
-            .collect();
-        let k = kabsch(&src, &dst).expect("solvable");
-        assert!(translation_error(&k, &t) < 1e-9 && rotation_error_deg(&k, &t) < 1e-7);
-    }
 
     #[test]
     fn global_registration_recovers_an_arbitrary_start_on_a_street() {

@@ -145,10 +145,48 @@ pub mod serde_pose {
     }
 }
 
+/// The rigid transform that best maps `src` onto `dst` in the least-squares sense (Kabsch); `None`
+/// for fewer than three pairs or lengths that differ.
+pub fn kabsch(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Pose> {
+    if src.len() < 3 || src.len() != dst.len() {
+        return None;
+    }
+    let n = src.len() as f64;
+    let cs = src.iter().sum::<Vector3<f64>>() / n;
+    let cd = dst.iter().sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (s, d) in src.iter().zip(dst) {
+        h += (s - cs) * (d - cd).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let mut v = vt.transpose();
+    if (v * u.transpose()).determinant() < 0.0 {
+        let mut c = v.column_mut(2);
+        c *= -1.0;
+    }
+    let r = v * u.transpose();
+    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let t = cd - rot * cs;
+    Some(Isometry3::from_parts(Translation3::from(t), rot))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::Point3;
+
+    #[test]
+    fn kabsch_recovers_a_rigid_transform() {
+        let t = Isometry3::new(Vector3::new(1.0, 2.0, -3.0), Vector3::new(0.2, -0.4, 1.0));
+        let src: Vec<_> = (0..10)
+            .map(|i| Vector3::new(i as f64, (i * i) as f64 * 0.1, (i % 3) as f64))
+            .collect();
+        let dst: Vec<_> = src.iter().map(|p| (t * Point3::from(*p)).coords).collect();
+        let k = kabsch(&src, &dst).expect("solvable");
+        assert!(translation_error(&k, &t) < 1e-9 && rotation_error_deg(&k, &t) < 1e-7);
+        assert!(kabsch(&src[..2], &dst[..2]).is_none());
+    }
 
     #[test]
     fn forward_camera_axes() {

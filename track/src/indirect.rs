@@ -12,14 +12,11 @@
 //! its octave.
 
 use image::GrayImage;
-use nalgebra::{
-    DMatrix, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
-    Vector6,
-};
+use nalgebra::{DMatrix, Point2, Point3, Vector3, Vector6};
 use rand::{Rng, SeedableRng};
 use relockit_core::camera::PinholeCamera;
 use relockit_core::depth::DepthMap;
-use relockit_core::pose::Pose;
+use relockit_core::pose::{Pose, is_finite, kabsch};
 use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_jacobian};
 use serde::{Deserialize, Serialize};
 
@@ -149,30 +146,6 @@ fn real_roots(p: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// `T` with `c_i = T x_i` (least squares, Kabsch) from at least three non-collinear pairs.
-fn kabsch(x: &[Point3<f64>], c: &[Point3<f64>]) -> Option<Pose> {
-    let n = x.len() as f64;
-    let cx = x.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
-    let cc = c.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
-    let mut h = Matrix3::zeros();
-    for (a, b) in x.iter().zip(c) {
-        h += (a.coords - cx) * (b.coords - cc).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u?, svd.v_t?);
-    let v = vt.transpose();
-    let d = (v * u.transpose()).determinant().signum();
-    let r = v * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
-    if !r.iter().all(|e| e.is_finite()) {
-        return None;
-    }
-    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Some(Isometry3::from_parts(
-        Translation3::from(cc - rot * cx),
-        rot,
-    ))
-}
-
 /// The poses `querycam_from_refcam` (up to four) that map three reference points onto three
 /// query viewing rays (unit vectors).
 fn p3p(x: [Point3<f64>; 3], f: [Vector3<f64>; 3]) -> Vec<Pose> {
@@ -211,12 +184,8 @@ fn p3p(x: [Point3<f64>; 3], f: [Vector3<f64>; 3]) -> Vec<Pose> {
             continue;
         }
         let s1 = (d13 / qv).sqrt();
-        let c = [
-            Point3::from(f[0] * s1),
-            Point3::from(f[1] * (u * s1)),
-            Point3::from(f[2] * (v * s1)),
-        ];
-        if let Some(t) = kabsch(&x, &c) {
+        let c = [f[0] * s1, f[1] * (u * s1), f[2] * (v * s1)];
+        if let Some(t) = kabsch(&x.map(|p| p.coords), &c).filter(is_finite) {
             out.push(t);
         }
     }
@@ -440,6 +409,7 @@ pub fn track_indirect(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Isometry3;
 
     fn random_points(n: usize, seed: u64) -> Vec<Point3<f64>> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -497,16 +467,6 @@ mod tests {
                 .fold(f64::INFINITY, f64::min);
             assert!(best < 1e-6, "seed {seed}: {best}");
         }
-    }
-
-    #[test]
-    fn kabsch_recovers_a_rigid_motion() {
-        let t = Isometry3::new(Vector3::new(1.0, 2.0, -0.5), Vector3::new(0.3, -0.2, 0.1));
-        let x = random_points(5, 9);
-        let c: Vec<Point3<f64>> = x.iter().map(|p| t * p).collect();
-        let est = kabsch(&x, &c).expect("kabsch");
-        assert!((est.translation.vector - t.translation.vector).norm() < 1e-9);
-        assert!(est.rotation.angle_to(&t.rotation) < 1e-9);
     }
 
     /// RANSAC + refinement on exact correspondences with 40 % gross outliers.
