@@ -192,13 +192,6 @@ impl Sampler {
         self.interpolate(c, channels, 2 * channels, out);
     }
 
-    /// Bilinear values, d/dx and d/dy of every channel at `(u, v)` into `out[..3 C]` (the `C`
-    /// values, the `C` d/dx, the `C` d/dy); `(u, v)` must be [`inside`](Self::inside).
-    pub fn sample(&self, u: f64, v: f64, out: &mut [f32]) {
-        let c = self.corners(u, v);
-        self.interpolate(&c, 0, 3 * self.channels, out);
-    }
-
     /// The values (no gradients) of every channel at an integer pixel.
     pub fn values_at(&self, x: usize, y: usize, out: &mut [f32]) {
         let i = (y * self.width + x) * self.channels * 3;
@@ -227,8 +220,11 @@ mod tests {
             }
         }
         let s = Sampler::new(&Planes::new(2, w, h, data));
-        let mut out = [0.0f32; 6];
-        s.sample(3.25, 2.5, &mut out);
+        let c = s.corners(3.25, 2.5);
+        let (mut values, mut grads) = ([0.0f32; 2], [0.0f32; 4]);
+        s.values_n(&c, 2, &mut values);
+        s.gradients_n(&c, 2, &mut grads);
+        let out = [values[0], values[1], grads[0], grads[1], grads[2], grads[3]];
         let expect = [2.0 * 3.25 + 3.0 * 2.5, 5.0 - 2.5, 2.0, 0.0, 3.0, -1.0];
         for (a, b) in out.iter().zip(expect) {
             assert!((a - b).abs() < 1e-5, "{out:?}");
