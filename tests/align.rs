@@ -29,7 +29,7 @@ fn align(bench: &std::path::Path, args: &[&str]) -> std::process::Output {
 /// states), the exact truth from the renderer's poses of its frames, and relockit's error as
 /// computed from its pose against that truth.
 fn check_exported_windows(bench: &std::path::Path, dir: &std::path::Path) {
-    use relockit_core::pose::translation_error;
+    use relockit_core::pose::{from_3x4_row_major, to_row_major, translation_error};
     let ds = Dataset::open(bench).expect("open");
     let (rp, qp) = (
         ds.poses("r__clear_noon").expect("poses"),
@@ -65,9 +65,9 @@ fn check_exported_windows(bench: &std::path::Path, dir: &std::path::Path) {
             j["query_frame"].as_u64().expect("frame") as usize,
         );
         let truth = rp[rf].pose.inverse() * qp[qf].pose;
-        let h = truth.to_homogeneous();
+        let h = to_row_major(&truth);
         assert!(
-            (0..16).all(|i| (m[i] - h[(i / 4, i % 4)]).abs() < 1e-9),
+            (0..16).all(|i| (m[i] - h[i]).abs() < 1e-9),
             "{}",
             w.display()
         );
@@ -77,12 +77,8 @@ fn check_exported_windows(bench: &std::path::Path, dir: &std::path::Path) {
             .iter()
             .map(|v| v.as_f64().expect("number"))
             .collect();
-        let est = nalgebra::Isometry3::from_parts(
-            nalgebra::Translation3::new(p[3], p[7], p[11]),
-            nalgebra::UnitQuaternion::from_matrix(&nalgebra::Matrix3::new(
-                p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10],
-            )),
-        );
+        // The top three rows of the 4x4.
+        let est = from_3x4_row_major(p[..12].try_into().expect("16 numbers")).expect("a pose");
         let te = j["translation_error_m"].as_f64().expect("error");
         assert!(
             (translation_error(&est, &truth) - te).abs() < 1e-6,

@@ -103,7 +103,8 @@ pub fn align_sequences(
     export: Option<&Path>,
     say: &dyn Fn(&str),
 ) -> Result<AlignSummary> {
-    let truth = crate::windows::Truth::of(ds, reference, query);
+    // The exact poses, read only for the exported windows (the outputs read their own).
+    let truth = export.map(|_| crate::windows::Truth::of(ds, reference, query));
     let pairs = pairs_between(ds, reference, query)?;
     let lidar = pick_lidar(ds, cfg)?;
     let rs = load_along_odometry(ds, reference, &lidar, cfg, say)?;
@@ -135,7 +136,7 @@ pub fn align_sequences(
             (k, frames.len()),
             say,
         )?;
-        if let Some(dir) = export {
+        if let (Some(dir), Some(truth)) = (export, &truth) {
             let seconds = t0.elapsed().as_secs_f64();
             crate::windows::export(dir, k, &rc, &qc, truth.at(rf, qf), &r, seconds)?;
         }

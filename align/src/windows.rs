@@ -14,7 +14,7 @@ use std::path::Path;
 use nalgebra::{Isometry3, Vector3};
 use relockit_core::dataset::Dataset;
 use relockit_core::pointcloud::{PointCloud, write_ply_cloud};
-use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
+use relockit_core::pose::{Pose, rotation_error_deg, to_row_major, translation_error};
 use relockit_core::pose_io::StampedPose;
 use serde::Serialize;
 
@@ -47,11 +47,12 @@ pub fn write_cloud(path: &Path, pts: &[Vector3<f64>]) -> Result<()> {
 
 /// Writes `t` as four rows of four numbers (numpy's `loadtxt`), atomically.
 pub fn write_matrix(path: &Path, t: &Isometry3<f64>) -> Result<()> {
-    let m = t.to_homogeneous();
-    let rows: Vec<String> = (0..4)
+    let m = to_row_major(t);
+    let rows: Vec<String> = m
+        .chunks(4)
         .map(|r| {
-            (0..4)
-                .map(|c| format!("{:.12}", m[(r, c)]))
+            r.iter()
+                .map(|v| format!("{v:.12}"))
                 .collect::<Vec<_>>()
                 .join(" ")
         })
@@ -105,10 +106,7 @@ pub fn export(
         seconds,
         reference_points: reference.len(),
         query_points: query.len(),
-        pose: pose.map(|p| {
-            let m = p.to_homogeneous();
-            (0..16).map(|i| m[(i / 4, i % 4)]).collect()
-        }),
+        pose: pose.map(|p| to_row_major(&p).to_vec()),
         translation_error_m: error.map(|e| e.0),
         rotation_error_deg: error.map(|e| e.1),
     };
