@@ -7,9 +7,7 @@
 
 use nalgebra::{Isometry3, Matrix3, SVector, Vector3, Vector6};
 use rayon::prelude::*;
-use relockit_core::solver::{
-    Kernel, NormalEquations, NormalEquationsN, apply_left, lm_step, point_jacobian_along,
-};
+use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian_along};
 use serde::{Deserialize, Serialize};
 
 use crate::grid::{Grid, voxel_downsample};
@@ -127,33 +125,13 @@ pub fn icp(
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
         for _ in 0..stage.iterations {
             iterations += 1;
-            let eq = build_system(
-                &src,
-                &tgt,
-                &grid,
-                &t,
-                scale,
-                stage.max_correspondence_m,
-                kernel,
-            );
-            if eq.count < if cfg.estimate_scale { 7 } else { 6 } {
-                break;
-            }
-            let delta: SVector<f64, 7> = if cfg.estimate_scale {
-                let Some(d) = lm_step(&eq, 1e-9) else { break };
-                d
+            let d = stage.max_correspondence_m;
+            let delta = if cfg.estimate_scale {
+                step::<7>(&src, &tgt, &grid, &t, scale, d, kernel)
             } else {
-                let eq6 = NormalEquations {
-                    h: eq.h.fixed_view::<6, 6>(0, 0).into_owned(),
-                    g: eq.g.fixed_rows::<6>(0).into_owned(),
-                    cost: eq.cost,
-                    count: eq.count,
-                };
-                let Some(d) = lm_step(&eq6, 1e-9) else { break };
-                let mut v = SVector::<f64, 7>::zeros();
-                v.fixed_rows_mut::<6>(0).copy_from(&d);
-                v
+                step::<6>(&src, &tgt, &grid, &t, scale, d, kernel)
             };
+            let Some(delta) = delta else { break };
             let d6: Vector6<f64> = delta.fixed_rows::<6>(0).into_owned();
             t = apply_left(&d6, &t);
             scale *= delta[6].exp();
@@ -173,9 +151,9 @@ pub fn icp(
     }
 }
 
-/// The 7-parameter system (left SE(3) perturbation, then the log-scale) of `p' = T (s p)`: the
-/// scale's Jacobian is `n . (p' - t)`.
-fn build_system(
+/// One Gauss-Newton step on the `N`-parameter system (6: rigid; 7: with the log-scale), as the
+/// 7 numbers `[delta; log-scale]`; `None` with fewer than `N` correspondences or no step.
+fn step<const N: usize>(
     src: &[Vector3<f64>],
     tgt: &Target,
     grid: &Grid,
@@ -183,23 +161,46 @@ fn build_system(
     scale: f64,
     max_d: f64,
     kernel: Kernel,
-) -> NormalEquationsN<7> {
+) -> Option<SVector<f64, 7>> {
+    let eq = build_system::<N>(src, tgt, grid, t, scale, max_d, kernel);
+    if eq.count < N {
+        return None;
+    }
+    let d = lm_step(&eq, 1e-9)?;
+    let mut v = SVector::<f64, 7>::zeros();
+    v.fixed_rows_mut::<N>(0).copy_from(&d);
+    Some(v)
+}
+
+/// The system of `p' = T (s p)` in the left SE(3) perturbation and, for `N = 7`, the log-scale,
+/// whose Jacobian is `n . (p' - t)`.
+fn build_system<const N: usize>(
+    src: &[Vector3<f64>],
+    tgt: &Target,
+    grid: &Grid,
+    t: &Isometry3<f64>,
+    scale: f64,
+    max_d: f64,
+    kernel: Kernel,
+) -> NormalEquationsN<N> {
     src.par_iter()
-        .fold(NormalEquationsN::<7>::default, |mut eq, p| {
+        .fold(NormalEquationsN::<N>::default, |mut eq, p| {
             let pt = t * nalgebra::Point3::from(p * scale);
             if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
                 && let Some(n) = tgt.normals[j]
             {
                 let r = n.dot(&(pt.coords - tgt.points[j]));
-                let j6 = point_jacobian_along(&pt.coords, &n);
-                let mut jac = SVector::<f64, 7>::zeros();
-                jac.fixed_rows_mut::<6>(0).copy_from(&j6);
-                jac[6] = n.dot(&(pt.coords - t.translation.vector));
+                let mut jac = SVector::<f64, N>::zeros();
+                jac.fixed_rows_mut::<6>(0)
+                    .copy_from(&point_jacobian_along(&pt.coords, &n));
+                if N == 7 {
+                    jac[6] = n.dot(&(pt.coords - t.translation.vector));
+                }
                 eq.add(&jac, r, kernel);
             }
             eq
         })
-        .reduce(NormalEquationsN::<7>::default, |a, b| a.merge(&b))
+        .reduce(NormalEquationsN::<N>::default, |a, b| a.merge(&b))
 }
 
 /// (fitness, inlier RMSE, translation constraint) at `t`.
