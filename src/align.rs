@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use relockit_align::config::{CorrespondencesFrom, OdometrySource};
+use relockit_align::config::{AlignConfig, CorrespondencesFrom, OdometrySource};
 
 pub fn parse_init(s: &str) -> Result<relockit_core::pose::Pose> {
     let v: Vec<f64> = s
@@ -42,24 +42,37 @@ pub fn all_alignment_pairs(ds: &relockit_core::dataset::Dataset) -> Vec<(String,
     v
 }
 
+/// The alignment settings: the defaults, the file's values, then the flags given.
+pub fn config(
+    file: Option<&Path>,
+    correspondences_from: Option<CorrespondencesFrom>,
+    odometry: Option<OdometrySource>,
+) -> Result<AlignConfig> {
+    let mut cfg: AlignConfig = match file {
+        None => AlignConfig::default(),
+        Some(p) => relockit_core::config_file::load_toml(p)?,
+    };
+    if let Some(c) = correspondences_from {
+        cfg.correspondences_from = c;
+    }
+    if let Some(o) = odometry {
+        cfg.odometry = o;
+    }
+    Ok(cfg)
+}
+
 pub fn align(
     benchmark: &std::path::Path,
     pairs: &[(String, String)],
     init: Option<&str>,
-    correspondences_from: CorrespondencesFrom,
-    odometry: OdometrySource,
+    cfg: &AlignConfig,
     out: Option<&std::path::Path>,
     export_windows: Option<&std::path::Path>,
 ) -> Result<()> {
-    use relockit_align::pipeline::{AlignConfig, align_sequences};
+    use relockit_align::pipeline::align_sequences;
     let ds = relockit_core::dataset::Dataset::open(benchmark)
         .with_context(|| format!("opening {}", benchmark.display()))?;
     let init = init.map(parse_init).transpose()?;
-    let cfg = AlignConfig {
-        correspondences_from,
-        odometry,
-        ..AlignConfig::default()
-    };
     let root = out
         .map(std::path::Path::to_path_buf)
         .unwrap_or_else(|| benchmark.join("alignment"));
@@ -67,7 +80,7 @@ pub fn align(
     for (r, q) in pairs {
         let dir = root.join(format!("{r}__{q}"));
         let export = export_windows.map(|e| e.join(format!("{r}__{q}")));
-        let s = align_sequences(&ds, r, q, init, &cfg, &dir, export.as_deref(), &say)
+        let s = align_sequences(&ds, r, q, init, cfg, &dir, export.as_deref(), &say)
             .with_context(|| format!("aligning {q} to {r}"))?;
         println!(
             "{q} -> {r}: {} frame pairs, {} could not be aligned; output in {}",
@@ -173,8 +186,7 @@ pub fn align_benchmark(
     query: Option<&str>,
     all: bool,
     init: Option<&str>,
-    correspondences_from: CorrespondencesFrom,
-    odometry: OdometrySource,
+    cfg: &AlignConfig,
     out: Option<&Path>,
     export_windows: Option<&Path>,
 ) -> Result<()> {
@@ -191,15 +203,7 @@ pub fn align_benchmark(
             _ => bail!("give --reference and --query, or --all"),
         }
     };
-    align(
-        benchmark,
-        &pairs,
-        init,
-        correspondences_from,
-        odometry,
-        out,
-        export_windows,
-    )
+    align(benchmark, &pairs, init, cfg, out, export_windows)
 }
 
 /// `align-sequences --reference-dir A --query-dir B --out OUT`: two drives in the generic format.

@@ -67,13 +67,19 @@ pub enum Command {
         /// Rough first pose `refvehicle_from_queryvehicle` as "tx ty tz yaw_deg" (else global registration).
         #[arg(long)]
         init: Option<String>,
-        /// Correspondences from the `aligned` poses or the benchmark's `ground_truth`.
-        #[arg(long, value_enum, default_value_t = CorrespondencesFrom::Aligned)]
-        correspondences_from: CorrespondencesFrom,
+        /// Correspondences from the `aligned` poses or the benchmark's `ground_truth` (default:
+        /// the config's, `aligned`).
+        #[arg(long, value_enum)]
+        correspondences_from: Option<CorrespondencesFrom>,
         /// Accumulate the scans along the sequence's `odometry` file, or along `lidar` odometry
-        /// estimated from its 3D lidar scans (KISS-ICP style).
-        #[arg(long, value_enum, default_value_t = OdometrySource::Odometry)]
-        odometry: OdometrySource,
+        /// estimated from its 3D lidar scans (KISS-ICP style), or the exact `truth` (a
+        /// diagnostic); default: the config's, `odometry`.
+        #[arg(long, value_enum)]
+        odometry: Option<OdometrySource>,
+        /// Alignment settings (TOML; only the values to change, e.g. `[refine] enabled = false`
+        /// for the paper's procedure). Every key and its default: `align/src/config.rs`.
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Output folder (default: BENCHMARK/alignment).
         #[arg(long)]
         out: Option<PathBuf>,

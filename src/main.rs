@@ -181,6 +181,7 @@ fn run(cli: &Cli) -> Result<()> {
             init,
             correspondences_from,
             odometry,
+            config,
             out,
             export_windows,
             ..
@@ -190,8 +191,7 @@ fn run(cli: &Cli) -> Result<()> {
             query.as_deref(),
             *all,
             init.as_deref(),
-            *correspondences_from,
-            *odometry,
+            &align::config(config.as_deref(), *correspondences_from, *odometry)?,
             out.as_deref(),
             export_windows.as_deref(),
         ),

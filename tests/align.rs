@@ -120,10 +120,11 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     let t_med = errors.translation_m.median;
     let t_max = errors.translation_m.max;
     let r_max = errors.rotation_deg.max;
-    // Measured here: median 0.15 m, max 0.34 m, rotation max 0.4 deg (the odometry's ~1 % scale
-    // drift stretches each accumulated cloud); a broken alignment is off by metres.
+    // Measured here: median 0.002 m, max 0.006 m, rotation max 0.054 deg with the 3D lidar's
+    // refinement (the windows alone, stretched by the odometry's ~1 % scale drift: median 0.15 m,
+    // max 0.34 m, rotation max 0.4 deg); a broken alignment is off by metres.
     assert!(
-        t_med < 0.3 && t_max < 0.6 && r_max < 1.0,
+        t_med < 0.01 && t_max < 0.03 && r_max < 0.2,
         "alignment error {errors:?}"
     );
 
@@ -147,7 +148,11 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     // 1.13 m: this drive starts at full speed and the odometry stalls for its first scans (as
     // KISS-ICP does), which distorts the clouds of the first pairs; on the smoke scene's longer
     // drives it is more accurate throughout (median 0.03 m against 0.17 m, max 0.11 m, README).
+    // Accumulation and registration only here (`--config` with the refinement off: the
+    // paper's procedure, along the lidar odometry).
     let lout = dir.path().join("alignment-lidar");
+    let paper = dir.path().join("paper.toml");
+    std::fs::write(&paper, "[refine]\nenabled = false\n").expect("write config");
     let out = align(
         &bench,
         &[
@@ -157,6 +162,8 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
             "r__wet_noon",
             "--odometry",
             "lidar",
+            "--config",
+            paper.to_str().expect("utf-8 path"),
             "--out",
             lout.to_str().expect("utf-8 path"),
         ],
@@ -164,6 +171,22 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     common::assert_ok(&out);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("lidar odometry over"), "{stderr}");
+    let used: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(lout.join("r__clear_noon__r__wet_noon/config.json")).expect("config.json"),
+    )
+    .expect("json");
+    assert_eq!(used["config"]["refine"]["enabled"], false, "{used}");
+    // A typo in the settings file is named with its file and key, before any work.
+    std::fs::write(&paper, "[refine]\nspan = 1.0\n").expect("write config");
+    let typo = align(
+        &bench,
+        &["--all", "--config", paper.to_str().expect("utf-8 path")],
+    );
+    let e = String::from_utf8_lossy(&typo.stderr);
+    assert!(
+        !typo.status.success() && e.contains("paper.toml") && e.contains("span"),
+        "{e}"
+    );
     let lerr =
         alignment::read_errors(&lout.join("r__clear_noon__r__wet_noon")).expect("errors.json");
     let l_med = lerr.translation_m.median;

@@ -7,6 +7,7 @@ use crate::correspondences::CorrespondenceConfig;
 use crate::icp::IcpConfig;
 use crate::odometry::OdometryConfig;
 use crate::ransac::GlobalConfig;
+use crate::refine::RefineConfig;
 
 /// The trajectory the scans are accumulated along.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -63,6 +64,22 @@ pub struct AlignConfig {
     /// The 3D lidar of `odometry = "lidar"`.
     pub odometry_lidar: String,
     pub lidar_odometry: OdometryConfig,
+    /// Drift-aware refinement of each window's solution with the rig's 3D lidar (`refine`).
+    pub refine: RefineConfig,
+}
+
+impl relockit_core::config_file::Validate for AlignConfig {
+    fn validate(&self) -> Result<(), String> {
+        for (k, v, lo, hi) in [
+            ("window_m", self.window_m, 0.0, 10_000.0),
+            ("accumulate_voxel_m", self.accumulate_voxel_m, 0.0, 10.0),
+            ("min_fitness", self.min_fitness, 0.0, 1.0),
+            ("max_rmse_m", self.max_rmse_m, 0.0, 10.0),
+        ] {
+            relockit_core::config_file::check_range(k, v, lo, hi)?;
+        }
+        self.refine.validate()
+    }
 }
 
 impl Default for AlignConfig {
@@ -85,6 +102,7 @@ impl Default for AlignConfig {
             odometry: OdometrySource::Odometry,
             odometry_lidar: "spinning".into(),
             lidar_odometry: OdometryConfig::default(),
+            refine: RefineConfig::default(),
         }
     }
 }

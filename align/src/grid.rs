@@ -102,14 +102,16 @@ impl<'a> Grid<'a> {
         self.points
     }
 
+    /// Calls `f` for every point within `radius` of `q`, visiting only the cells the sphere's
+    /// bounding box overlaps (with cells as large as the radius, 8 instead of 27).
     fn visit(&self, q: &Vector3<f64>, radius: f64, mut f: impl FnMut(u32, f64)) {
-        let r = (radius / self.size).ceil() as i64;
-        let (cx, cy, cz) = key(q, self.size);
+        let r = Vector3::repeat(radius);
+        let (lo, hi) = (key(&(q - r), self.size), key(&(q + r), self.size));
         let r2 = radius * radius;
-        for dx in -r..=r {
-            for dy in -r..=r {
-                for dz in -r..=r {
-                    if let Some(ids) = self.cells.get(&(cx + dx, cy + dy, cz + dz)) {
+        for x in lo.0..=hi.0 {
+            for y in lo.1..=hi.1 {
+                for z in lo.2..=hi.2 {
+                    if let Some(ids) = self.cells.get(&(x, y, z)) {
                         for &i in ids {
                             let d2 = (self.points[i as usize] - q).norm_squared();
                             if d2 <= r2 {

@@ -21,6 +21,7 @@ pub mod output;
 pub mod pipeline;
 pub mod ransac;
 pub mod recording;
+pub mod refine;
 pub mod register;
 pub mod robotcar;
 pub mod synthetic;

@@ -17,7 +17,7 @@ use crate::accumulate::{SequenceScans, load_scans};
 pub use crate::config::{AlignConfig, CorrespondencesFrom, OdometrySource};
 pub use crate::output::AlignSummary;
 use crate::recording::AlignRecorder;
-use crate::register::{FrameResult, register_pair};
+use crate::register::{FrameResult, Registration, register_pair};
 use crate::{AlignError, Result};
 
 /// Registers one frame pair from `guess`, logs it and says how it went.
@@ -32,7 +32,10 @@ fn solve_frame_pair(
     (k, n): (usize, usize),
     say: &dyn Fn(&str),
 ) -> Result<FrameResult> {
-    let solution = register_pair(reference, query, guess, cfg);
+    let Registration {
+        solution,
+        unconstrained,
+    } = register_pair(reference, query, guess, cfg);
     recorder.log_pair(qf, reference, query, guess.map(|g| g.0), solution.pose)?;
     say(&format!(
         "pair {}/{n}: reference frame {rf}, query frame {qf}: {}{}",
@@ -48,6 +51,7 @@ fn solve_frame_pair(
         ref_frame: rf,
         query_frame: qf,
         solution,
+        unconstrained,
     })
 }
 
@@ -66,6 +70,21 @@ fn pick_lidar(ds: &Dataset, cfg: &AlignConfig) -> Result<String> {
                 ds.layout.manifest().display()
             ))
         })
+}
+
+/// The 3D lidar of the refinement, when it is on and the rig has one.
+fn refine_lidar(ds: &Dataset, cfg: &AlignConfig) -> Option<String> {
+    if !cfg.refine.enabled {
+        return None;
+    }
+    let l = &ds.manifest.lidars;
+    if cfg.refine.lidar.is_empty() {
+        l.iter()
+            .find(|l| l.kind == LidarKind::Spinning)
+            .map(|l| l.name.clone())
+    } else {
+        Some(cfg.refine.lidar.clone())
+    }
 }
 
 /// The pairs between `reference` and `query` from every pairs file (withheld truth is not needed).
@@ -109,6 +128,20 @@ pub fn align_sequences(
     let lidar = pick_lidar(ds, cfg)?;
     let rs = load_along_odometry(ds, reference, &lidar, cfg, say)?;
     let qs = load_along_odometry(ds, query, &lidar, cfg, say)?;
+    let spinning = refine_lidar(ds, cfg);
+    let (rspin, qspin) = match &spinning {
+        Some(l) => (
+            Some(load_along_odometry(ds, reference, l, cfg, say)?),
+            Some(load_along_odometry(ds, query, l, cfg, say)?),
+        ),
+        None => (None, None),
+    };
+    let local = rspin.as_ref().zip(qspin.as_ref()).map(|(r, q)| {
+        (
+            crate::refine::LocalMaps::new(r, &cfg.refine),
+            crate::refine::LocalMaps::new(q, &cfg.refine),
+        )
+    });
     let frames: BTreeSet<(usize, usize)> =
         pairs.iter().map(|p| (p.query_frame, p.ref_frame)).collect();
     let mut results: Vec<FrameResult> = Vec::new();
@@ -136,6 +169,10 @@ pub fn align_sequences(
             (k, frames.len()),
             say,
         )?;
+        let mut r = r;
+        if let Some((rl, ql)) = &local {
+            crate::refine::apply(&mut r, rl, ql, &cfg.refine);
+        }
         if let (Some(dir), Some(truth)) = (export, &truth) {
             let seconds = t0.elapsed().as_secs_f64();
             crate::windows::export(dir, k, &rc, &qc, truth.at(rf, qf), &r, seconds)?;

@@ -15,6 +15,16 @@ pub struct FrameResult {
     pub ref_frame: usize,
     pub query_frame: usize,
     pub solution: Solution,
+    /// A failed pair's pose that failed only because the window does not pin the translation
+    /// (a corridor): a starting point for the refinement, never an answer by itself.
+    pub unconstrained: Option<(AlignPath, Pose)>,
+}
+
+/// What registering one window pair gave: the solution, and for a pair that failed only the
+/// translation-constraint check, the pose that failed it (`FrameResult::unconstrained`).
+pub struct Registration {
+    pub solution: Solution,
+    pub unconstrained: Option<(AlignPath, Pose)>,
 }
 
 /// A solution of `path` from an ICP result (`pose` only when it was accepted).
@@ -33,6 +43,16 @@ fn solution(path: AlignPath, res: Option<&IcpResult>, reason: String) -> Solutio
 
 /// Judges an ICP solution; `prior` is the guess it started from (for chained solutions).
 fn check(res: &IcpResult, prior: Option<&Pose>, cfg: &AlignConfig) -> Result<(), String> {
+    check_with(res, prior, cfg, cfg.min_translation_constraint)
+}
+
+/// `check` with the translation constraint required to be at least `min_constraint`.
+fn check_with(
+    res: &IcpResult,
+    prior: Option<&Pose>,
+    cfg: &AlignConfig,
+    min_constraint: f64,
+) -> Result<(), String> {
     if res.fitness < cfg.min_fitness {
         return Err(format!("fitness {:.2} < {}", res.fitness, cfg.min_fitness));
     }
@@ -42,7 +62,7 @@ fn check(res: &IcpResult, prior: Option<&Pose>, cfg: &AlignConfig) -> Result<(),
             res.inlier_rmse, cfg.max_rmse_m
         ));
     }
-    if res.translation_constraint < cfg.min_translation_constraint {
+    if res.translation_constraint < min_constraint {
         return Err(format!(
             "translation unconstrained ({:.4})",
             res.translation_constraint
@@ -69,17 +89,33 @@ pub fn register_pair(
     query: &[Vector3<f64>],
     guess: Option<(Pose, AlignPath)>,
     cfg: &AlignConfig,
-) -> Solution {
+) -> Registration {
     let mut reason = String::new();
+    // The first pose that failed only the translation constraint.
+    let mut unconstrained: Option<(AlignPath, Pose)> = None;
+    let note =
+        |res: &IcpResult, prior: Option<&Pose>, path, slot: &mut Option<(AlignPath, Pose)>| {
+            if slot.is_none() && check_with(res, prior, cfg, 0.0).is_ok() {
+                *slot = Some((path, res.target_from_source));
+            }
+        };
     if let Some((g, path)) = guess {
         let res = icp(query, reference, &g, &cfg.icp);
         let prior = (path == AlignPath::Chained).then_some(&g);
         match check(&res, prior, cfg) {
-            Ok(()) => return solution(path, Some(&res), String::new()),
-            Err(e) => reason = format!("{} failed: {e}; ", path.name()),
+            Ok(()) => {
+                return Registration {
+                    solution: solution(path, Some(&res), String::new()),
+                    unconstrained: None,
+                };
+            }
+            Err(e) => {
+                note(&res, prior, path, &mut unconstrained);
+                reason = format!("{} failed: {e}; ", path.name());
+            }
         }
     }
-    match global_register(query, reference, &cfg.global) {
+    let solution = match global_register(query, reference, &cfg.global) {
         None => solution(
             AlignPath::Failed,
             None,
@@ -97,13 +133,20 @@ pub fn register_pair(
             let res = icp(query, reference, &g.target_from_source, &cfg.icp);
             match check(&res, None, cfg) {
                 Ok(()) => solution(AlignPath::Global, Some(&res), String::new()),
-                Err(e) => solution(
-                    AlignPath::Failed,
-                    Some(&res),
-                    format!("{reason}global + ICP failed: {e}: could not align"),
-                ),
+                Err(e) => {
+                    note(&res, None, AlignPath::Global, &mut unconstrained);
+                    solution(
+                        AlignPath::Failed,
+                        Some(&res),
+                        format!("{reason}global + ICP failed: {e}: could not align"),
+                    )
+                }
             }
         }
+    };
+    Registration {
+        solution,
+        unconstrained,
     }
 }
 
@@ -125,7 +168,9 @@ mod tests {
                 )
             })
             .collect();
-        let s = register_pair(&a, &b, None, &AlignConfig::default());
+        let r = register_pair(&a, &b, None, &AlignConfig::default());
+        assert!(r.unconstrained.is_none(), "no candidate either");
+        let s = r.solution;
         assert_eq!(s.path, AlignPath::Failed, "{}", s.reason);
         assert!(s.pose.is_none());
         assert!(s.reason.contains("could not align"), "{}", s.reason);

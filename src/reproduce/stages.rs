@@ -92,8 +92,7 @@ pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((
             bench,
             &[(r.clone(), q.clone())],
             None,
-            relockit_align::config::CorrespondencesFrom::Aligned,
-            relockit_align::config::OdometrySource::Odometry,
+            &relockit_align::config::AlignConfig::default(),
             Some(&root),
             None,
         )?;

@@ -1,0 +1,257 @@
+//! Drift-aware refinement of a window's solution with the rig's 3D lidar.
+//!
+//! A window accumulated along odometry is stretched and bent by the odometry's drift (about 1 %
+//! of scale over 60 m is tens of centimetres at its ends), so the cloud-to-cloud registration of
+//! two windows is off by centimetres to decimetres even when ICP converges perfectly. A spinning
+//! lidar's scan is taken in one instant: it needs no odometry at all. So around each frame of the
+//! pair a short local map is built from the 3D scans within `span_m` of travel, each scan placed
+//! by scan-to-map ICP against the scans already in it (starting at the frame's own scan, with the
+//! odometry as the starting guess: over a few metres it is off by millimetres to centimetres,
+//! which the ICP removes), and the query's local map is registered to the reference's, starting
+//! from the window's solution. The window's solution is kept where the local maps cannot pin it
+//! (too few matches, or a direction the local geometry does not constrain).
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::accumulate::SequenceScans;
+use crate::grid::voxel_downsample;
+use crate::icp::{IcpConfig, IcpResult, IcpStage, icp};
+use crate::register::FrameResult;
+
+/// How the window's solution is refined.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RefineConfig {
+    /// Refine with the 3D lidar (off: the paper's procedure, accumulation + registration only).
+    pub enabled: bool,
+    /// The 3D lidar (empty = the rig's first spinning lidar; none in the rig = no refinement).
+    pub lidar: String,
+    /// Travel on either side of the frame whose scans form its local map, metres (0 = the frame's
+    /// own scan only).
+    pub span_m: f64,
+    /// De-duplication voxel of each scan and of the local maps.
+    pub voxel_m: f64,
+    /// Scan-to-map ICP that places each scan of a local map.
+    pub scan_icp: IcpConfig,
+    /// Local-map-to-local-map ICP from the window's solution.
+    pub icp: IcpConfig,
+    /// Acceptance of the refined pose.
+    pub min_fitness: f64,
+    pub max_rmse_m: f64,
+    pub min_translation_constraint: f64,
+    /// How far the refinement may move the window's solution.
+    pub max_move_m: f64,
+    pub max_move_deg: f64,
+}
+
+fn stage(voxel_m: f64, max_correspondence_m: f64, iterations: usize) -> IcpStage {
+    IcpStage {
+        voxel_m,
+        max_correspondence_m,
+        iterations,
+    }
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            enabled: true,
+            lidar: String::new(),
+            span_m: 1.0,
+            voxel_m: 0.1,
+            // Over 1 m of travel the odometry's rotation is good to ~0.02 deg, better than ICP
+            // of sparse scans gives; its translation is off by its scale error: so the scans of
+            // a local map are placed by their translation only.
+            scan_icp: IcpConfig {
+                stages: vec![stage(0.1, 0.2, 30)],
+                translation_only: true,
+                max_source_points: 5000,
+                ..IcpConfig::default()
+            },
+            icp: IcpConfig {
+                stages: vec![
+                    stage(0.3, 0.8, 30),
+                    stage(0.15, 0.3, 30),
+                    stage(0.1, 0.15, 40),
+                ],
+                max_source_points: 5000,
+                ..IcpConfig::default()
+            },
+            min_fitness: 0.1,
+            max_rmse_m: 0.1,
+            min_translation_constraint: 0.01,
+            max_move_m: 0.5,
+            max_move_deg: 2.0,
+        }
+    }
+}
+
+impl RefineConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, v, lo, hi) in [
+            ("refine.span_m", self.span_m, 0.0, 100.0),
+            ("refine.voxel_m", self.voxel_m, 0.0, 1.0),
+            ("refine.min_fitness", self.min_fitness, 0.0, 1.0),
+            ("refine.max_rmse_m", self.max_rmse_m, 0.0, 10.0),
+            (
+                "refine.min_translation_constraint",
+                self.min_translation_constraint,
+                0.0,
+                1.0,
+            ),
+            ("refine.max_move_m", self.max_move_m, 0.0, 100.0),
+            ("refine.max_move_deg", self.max_move_deg, 0.0, 180.0),
+        ] {
+            relockit_core::config_file::check_range(k, v, lo, hi)?;
+        }
+        Ok(())
+    }
+}
+
+/// The scans of a sequence's 3D lidar, for local maps around its frames.
+pub struct LocalMaps<'a> {
+    scans: &'a SequenceScans,
+    cfg: &'a RefineConfig,
+}
+
+impl<'a> LocalMaps<'a> {
+    pub fn new(scans: &'a SequenceScans, cfg: &'a RefineConfig) -> Self {
+        LocalMaps { scans, cfg }
+    }
+
+    /// The local map around `frame` in that frame's vehicle coordinates: the scan nearest the
+    /// frame (placed by odometry over less than a scan period), then the others within `span_m`
+    /// in order of their distance from it, each placed by ICP against the map so far.
+    pub fn around(&self, frame: usize) -> Vec<Vector3<f64>> {
+        let s = self.scans;
+        let frame = frame.min(s.frame_odom.len() - 1);
+        let centre = s.frame_distance[frame];
+        let vehicle_from_odom = s.frame_odom[frame].inverse();
+        let mut order: Vec<usize> = (0..s.scans.len())
+            .filter(|&k| (s.scan_distance[k] - centre).abs() <= self.cfg.span_m.max(0.0))
+            .collect();
+        if order.is_empty() {
+            // A span shorter than the scan spacing: the nearest scan alone.
+            order = (0..s.scans.len())
+                .min_by(|&a, &b| {
+                    (s.scan_distance[a] - centre)
+                        .abs()
+                        .total_cmp(&(s.scan_distance[b] - centre).abs())
+                })
+                .into_iter()
+                .collect();
+        }
+        order.sort_by(|&a, &b| {
+            (s.scan_distance[a] - centre)
+                .abs()
+                .total_cmp(&(s.scan_distance[b] - centre).abs())
+                .then(a.cmp(&b))
+        });
+        let place = |k: usize| -> Vec<Vector3<f64>> {
+            let pts: Vec<Vector3<f64>> = s.scans[k]
+                .iter()
+                .map(|p| (vehicle_from_odom * Point3::from(*p)).coords)
+                .collect();
+            voxel_downsample(&pts, self.cfg.voxel_m)
+        };
+        let mut map: Vec<Vector3<f64>> = Vec::new();
+        for (i, &k) in order.iter().enumerate() {
+            let scan = place(k);
+            if i == 0 {
+                map = scan;
+                continue;
+            }
+            if self.cfg.scan_icp.stages.is_empty() {
+                // Placed by odometry alone (over a short span it is off by millimetres).
+                map.extend(scan);
+                continue;
+            }
+            let r = icp(&scan, &map, &Isometry3::identity(), &self.cfg.scan_icp);
+            // A scan ICP cannot place (too little overlap or a degenerate street) stays out: the
+            // map is only as good as its worst scan.
+            if r.fitness >= self.cfg.min_fitness
+                && r.inlier_rmse <= self.cfg.max_rmse_m
+                && r.translation_constraint >= self.cfg.min_translation_constraint
+            {
+                map.extend(
+                    scan.iter()
+                        .map(|p| (r.target_from_source * Point3::from(*p)).coords),
+                );
+            }
+        }
+        voxel_downsample(&map, self.cfg.voxel_m)
+    }
+}
+
+/// The refined `refvehicle_from_queryvehicle`, or why the window's solution is kept.
+pub fn refine(
+    reference: &[Vector3<f64>],
+    query: &[Vector3<f64>],
+    window: &Isometry3<f64>,
+    cfg: &RefineConfig,
+) -> Result<IcpResult, String> {
+    let r = icp(query, reference, window, &cfg.icp);
+    if r.fitness < cfg.min_fitness {
+        return Err(format!("fitness {:.2} < {}", r.fitness, cfg.min_fitness));
+    }
+    if r.inlier_rmse > cfg.max_rmse_m {
+        return Err(format!(
+            "inlier RMSE {:.3} m > {}",
+            r.inlier_rmse, cfg.max_rmse_m
+        ));
+    }
+    if r.translation_constraint < cfg.min_translation_constraint {
+        return Err(format!(
+            "translation unconstrained ({:.4})",
+            r.translation_constraint
+        ));
+    }
+    let t = relockit_core::pose::translation_error(window, &r.target_from_source);
+    let a = relockit_core::pose::rotation_error_deg(window, &r.target_from_source);
+    if t > cfg.max_move_m || a > cfg.max_move_deg {
+        return Err(format!(
+            "moved {t:.2} m / {a:.1} deg from the window's solution"
+        ));
+    }
+    Ok(r)
+}
+
+/// Refines a frame pair's solution in place from the two local maps: an accepted window solution
+/// is replaced by the refined pose; a pair that failed only because its window left the
+/// translation unconstrained (a corridor) is aligned when the local maps pin it, and stays
+/// failed, with both reasons, when they do not.
+pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg: &RefineConfig) {
+    let (start, corridor) = match (r.solution.pose, r.unconstrained) {
+        (Some(p), _) => (p, None),
+        (None, Some((path, p))) => (p, Some(path)),
+        (None, None) => return,
+    };
+    let (rm, qm) = (reference.around(r.ref_frame), query.around(r.query_frame));
+    match (refine(&rm, &qm, &start, cfg), corridor) {
+        (Ok(res), None) => {
+            r.solution.pose = Some(res.target_from_source);
+            r.solution.reason = format!(
+                "refined with the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
+                res.fitness, res.inlier_rmse
+            );
+        }
+        (Ok(res), Some(path)) => {
+            r.solution.path = path;
+            r.solution.pose = Some(res.target_from_source);
+            r.solution.reason = format!(
+                "window translation unconstrained, pinned by the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
+                res.fitness, res.inlier_rmse
+            );
+        }
+        (Err(why), None) => {
+            r.solution.reason = format!("window solution kept: the 3D lidar refinement {why}");
+        }
+        (Err(why), Some(_)) => {
+            r.solution.reason = format!(
+                "{}; the 3D lidar could not pin it either: {why}",
+                r.solution.reason
+            );
+        }
+    }
+}
