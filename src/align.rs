@@ -105,6 +105,13 @@ pub fn align(
                 e.rotation_deg.p95,
                 e.rotation_deg.max
             );
+            if let (Some(t), Some(r)) = (e.translation_within_2_sigma, e.rotation_within_2_sigma) {
+                println!(
+                    "  per-pair sigma (poses.csv): error within 2 sigma for {:.0} % (translation), {:.0} % (rotation) of the aligned pairs",
+                    100.0 * t,
+                    100.0 * r
+                );
+            }
         }
         println!(
             "  {} correspondence files, {} correspondences; view: rerun {}",

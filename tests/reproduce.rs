@@ -182,9 +182,16 @@ fn check_report(out: &Path) {
     let align = r["alignment"].as_array().expect("alignment rows");
     assert_eq!(align.len(), 6, "3 routes x 2 query weathers");
     for a in align {
-        assert!(a["aligned"].as_u64().expect("aligned") > 0, "{a}");
+        // Measured on smoke: every camera pair aligned, medians 0.002-0.003 m (the refinement
+        // with the spinning lidar); the bar is 98 % and 0.02 m.
+        let (n, aligned) = (
+            a["camera_pairs"].as_u64().expect("pairs"),
+            a["aligned"].as_u64().expect("aligned"),
+        );
+        assert!(100 * aligned >= 98 * n, "{a}");
         let t = a["translation_median_m"].as_f64().expect("median");
-        assert!(t < 1.0, "lidar alignment median error {t} m: {a}");
+        assert!(t < 0.02, "lidar alignment median error {t} m: {a}");
+        assert!(a["translation_within_2_sigma"].is_f64(), "{a}");
     }
     let train = r["training"].as_array().expect("training rows");
     assert_eq!(train.len(), 2);

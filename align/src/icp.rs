@@ -5,7 +5,7 @@
 //! the stage's distance), residual `r = n_q . (p' - q)`, Jacobian `[n_q^T, (p' x n_q)^T]` for the
 //! left perturbation; one Gauss-Newton step of the Huber-weighted normal equations.
 
-use nalgebra::{Isometry3, Matrix3, SVector, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix3, Matrix6, SVector, Vector3, Vector6};
 use rayon::prelude::*;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian_along};
 use serde::{Deserialize, Serialize};
@@ -90,6 +90,10 @@ pub struct IcpResult {
     pub translation_constraint: f64,
     /// The estimated scale of the source about its origin (1 unless `estimate_scale`).
     pub scale: f64,
+    /// Covariance of the pose's left perturbation `(translation, rotation)` in the target frame
+    /// from the last stage (residual variance times the inverse of `J^T J`); `None` when it is
+    /// singular. It counts every correspondence as independent, so it is a lower bound.
+    pub covariance: Option<Matrix6<f64>>,
 }
 
 /// A target cloud with normals and its index, at one voxel size.
@@ -116,7 +120,12 @@ pub fn icp(
     let mut t = *init;
     let mut scale = 1.0f64;
     let mut iterations = 0;
-    let mut last = (0.0, 0.0, 0.0);
+    let mut last = Quality {
+        fitness: 0.0,
+        inlier_rmse: f64::INFINITY,
+        translation_constraint: 0.0,
+        covariance: None,
+    };
     for stage in &cfg.stages {
         let mut src = prepare(source, stage.voxel_m);
         if cfg.max_source_points > 0 && src.len() > cfg.max_source_points {
@@ -157,10 +166,11 @@ pub fn icp(
     }
     IcpResult {
         target_from_source: t,
-        fitness: last.0,
-        inlier_rmse: last.1,
+        fitness: last.fitness,
+        inlier_rmse: last.inlier_rmse,
         iterations,
-        translation_constraint: last.2,
+        translation_constraint: last.translation_constraint,
+        covariance: last.covariance,
         scale,
     }
 }
@@ -219,7 +229,15 @@ fn build_system<const N: usize>(
         .reduce(NormalEquationsN::<N>::default, |a, b| a.merge(&b))
 }
 
-/// (fitness, inlier RMSE, translation constraint) at `t`.
+/// What the last stage says about its solution.
+struct Quality {
+    fitness: f64,
+    inlier_rmse: f64,
+    translation_constraint: f64,
+    covariance: Option<Matrix6<f64>>,
+}
+
+/// Fitness, inlier RMSE, translation constraint and covariance at `t`.
 fn evaluate(
     src: &[Vector3<f64>],
     tgt: &Target,
@@ -227,10 +245,10 @@ fn evaluate(
     t: &Isometry3<f64>,
     scale: f64,
     max_d: f64,
-) -> (f64, f64, f64) {
+) -> Quality {
     let mut n = 0usize;
     let mut se = 0.0;
-    let mut info = Matrix3::zeros();
+    let mut info = Matrix6::zeros();
     for p in src {
         let pt = t * nalgebra::Point3::from(p * scale);
         if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
@@ -238,21 +256,35 @@ fn evaluate(
         {
             let r = nq.dot(&(pt.coords - tgt.points[j]));
             se += r * r;
-            info += nq * nq.transpose();
+            let jac = point_jacobian_along(&pt.coords, &nq);
+            info += jac * jac.transpose();
             n += 1;
         }
     }
     if n == 0 || src.is_empty() {
-        return (0.0, f64::INFINITY, 0.0);
+        return Quality {
+            fitness: 0.0,
+            inlier_rmse: f64::INFINITY,
+            translation_constraint: 0.0,
+            covariance: None,
+        };
     }
-    let constraint = nalgebra::SymmetricEigen::new(info / n as f64)
+    let translation: Matrix3<f64> = info.fixed_view::<3, 3>(0, 0).into_owned();
+    let constraint = nalgebra::SymmetricEigen::new(translation / n as f64)
         .eigenvalues
         .min();
-    (
-        n as f64 / src.len() as f64,
-        (se / n as f64).sqrt(),
-        constraint,
-    )
+    // The Gauss-Newton covariance of the left perturbation (translation, rotation) in the
+    // target frame: residual variance times the inverse information.
+    let covariance = (n > 6)
+        .then(|| info.try_inverse())
+        .flatten()
+        .map(|inv| inv * (se / (n - 6) as f64));
+    Quality {
+        fitness: n as f64 / src.len() as f64,
+        inlier_rmse: (se / n as f64).sqrt(),
+        translation_constraint: constraint,
+        covariance,
+    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Matrix6, Vector3};
 use relockit_core::dataset::Dataset;
 use relockit_core::npy;
 use relockit_core::outputs::alignment::{
@@ -22,6 +22,29 @@ use crate::config::{AlignConfig, CorrespondencesFrom};
 use crate::correspondences::find_correspondences;
 use crate::recording::AlignRecorder;
 use crate::register::FrameResult;
+
+/// The camera pair's `(translation m, rotation deg)` standard deviation: the vehicle-level
+/// covariance `cov` of the left perturbation `T' = exp(d) T` (reference vehicle frame) carried
+/// to the camera pose `P = A T B` (`A = refcam_from_refvehicle`), whose perturbation is
+/// `exp(Ad_A d) P`; the sigma is the RMS norm of the translation and rotation parts.
+pub(crate) fn camera_sigma(
+    cov: &Matrix6<f64>,
+    a: &Isometry3<f64>,
+    p: &Isometry3<f64>,
+) -> (f64, f64) {
+    let ra = a.rotation.to_rotation_matrix().into_inner();
+    let cross = |v: &Vector3<f64>| v.cross_matrix();
+    let mut jt = nalgebra::Matrix3x6::zeros();
+    jt.fixed_view_mut::<3, 3>(0, 0).copy_from(&ra);
+    jt.fixed_view_mut::<3, 3>(0, 3)
+        .copy_from(&((cross(&a.translation.vector) - cross(&p.translation.vector)) * ra));
+    let ct = jt * cov * jt.transpose();
+    let cr = ra * cov.fixed_view::<3, 3>(3, 3) * ra.transpose();
+    (
+        ct.trace().max(0.0).sqrt(),
+        cr.trace().max(0.0).sqrt().to_degrees(),
+    )
+}
 
 /// What an alignment did.
 #[derive(Clone, Debug, Serialize)]
@@ -104,6 +127,7 @@ pub fn write_benchmark_pair(
     let gt_query = ds.poses(query).ok();
     let mut rows = Vec::new();
     let mut errors = Vec::new();
+    let mut sigmas = Vec::new();
     let mut index = Vec::new();
     for p in pairs {
         let r = by_frames[&(p.ref_frame, p.query_frame)];
@@ -126,8 +150,16 @@ pub fn write_benchmark_pair(
             _ => None,
         };
         errors.extend(error);
+        let sigma = r
+            .covariance
+            .zip(est)
+            .map(|(c, e)| camera_sigma(&c, &rc.vehicle_from_cam.inverse(), &e));
+        if error.is_some() {
+            sigmas.push(sigma);
+        }
         let cam_solution = Solution {
             pose: est,
+            sigma,
             ..r.solution.clone()
         };
         rows.push(PoseRow::new(p, &cam_solution, error));
@@ -184,8 +216,8 @@ pub fn write_benchmark_pair(
         },
         cfg,
     )?;
-    let report =
-        (!errors.is_empty() || gt_ref.is_some()).then(|| ErrorReport::of(pairs.len(), &errors));
+    let report = (!errors.is_empty() || gt_ref.is_some())
+        .then(|| ErrorReport::of(pairs.len(), &errors, &sigmas));
     if let Some(e) = &report {
         write_errors(out, e)?;
     }
@@ -274,4 +306,44 @@ pub fn write_generic_pair(
     recorder.log_series(results, &vec![None; results.len()])?;
     recorder.finish()?;
     Ok(AlignSummary::new(out, results, None, &[]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector6};
+    use relockit_core::solver::apply_left;
+
+    /// The camera-level sigma of a covariance along one direction of the vehicle-level
+    /// perturbation is what that perturbation does to the camera pose (finite differences).
+    #[test]
+    fn camera_sigma_carries_the_vehicle_covariance_to_the_cameras() {
+        let t = Isometry3::from_parts(
+            Translation3::new(1.5, -0.4, 0.1),
+            UnitQuaternion::from_euler_angles(0.01, -0.02, 0.3),
+        );
+        // refcam_from_refvehicle and queryvehicle_from_querycam of a side camera.
+        let a = Isometry3::from_parts(
+            Translation3::new(0.3, 1.2, -0.8),
+            UnitQuaternion::from_euler_angles(-1.4, 0.2, 1.6),
+        );
+        let b = Isometry3::from_parts(
+            Translation3::new(-0.5, 0.9, 1.6),
+            UnitQuaternion::from_euler_angles(1.5, -0.1, -1.5),
+        );
+        let p = a * t * b;
+        let eps = 1e-6;
+        for i in 0..6 {
+            let mut d = Vector6::zeros();
+            d[i] = eps;
+            let q = a * apply_left(&d, &t) * b;
+            let dt = (q.translation.vector - p.translation.vector).norm() / eps;
+            let dr = (q.rotation * p.rotation.inverse()).angle().to_degrees() / eps;
+            let mut cov = Matrix6::zeros();
+            cov[(i, i)] = 1.0;
+            let (st, sr) = camera_sigma(&cov, &a, &p);
+            assert!((st - dt).abs() < 1e-4 * dt.max(1.0), "{i}: {st} vs {dt}");
+            assert!((sr - dr).abs() < 1e-3 * dr.max(1.0), "{i}: {sr} vs {dr}");
+        }
+    }
 }

@@ -35,6 +35,7 @@ fn solve_frame_pair(
     let Registration {
         solution,
         unconstrained,
+        covariance,
     } = register_pair(reference, query, guess, cfg);
     recorder.log_pair(qf, reference, query, guess.map(|g| g.0), solution.pose)?;
     say(&format!(
@@ -52,6 +53,7 @@ fn solve_frame_pair(
         query_frame: qf,
         solution,
         unconstrained,
+        covariance,
     })
 }
 

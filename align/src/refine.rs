@@ -231,6 +231,7 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
     match (refine(&rm, &qm, &start, cfg), corridor) {
         (Ok(res), None) => {
             r.solution.pose = Some(res.target_from_source);
+            r.covariance = res.covariance;
             r.solution.reason = format!(
                 "refined with the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
                 res.fitness, res.inlier_rmse
@@ -239,6 +240,7 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
         (Ok(res), Some(path)) => {
             r.solution.path = path;
             r.solution.pose = Some(res.target_from_source);
+            r.covariance = res.covariance;
             r.solution.reason = format!(
                 "window translation unconstrained, pinned by the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
                 res.fitness, res.inlier_rmse

@@ -1,7 +1,7 @@
 //! The per-pair decision: register the query cloud to the reference cloud (ICP from a guess,
 //! else global registration + ICP) and accept a solution only when it passes every check.
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix6, Vector3};
 use relockit_core::outputs::alignment::{AlignPath, Solution};
 use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
 
@@ -18,6 +18,8 @@ pub struct FrameResult {
     /// A failed pair's pose that failed only because the window does not pin the translation
     /// (a corridor): a starting point for the refinement, never an answer by itself.
     pub unconstrained: Option<(AlignPath, Pose)>,
+    /// The accepted pose's covariance (`IcpResult::covariance`, reference vehicle frame).
+    pub covariance: Option<Matrix6<f64>>,
 }
 
 /// What registering one window pair gave: the solution, and for a pair that failed only the
@@ -25,6 +27,7 @@ pub struct FrameResult {
 pub struct Registration {
     pub solution: Solution,
     pub unconstrained: Option<(AlignPath, Pose)>,
+    pub covariance: Option<Matrix6<f64>>,
 }
 
 /// A solution of `path` from an ICP result (`pose` only when it was accepted).
@@ -37,6 +40,8 @@ fn solution(path: AlignPath, res: Option<&IcpResult>, reason: String) -> Solutio
         pose: res
             .filter(|_| path != AlignPath::Failed)
             .map(|r| r.target_from_source),
+        // Camera-level sigmas are made from `FrameResult::covariance` when written.
+        sigma: None,
         reason,
     }
 }
@@ -107,6 +112,7 @@ pub fn register_pair(
                 return Registration {
                     solution: solution(path, Some(&res), String::new()),
                     unconstrained: None,
+                    covariance: res.covariance,
                 };
             }
             Err(e) => {
@@ -115,6 +121,7 @@ pub fn register_pair(
             }
         }
     }
+    let mut covariance = None;
     let solution = match global_register(query, reference, &cfg.global) {
         None => solution(
             AlignPath::Failed,
@@ -132,7 +139,10 @@ pub fn register_pair(
         Some(g) => {
             let res = icp(query, reference, &g.target_from_source, &cfg.icp);
             match check(&res, None, cfg) {
-                Ok(()) => solution(AlignPath::Global, Some(&res), String::new()),
+                Ok(()) => {
+                    covariance = res.covariance;
+                    solution(AlignPath::Global, Some(&res), String::new())
+                }
                 Err(e) => {
                     note(&res, None, AlignPath::Global, &mut unconstrained);
                     solution(
@@ -147,6 +157,7 @@ pub fn register_pair(
     Registration {
         solution,
         unconstrained,
+        covariance,
     }
 }
 

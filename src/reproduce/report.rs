@@ -13,6 +13,11 @@ use super::Options;
 use super::journal::StageRecord;
 use super::select::Selection;
 
+/// `57 %`, or `-` when unknown.
+fn percent(f: Option<f64>) -> String {
+    f.map_or_else(|| "-".into(), |f| format!("{:.0} %", 100.0 * f))
+}
+
 /// One alignment's row of the accuracy table.
 #[derive(Serialize)]
 pub(super) struct AlignRow {
@@ -26,6 +31,9 @@ pub(super) struct AlignRow {
     pub(super) rotation_median_deg: f64,
     rotation_p95_deg: f64,
     pub(super) rotation_max_deg: f64,
+    /// Fraction of the aligned pairs whose error is within 2 of their sigmas (null without).
+    translation_within_2_sigma: Option<f64>,
+    rotation_within_2_sigma: Option<f64>,
 }
 
 pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
@@ -45,6 +53,8 @@ pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
         rotation_median_deg: stat(e.rotation_deg.median),
         rotation_p95_deg: stat(e.rotation_deg.p95),
         rotation_max_deg: stat(e.rotation_deg.max),
+        translation_within_2_sigma: e.translation_within_2_sigma,
+        rotation_within_2_sigma: e.rotation_within_2_sigma,
     })
 }
 
@@ -233,22 +243,24 @@ pub(super) fn write_report(
     md.push_str(
         "## Alignment accuracy (lidar ground truth against the renderer's exact truth)\n\n",
     );
-    md.push_str("Per sequence pair: camera pairs, aligned, and the error of the aligned `refcam_from_querycam`.\n\n");
-    md.push_str("| reference | query | camera pairs | aligned | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] |\n");
-    md.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    md.push_str("Per sequence pair: camera pairs, aligned, the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; the sigmas count every ICP correspondence as independent, so they are lower bounds).\n\n");
+    md.push_str("| reference | query | camera pairs | aligned | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
+    md.push_str(
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+    );
     for a in &align_rows {
         if a.aligned == 0 {
             // No error statistics without an aligned pair (not zeros).
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | 0 | - | - | - | - | - | - |",
+                "| {} | {} | {} | 0 | - | - | - | - | - | - | - | - |",
                 a.reference, a.query, a.camera_pairs
             );
             continue;
         }
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
             a.reference,
             a.query,
             a.camera_pairs,
@@ -258,7 +270,9 @@ pub(super) fn write_report(
             a.translation_max_m,
             a.rotation_median_deg,
             a.rotation_p95_deg,
-            a.rotation_max_deg
+            a.rotation_max_deg,
+            percent(a.translation_within_2_sigma),
+            percent(a.rotation_within_2_sigma)
         );
     }
     md.push_str("\n## Training (`best/`: the lowest one-step metric, a diagnostic)\n\n");

@@ -217,9 +217,11 @@ pose_fields!(PoseRow {
     iterations: usize,
     translation_error_m: Option<f64>,
     rotation_error_deg: Option<f64>,
+    sigma_translation_m: Option<f64>,
+    sigma_rotation_deg: Option<f64>,
 } columns ["ref_sequence", "ref_frame", "ref_camera", "query_sequence", "query_frame",
     "query_camera", "path", "fitness", "inlier_rmse_m", "iterations", "translation_error_m",
-    "rotation_error_deg"]);
+    "rotation_error_deg", "sigma_translation_m", "sigma_rotation_deg"]);
 
 pose_fields!(GenericPoseRow {
     ref_frame: usize,
@@ -238,6 +240,9 @@ pub struct Solution {
     pub inlier_rmse_m: f64,
     pub iterations: usize,
     pub pose: Option<Pose>,
+    /// The pose's standard deviation `(translation m, rotation deg)` from the solution's
+    /// covariance (the RMS of the error's norm if the covariance is right).
+    pub sigma: Option<(f64, f64)>,
     pub reason: String,
 }
 
@@ -258,6 +263,8 @@ impl PoseRow {
             iterations: s.iterations,
             translation_error_m: error.map(|e| e.0),
             rotation_error_deg: error.map(|e| e.1),
+            sigma_translation_m: s.sigma.map(|e| e.0),
+            sigma_rotation_deg: s.sigma.map(|e| e.1),
             r00: None,
             r01: None,
             r02: None,
@@ -316,16 +323,34 @@ pub struct ErrorReport {
     pub aligned: usize,
     pub translation_m: Stats,
     pub rotation_deg: Stats,
+    /// Calibration of the per-pair standard deviations: the fraction of the aligned pairs with
+    /// a sigma whose error is within 2 sigma (`None` when no pair has one).
+    #[serde(default)]
+    pub translation_within_2_sigma: Option<f64>,
+    #[serde(default)]
+    pub rotation_within_2_sigma: Option<f64>,
 }
 
 impl ErrorReport {
-    /// The report of the per-pair errors `(translation m, rotation deg)` of the aligned pairs.
-    pub fn of(pairs: usize, errors: &[(f64, f64)]) -> ErrorReport {
+    /// The report of the per-pair errors `(translation m, rotation deg)` of the aligned pairs
+    /// and their sigmas, where known.
+    pub fn of(pairs: usize, errors: &[(f64, f64)], sigmas: &[Option<(f64, f64)>]) -> ErrorReport {
+        let within = |f: fn(&(f64, f64)) -> f64| {
+            let known: Vec<bool> = errors
+                .iter()
+                .zip(sigmas)
+                .filter_map(|(e, s)| s.as_ref().map(|s| f(e) <= 2.0 * f(s)))
+                .collect();
+            (!known.is_empty())
+                .then(|| known.iter().filter(|w| **w).count() as f64 / known.len() as f64)
+        };
         ErrorReport {
             pairs,
             aligned: errors.len(),
             translation_m: Stats::of(errors.iter().map(|e| e.0).collect()),
             rotation_deg: Stats::of(errors.iter().map(|e| e.1).collect()),
+            translation_within_2_sigma: within(|e| e.0),
+            rotation_within_2_sigma: within(|e| e.1),
         }
     }
 }
@@ -456,6 +481,7 @@ mod tests {
             inlier_rmse_m: 0.05,
             iterations: 12,
             pose,
+            sigma: pose.map(|_| (0.01, 0.1)),
             reason: if pose.is_some() {
                 String::new()
             } else {
@@ -509,7 +535,13 @@ mod tests {
         write_index(dir.path(), &idx).expect("write");
         assert_eq!(read_index(dir.path()).expect("read"), idx);
 
-        let e = ErrorReport::of(3, &[(0.1, 1.0), (0.3, 0.5)]);
+        let e = ErrorReport::of(
+            3,
+            &[(0.1, 1.0), (0.3, 0.5)],
+            &[Some((0.1, 0.1)), Some((0.1, 1.0))],
+        );
+        assert_eq!(e.translation_within_2_sigma, Some(0.5));
+        assert_eq!(e.rotation_within_2_sigma, Some(0.5));
         write_errors(dir.path(), &e).expect("write");
         assert_eq!(read_errors(dir.path()).expect("read"), e);
         assert_eq!(e.translation_m.max, 0.3);
