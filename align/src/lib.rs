@@ -5,8 +5,9 @@
 //!
 //! Pieces: `grid` (voxel hash index), `normals`, `icp`, `fpfh`, `ransac` (global registration),
 //! `accumulate` (scans along odometry), `correspondences`, `config` (the typed configuration),
-//! `register` (the per-pair decision), `output` (what is written), `pipeline` (the two drivers),
-//! `recording`, `synthetic` (a street cloud for tests and benchmarks).
+//! `register` (the per-pair decision), `refine` (the drift-aware refinement with the rig's 3D
+//! lidar), `output` (what is written), `pipeline` (the two drivers), `recording`, `synthetic` (a
+//! street cloud for tests and benchmarks).
 
 pub mod accumulate;
 pub mod bench;

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::accumulate::SequenceScans;
 use crate::grid::voxel_downsample;
 use crate::icp::{IcpConfig, IcpResult, IcpStage, icp};
-use crate::register::FrameResult;
+use crate::register::{FrameResult, Limits, judge};
 
 /// How the window's solution is refined.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -88,6 +88,14 @@ impl Default for RefineConfig {
 }
 
 impl RefineConfig {
+    fn limits(&self) -> Limits {
+        Limits {
+            min_fitness: self.min_fitness,
+            max_rmse_m: self.max_rmse_m,
+            min_translation_constraint: self.min_translation_constraint,
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         for (k, v, lo, hi) in [
             ("refine.span_m", self.span_m, 0.0, 100.0),
@@ -170,10 +178,7 @@ impl<'a> LocalMaps<'a> {
             let r = icp(&scan, &map, &Isometry3::identity(), &self.cfg.scan_icp);
             // A scan ICP cannot place (too little overlap or a degenerate street) stays out: the
             // map is only as good as its worst scan.
-            if r.fitness >= self.cfg.min_fitness
-                && r.inlier_rmse <= self.cfg.max_rmse_m
-                && r.translation_constraint >= self.cfg.min_translation_constraint
-            {
+            if judge(&r, &self.cfg.limits(), None).is_ok() {
                 map.extend(
                     scan.iter()
                         .map(|p| (r.target_from_source * Point3::from(*p)).coords),
@@ -192,28 +197,16 @@ pub fn refine(
     cfg: &RefineConfig,
 ) -> Result<IcpResult, String> {
     let r = icp(query, reference, window, &cfg.icp);
-    if r.fitness < cfg.min_fitness {
-        return Err(format!("fitness {:.2} < {}", r.fitness, cfg.min_fitness));
-    }
-    if r.inlier_rmse > cfg.max_rmse_m {
-        return Err(format!(
-            "inlier RMSE {:.3} m > {}",
-            r.inlier_rmse, cfg.max_rmse_m
-        ));
-    }
-    if r.translation_constraint < cfg.min_translation_constraint {
-        return Err(format!(
-            "translation unconstrained ({:.4})",
-            r.translation_constraint
-        ));
-    }
-    let t = relockit_core::pose::translation_error(window, &r.target_from_source);
-    let a = relockit_core::pose::rotation_error_deg(window, &r.target_from_source);
-    if t > cfg.max_move_m || a > cfg.max_move_deg {
-        return Err(format!(
-            "moved {t:.2} m / {a:.1} deg from the window's solution"
-        ));
-    }
+    judge(
+        &r,
+        &cfg.limits(),
+        Some((
+            window,
+            cfg.max_move_m,
+            cfg.max_move_deg,
+            "the window's solution",
+        )),
+    )?;
     Ok(r)
 }
 

@@ -58,30 +58,57 @@ fn check_with(
     cfg: &AlignConfig,
     min_constraint: f64,
 ) -> Result<(), String> {
-    if res.fitness < cfg.min_fitness {
-        return Err(format!("fitness {:.2} < {}", res.fitness, cfg.min_fitness));
-    }
-    if res.inlier_rmse > cfg.max_rmse_m {
+    let limits = Limits {
+        min_fitness: cfg.min_fitness,
+        max_rmse_m: cfg.max_rmse_m,
+        min_translation_constraint: min_constraint,
+    };
+    judge(
+        res,
+        &limits,
+        prior.map(|p| (p, cfg.max_jump_m, cfg.max_jump_deg, "the chained guess")),
+    )
+}
+
+/// The checks an ICP solution must pass beyond converging.
+pub(crate) struct Limits {
+    pub min_fitness: f64,
+    pub max_rmse_m: f64,
+    pub min_translation_constraint: f64,
+}
+
+/// Judges an ICP solution against `limits` and, with `prior = (pose, metres, degrees, what)`,
+/// how far it may move from `pose`; `Err` says which check failed.
+pub(crate) fn judge(
+    res: &IcpResult,
+    limits: &Limits,
+    prior: Option<(&Pose, f64, f64, &str)>,
+) -> Result<(), String> {
+    if res.fitness < limits.min_fitness {
         return Err(format!(
-            "inlier RMSE {:.3} m > {}",
-            res.inlier_rmse, cfg.max_rmse_m
+            "fitness {:.2} < {}",
+            res.fitness, limits.min_fitness
         ));
     }
-    if res.translation_constraint < min_constraint {
+    if res.inlier_rmse > limits.max_rmse_m {
+        return Err(format!(
+            "inlier RMSE {:.3} m > {}",
+            res.inlier_rmse, limits.max_rmse_m
+        ));
+    }
+    if res.translation_constraint < limits.min_translation_constraint {
         return Err(format!(
             "translation unconstrained ({:.4})",
             res.translation_constraint
         ));
     }
-    if let Some(p) = prior {
+    if let Some((p, max_m, max_deg, what)) = prior {
         let (t, r) = (
             translation_error(p, &res.target_from_source),
             rotation_error_deg(p, &res.target_from_source),
         );
-        if t > cfg.max_jump_m || r > cfg.max_jump_deg {
-            return Err(format!(
-                "moved {t:.2} m / {r:.1} deg from the chained guess"
-            ));
+        if t > max_m || r > max_deg {
+            return Err(format!("moved {t:.2} m / {r:.1} deg from {what}"));
         }
     }
     Ok(())
