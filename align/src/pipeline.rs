@@ -17,10 +17,15 @@ use crate::accumulate::{SequenceScans, load_scans};
 pub use crate::config::{AlignConfig, CorrespondencesFrom, OdometrySource};
 pub use crate::output::AlignSummary;
 use crate::recording::AlignRecorder;
+use crate::refine::LocalMaps;
 use crate::register::{FrameResult, Registration, register_pair};
 use crate::{AlignError, Result};
 
-/// Registers one frame pair from `guess`, logs it and says how it went.
+/// The two sequences' local maps of the refinement (`refine`), when it runs.
+type Local<'a> = (LocalMaps<'a>, LocalMaps<'a>);
+
+/// Registers one frame pair from `guess`, refines it with the local maps, logs it and says how it
+/// went.
 #[allow(clippy::too_many_arguments)]
 fn solve_frame_pair(
     (rf, qf): (usize, usize),
@@ -28,6 +33,7 @@ fn solve_frame_pair(
     query: &[Vector3<f64>],
     guess: Option<(Pose, AlignPath)>,
     cfg: &AlignConfig,
+    local: Option<&Local>,
     recorder: &mut AlignRecorder,
     (k, n): (usize, usize),
     say: &dyn Fn(&str),
@@ -37,6 +43,17 @@ fn solve_frame_pair(
         unconstrained,
         covariance,
     } = register_pair(reference, query, guess, cfg);
+    let mut r = FrameResult {
+        ref_frame: rf,
+        query_frame: qf,
+        solution,
+        unconstrained,
+        covariance,
+    };
+    if let Some((rl, ql)) = local {
+        crate::refine::apply(&mut r, rl, ql, &cfg.refine);
+    }
+    let solution = &r.solution;
     recorder.log_pair(qf, reference, query, guess.map(|g| g.0), solution.pose)?;
     say(&format!(
         "pair {}/{n}: reference frame {rf}, query frame {qf}: {}{}",
@@ -48,13 +65,7 @@ fn solve_frame_pair(
             format!(" ({})", solution.reason)
         }
     ));
-    Ok(FrameResult {
-        ref_frame: rf,
-        query_frame: qf,
-        solution,
-        unconstrained,
-        covariance,
-    })
+    Ok(r)
 }
 
 fn pick_lidar(ds: &Dataset, cfg: &AlignConfig) -> Result<String> {
@@ -138,10 +149,10 @@ pub fn align_sequences(
         ),
         None => (None, None),
     };
-    let local = rspin.as_ref().zip(qspin.as_ref()).map(|(r, q)| {
+    let local: Option<Local> = rspin.as_ref().zip(qspin.as_ref()).map(|(r, q)| {
         (
-            crate::refine::LocalMaps::new(r, &cfg.refine),
-            crate::refine::LocalMaps::new(q, &cfg.refine),
+            LocalMaps::new(r, &cfg.refine),
+            LocalMaps::new(q, &cfg.refine),
         )
     });
     let frames: BTreeSet<(usize, usize)> =
@@ -167,14 +178,11 @@ pub fn align_sequences(
             &qc,
             guess,
             cfg,
+            local.as_ref(),
             &mut recorder,
             (k, frames.len()),
             say,
         )?;
-        let mut r = r;
-        if let Some((rl, ql)) = &local {
-            crate::refine::apply(&mut r, rl, ql, &cfg.refine);
-        }
         if let (Some(dir), Some(truth)) = (export, &truth) {
             let seconds = t0.elapsed().as_secs_f64();
             crate::windows::export(dir, k, &rc, &qc, truth.at(rf, qf), &r, seconds)?;
@@ -320,6 +328,7 @@ pub fn align_generic(
             &qc,
             guess,
             cfg,
+            None,
             &mut recorder,
             (k, qframes.len()),
             say,
