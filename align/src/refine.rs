@@ -136,26 +136,16 @@ impl<'a> LocalMaps<'a> {
         let frame = frame.min(s.frame_odom.len() - 1);
         let centre = s.frame_distance[frame];
         let vehicle_from_odom = s.frame_odom[frame].inverse();
-        let mut order: Vec<usize> = (0..s.scans.len())
-            .filter(|&k| (s.scan_distance[k] - centre).abs() <= self.cfg.span_m.max(0.0))
-            .collect();
-        if order.is_empty() {
-            // A span shorter than the scan spacing: the nearest scan alone.
-            order = (0..s.scans.len())
-                .min_by(|&a, &b| {
-                    (s.scan_distance[a] - centre)
-                        .abs()
-                        .total_cmp(&(s.scan_distance[b] - centre).abs())
-                })
-                .into_iter()
-                .collect();
-        }
-        order.sort_by(|&a, &b| {
-            (s.scan_distance[a] - centre)
-                .abs()
-                .total_cmp(&(s.scan_distance[b] - centre).abs())
-                .then(a.cmp(&b))
-        });
+        // Every scan by its travel from the frame (ties by index); those within the span, or
+        // the nearest alone when the span is shorter than the scan spacing.
+        let from_frame = |k: usize| (s.scan_distance[k] - centre).abs();
+        let mut order: Vec<usize> = (0..s.scans.len()).collect();
+        order.sort_by(|&a, &b| from_frame(a).total_cmp(&from_frame(b)).then(a.cmp(&b)));
+        let within = order
+            .iter()
+            .take_while(|&&k| from_frame(k) <= self.cfg.span_m.max(0.0))
+            .count();
+        order.truncate(within.max(1));
         let place = |k: usize| -> Vec<Vector3<f64>> {
             let pts: Vec<Vector3<f64>> = s.scans[k]
                 .iter()
