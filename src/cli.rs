@@ -321,6 +321,13 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Image sides for the inference timing (one image, forward only, no autodiff).
+        #[arg(long, value_delimiter = ',', default_value = "256,512")]
+        inference_sizes: Vec<u32>,
+        /// Print one JSON object (the resolved config and every figure) instead of text; read by
+        /// `bench/torch_unet_step.py`.
+        #[arg(long)]
+        json: bool,
     },
     /// Time each registration stage on a fixed synthetic street pair with a known transform; the
     /// clouds are written as PLY for `bench/open3d_align.py`.

@@ -156,11 +156,13 @@ fn run(cli: &Cli) -> Result<()> {
                     size,
                     steps,
                     device,
+                    inference_sizes,
+                    json,
                 },
         } => {
             let cfg = train::resolve_config(preset, config.as_deref(), None, None, None)?;
             let size = size.unwrap_or(if preset == "paper" { 512 } else { 128 });
-            train::bench(&cfg, size, *steps, device)
+            train::bench(&cfg, size, *steps, device, inference_sizes, *json)
         }
         Command::Bench {
             what: BenchCommand::Align { out, trials },

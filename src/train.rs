@@ -114,28 +114,63 @@ pub fn features(checkpoint: &Path, image: &Path, out: &Path, device: &str) -> Re
     Ok(())
 }
 
-/// Forward + backward + Adam step timing on random images of the config's size.
-pub fn bench(cfg: &TrainConfig, size: u32, steps: usize, device: &str) -> Result<()> {
-    use relockit_train::bench::{BenchResult, time_steps};
+/// Forward + backward + Adam step timing on random images of the config's size, and the forward
+/// pass alone on one image of each of `inference_sizes`.
+pub fn bench(
+    cfg: &TrainConfig,
+    size: u32,
+    steps: usize,
+    device: &str,
+    inference_sizes: &[u32],
+    json: bool,
+) -> Result<()> {
+    use relockit_train::bench::{time_inference, time_steps};
     let dev = relockit_train::device(device)?;
-    let r: BenchResult = time_steps(cfg, size, steps, &dev)?;
+    let r = time_steps(cfg, size, steps, &dev)?;
+    let inference = inference_sizes
+        .iter()
+        .map(|&s| time_inference(cfg, s, steps, &dev).map(|t| (s, t)))
+        .collect::<relockit_train::Result<Vec<_>>>()?;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let rss = relockit_core::memory::peak_rss_mib();
+    if json {
+        let v = serde_json::json!({
+            "config": cfg,
+            "size": size,
+            "device": device,
+            "threads": threads,
+            "steps": steps,
+            "step_s": r.step_s,
+            "forward_s": r.forward_s,
+            "pairs_per_s": cfg.data.batch_pairs as f64 / r.step_s,
+            "inference": inference.iter().map(|(s, t)| serde_json::json!({"size": s, "forward_s": t})).collect::<Vec<_>>(),
+            "peak_rss_mib": rss,
+        });
+        println!("{v}");
+        return Ok(());
+    }
     println!(
-        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {} threads):",
+        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {threads} threads):",
         cfg.data.batch_pairs,
         cfg.model.widths,
         cfg.model.feature_dim,
         cfg.model.feature_dims,
         cfg.data.positives,
         cfg.data.negatives,
-        std::thread::available_parallelism().map_or(1, |n| n.get())
     );
     println!(
-        "  median {:.3} s per step (forward {:.3} s, backward + Adam {:.3} s) -> {:.2} pairs/s; peak RSS {}",
+        "  median {:.3} s per step (forward {:.3} s, backward + Adam {:.3} s) -> {:.2} pairs/s",
         r.step_s,
         r.forward_s,
         r.step_s - r.forward_s,
         cfg.data.batch_pairs as f64 / r.step_s,
-        relockit_core::memory::peak_rss_mib().map_or("?".into(), |m| format!("{m:.0} MiB"))
+    );
+    for (s, t) in &inference {
+        println!("  inference, one {s}x{s} image: median {t:.4} s (forward only)");
+    }
+    println!(
+        "  peak RSS {}",
+        rss.map_or("?".into(), |m| format!("{m:.0} MiB"))
     );
     Ok(())
 }

@@ -12,7 +12,7 @@
 //! AUC is the area under the cumulative curve on 0..1 m divided by 1 m: the mean over pairs of
 //! `1 - min(error, 1 m)`. Resumable: pairs already in a method's `results.csv` are not tracked again.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
@@ -130,7 +130,14 @@ enum Prepared {
     Identity,
 }
 
-fn prepare(ds: &Dataset, p: &Pair, kind: &MethodKind, cfg: &TrackConfig) -> Result<Prepared> {
+fn prepare(
+    ds: &Dataset,
+    p: &Pair,
+    kind: &MethodKind,
+    cfg: &TrackConfig,
+    cache: &mut FeatureCache,
+    position: usize,
+) -> Result<Prepared> {
     let rig = ds.manifest.rig();
     let no_camera = |c: &str| TrackError::Pairs(format!("no camera '{c}' in the rig"));
     let rc = rig
@@ -144,13 +151,13 @@ fn prepare(ds: &Dataset, p: &Pair, kind: &MethodKind, cfg: &TrackConfig) -> Resu
     }
     let rgb_r = ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
     let depth = ds.depth(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
-    let rgb_q = ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?;
+    let rgb_q = || ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame);
     if matches!(kind, MethodKind::Indirect) {
         return Ok(Prepared::Indirect {
             ref_rgb: rgb_r,
             depth,
             ref_cam: rc.intrinsics,
-            query_rgb: rgb_q,
+            query_rgb: rgb_q()?,
             query_cam: qc.intrinsics,
         });
     }
@@ -162,14 +169,19 @@ fn prepare(ds: &Dataset, p: &Pair, kind: &MethodKind, cfg: &TrackConfig) -> Resu
         &cfg.points,
     )?;
     let (reference, query) = match kind {
-        MethodKind::Features(f) => (
-            Reference::with_points_of(Pyramid::new(f(&rgb_r)?, &rc.intrinsics)?, &gray)?,
-            Pyramid::new(f(&rgb_q)?, &qc.intrinsics)?,
-        ),
+        MethodKind::Features(f) => {
+            let (ref_key, query_key) = image_keys(p);
+            let fr = cache.get(&ref_key, position, || f(&rgb_r))?;
+            let fq = cache.get(&query_key, position, || f(&rgb_q()?))?;
+            (
+                Reference::with_points_of(Pyramid::new(fr, &rc.intrinsics)?, &gray)?,
+                Pyramid::new(fq, &qc.intrinsics)?,
+            )
+        }
         _ => (
             gray,
             Pyramid::gray(
-                &rgb_q,
+                &rgb_q()?,
                 &qc.intrinsics,
                 cfg.levels_for(qc.intrinsics.width, qc.intrinsics.height),
             )?,
@@ -332,11 +344,28 @@ pub fn evaluate(
         );
         // A feature method without thresholds fails here, before any pair.
         let mode = m.mode(cfg)?;
-        for chunk in todo.chunks(32) {
-            // Features come from one network call at a time; tracking runs pairs in parallel.
+        let started = Instant::now();
+        let mut tracking_s = 0.0;
+        let mut cache = match m.kind {
+            MethodKind::Features(_) => {
+                let keys: Vec<_> = todo.iter().map(|&i| image_keys(&pairs[i])).collect();
+                FeatureCache::new(&keys)
+            }
+            _ => FeatureCache::new(&[]),
+        };
+        for (c, chunk) in todo.chunks(32).enumerate() {
+            // Features come from one network call at a time (each image's once, `FeatureCache`);
+            // tracking runs pairs in parallel.
             let prepared: Vec<(usize, Result<Prepared>)> = chunk
                 .iter()
-                .map(|&i| (i, prepare(ds, &pairs[i], &m.kind, cfg)))
+                .enumerate()
+                .map(|(k, &i)| {
+                    let position = c * 32 + k;
+                    (
+                        i,
+                        prepare(ds, &pairs[i], &m.kind, cfg, &mut cache, position),
+                    )
+                })
                 .collect();
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
@@ -347,12 +376,34 @@ pub fn evaluate(
                 {
                     rec.log_pair(ds, &m.name, &pairs[r.index], r.index, reference, t, truth)?;
                 }
+                tracking_s += r.ms / 1e3;
                 done.insert(r.index, r);
                 progress.inc();
             }
             write_results(out, &m.name, &done)?;
         }
         progress.finish();
+        if !todo.is_empty() {
+            let network = if cache.computed > 0 {
+                format!(
+                    "network {:.1} s for {} images ({:.3} s each, {} reuses), ",
+                    cache.network_s,
+                    cache.computed,
+                    cache.network_s / cache.computed as f64,
+                    cache.reused
+                )
+            } else {
+                String::new()
+            };
+            say(&format!(
+                "{}: {} pairs in {:.1} s: {network}tracking {:.1} s (summed over pairs, {:.1} ms each)",
+                m.name,
+                todo.len(),
+                started.elapsed().as_secs_f64(),
+                tracking_s,
+                tracking_s * 1e3 / todo.len() as f64
+            ));
+        }
         write_results(out, &m.name, &done)?;
         all.insert(m.name.clone(), done.into_values().collect());
     }
@@ -400,6 +451,110 @@ pub fn summarize(split: &str, pairs: &[Pair], all: &BTreeMap<String, Vec<PairRes
         comparisons: outputs::compare(all, bootstrap),
         bootstrap,
         start_distance: outputs::DistanceSpread::of(&distances),
+    }
+}
+
+/// One image of the benchmark: sequence, camera, frame.
+type ImageKey = (String, String, usize);
+
+fn image_keys(p: &Pair) -> (ImageKey, ImageKey) {
+    (
+        (p.ref_sequence.clone(), p.ref_camera.clone(), p.ref_frame),
+        (
+            p.query_sequence.clone(),
+            p.query_camera.clone(),
+            p.query_frame,
+        ),
+    )
+}
+
+/// The feature pyramids of an evaluation's images, each computed once: an image is kept while a
+/// later pair needs it, within `RELOCKIT_FEATURE_CACHE_MIB` (default 2048 MiB); over it, the
+/// image needed farthest ahead is dropped (the order of the pairs is known, so this is the
+/// fewest recomputations). A reference frame is shared by every query weather, a query frame by
+/// every reference weather: the network runs once per image instead of twice per pair.
+struct FeatureCache {
+    /// The positions (in the processing order) where each image is still needed.
+    uses: HashMap<ImageKey, VecDeque<usize>>,
+    held: HashMap<ImageKey, Vec<Planes>>,
+    held_bytes: usize,
+    cap_bytes: usize,
+    network_s: f64,
+    computed: usize,
+    reused: usize,
+}
+
+impl FeatureCache {
+    /// `keys[k]`: the reference and query image of the k-th pair processed.
+    fn new(keys: &[(ImageKey, ImageKey)]) -> FeatureCache {
+        let mut uses: HashMap<ImageKey, VecDeque<usize>> = HashMap::new();
+        for (k, (r, q)) in keys.iter().enumerate() {
+            uses.entry(r.clone()).or_default().push_back(k);
+            uses.entry(q.clone()).or_default().push_back(k);
+        }
+        let cap_mib = std::env::var("RELOCKIT_FEATURE_CACHE_MIB")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .unwrap_or(2048);
+        FeatureCache {
+            uses,
+            held: HashMap::new(),
+            held_bytes: 0,
+            cap_bytes: cap_mib << 20,
+            network_s: 0.0,
+            computed: 0,
+            reused: 0,
+        }
+    }
+
+    fn bytes(planes: &[Planes]) -> usize {
+        planes.iter().map(|p| p.data.len() * 4).sum()
+    }
+
+    /// The pyramid of `key` for the pair at `position`: from the cache, else from `compute`.
+    fn get(
+        &mut self,
+        key: &ImageKey,
+        position: usize,
+        compute: impl FnOnce() -> Result<Vec<Planes>>,
+    ) -> Result<Vec<Planes>> {
+        let needed_later = self.uses.get_mut(key).is_some_and(|q| {
+            while q.front().is_some_and(|&u| u <= position) {
+                q.pop_front();
+            }
+            !q.is_empty()
+        });
+        if let Some(planes) = self.held.get(key) {
+            self.reused += 1;
+            if needed_later {
+                return Ok(planes.clone());
+            }
+            self.held_bytes -= Self::bytes(planes);
+            return Ok(self.held.remove(key).unwrap_or_default());
+        }
+        let t0 = Instant::now();
+        let planes = compute()?;
+        self.network_s += t0.elapsed().as_secs_f64();
+        self.computed += 1;
+        if needed_later {
+            self.held_bytes += Self::bytes(&planes);
+            self.held.insert(key.clone(), planes.clone());
+            while self.held_bytes > self.cap_bytes {
+                let next_use = |k: &ImageKey| {
+                    self.uses
+                        .get(k)
+                        .and_then(|q| q.front().copied())
+                        .unwrap_or(usize::MAX)
+                };
+                let Some(farthest) = self.held.keys().max_by_key(|k| next_use(k)).cloned() else {
+                    break;
+                };
+                if let Some(p) = self.held.remove(&farthest) {
+                    self.held_bytes -= Self::bytes(&p);
+                }
+            }
+        }
+        Ok(planes)
     }
 }
 
@@ -460,7 +615,7 @@ pub fn track_pair(
     cfg: &TrackConfig,
 ) -> Result<SinglePair> {
     let cfg = &method.config(cfg);
-    let prep = prepare(ds, p, &method.kind, cfg)?;
+    let prep = prepare(ds, p, &method.kind, cfg, &mut FeatureCache::new(&[]), 0)?;
     let t0 = Instant::now();
     let result = run_prepared(&prep, method.mode(cfg)?, cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -539,4 +694,69 @@ pub fn markdown(s: &Summary) -> String {
             .join(", ")
     );
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn key(frame: usize) -> ImageKey {
+        ("seq".into(), "cam".into(), frame)
+    }
+
+    /// Runs the cache over pairs (ref frame, query frame) and returns how often each image was
+    /// computed.
+    fn computations(pairs: &[(usize, usize)], cap_mib: Option<usize>) -> BTreeMap<usize, usize> {
+        let keys: Vec<_> = pairs.iter().map(|&(r, q)| (key(r), key(q))).collect();
+        let mut cache = FeatureCache::new(&keys);
+        if let Some(c) = cap_mib {
+            cache.cap_bytes = c << 20;
+        }
+        let counts = std::cell::RefCell::new(BTreeMap::new());
+        for (position, &(r, q)) in pairs.iter().enumerate() {
+            for frame in [r, q] {
+                let planes = cache
+                    .get(&key(frame), position, || {
+                        *counts.borrow_mut().entry(frame).or_insert(0) += 1;
+                        // 1 MiB per image.
+                        Ok(vec![Planes::new(
+                            1,
+                            512,
+                            512,
+                            vec![frame as f32; 512 * 512],
+                        )])
+                    })
+                    .expect("computed");
+                assert_eq!(
+                    planes[0].data[0], frame as f32,
+                    "the pyramid of its own image"
+                );
+            }
+        }
+        assert!(cache.held.is_empty(), "nothing is held after its last use");
+        counts.into_inner()
+    }
+
+    #[test]
+    fn each_image_goes_through_the_network_once() {
+        // Two reference frames (0, 1), each with three query weathers (10.., 20.., 30..).
+        let pairs = [
+            (0, 10),
+            (0, 20),
+            (0, 30),
+            (1, 11),
+            (1, 21),
+            (1, 31),
+            (0, 11),
+        ];
+        let counts = computations(&pairs, None);
+        assert!(counts.values().all(|&n| n == 1), "{counts:?}");
+        assert_eq!(counts.len(), 8);
+        // Room for one image: frames 0 and 11 are both needed again by the last pair, and the
+        // farther-ahead one gives way for frame 1's three pairs; the last pair recomputes both.
+        let counts = computations(&pairs, Some(1));
+        assert_eq!(counts[&0], 2, "{counts:?}");
+        assert_eq!(counts[&11], 2, "{counts:?}");
+        assert_eq!(counts.values().sum::<usize>(), 10, "{counts:?}");
+    }
 }

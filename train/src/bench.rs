@@ -82,12 +82,43 @@ pub fn time_steps(
             fwd_t.push(t1);
         }
     }
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-    };
     Ok(BenchResult {
         step_s: median(step_t),
         forward_s: median(fwd_t),
     })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// Median seconds of the network's forward pass on one random `size` x `size` image (no autodiff,
+/// as in `relockit features` and the tracker's feature methods), after one warm-up pass.
+pub fn time_inference(
+    cfg: &TrainConfig,
+    size: u32,
+    repeats: usize,
+    device: &Device,
+) -> Result<f64> {
+    crate::model::check_input_size(size, size, cfg.model.levels()).map_err(crate::Error::Data)?;
+    device.seed(cfg.run.seed);
+    let model = UNet::new(&cfg.model, device);
+    let s = size as usize;
+    let image = Tensor::<4>::random(
+        [1, cfg.model.in_channels, s, s],
+        burn::tensor::Distribution::Default,
+        device,
+    );
+    let mut times = Vec::new();
+    for i in 0..repeats.max(1) + 1 {
+        let t0 = Instant::now();
+        let out = model.forward(image.clone());
+        // Reading the coarsest level back waits for the device.
+        let _ = out.last().map(|t| t.clone().into_data());
+        if i > 0 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    Ok(median(times))
 }

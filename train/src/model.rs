@@ -12,7 +12,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 use burn::tensor::module::{interpolate, max_pool2d};
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions, MaxPoolOptions};
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions, MaxPoolOptions, PadMode};
 
 use crate::config::ModelConfig;
 
@@ -37,8 +37,47 @@ impl ConvBlock {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(self.second.forward(relu(self.first.forward(x))))
+        relu(conv(&self.second, relu(conv(&self.first, x))))
     }
+}
+
+/// `conv.forward(x)` for the network's 3x3 ("same" padding) and 1x1 convolutions, with the same
+/// parameters and the same result up to rounding. On the CPU it is one matrix product over the
+/// image's 3x3 neighbourhoods (im2col from nine shifted views of the zero-padded input): Flex's own
+/// convolution computes the weight gradient as a convolution with an image-sized kernel, which made
+/// the backward pass ~5x slower than the forward (`relockit bench train`, issue 18). On other
+/// devices (CUDA) the backend's convolution is used: the unfolded input is 9x the activation, too
+/// much memory at the paper's sizes.
+fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    if x.device().inner() != Device::flex() {
+        return conv.forward(x);
+    }
+    let [b, c, h, w] = x.dims();
+    let [o, _, kh, kw] = conv.weight.dims();
+    let cols = match (kh, kw) {
+        (1, 1) => x.reshape([b, c, h * w]),
+        (3, 3) => {
+            let p = x.pad((1, 1, 1, 1), PadMode::Constant(0.0));
+            // Row 9 c + 3 ky + kx would follow the weight's [o, c, ky, kx] layout but interleave
+            // the taps; rows (3 ky + kx) c + c keep each tap one block (the weight is permuted).
+            let taps = (0..3)
+                .flat_map(|dy| (0..3).map(move |dx| (dy, dx)))
+                .map(|(dy, dx)| p.clone().slice([0..b, 0..c, dy..dy + h, dx..dx + w]))
+                .collect();
+            Tensor::cat(taps, 1).reshape([b, 9 * c, h * w])
+        }
+        _ => return conv.forward(x),
+    };
+    let weight = conv
+        .weight
+        .val()
+        .permute([0, 2, 3, 1])
+        .reshape([1, o, c * kh * kw]);
+    let mut y = weight.matmul(cols);
+    if let Some(bias) = &conv.bias {
+        y = y + bias.val().reshape([1, o, 1]);
+    }
+    y.reshape([b, o, h, w])
 }
 
 /// The feature network.
@@ -92,14 +131,14 @@ impl UNet {
             x = block.forward(x);
             skips.push(x.clone());
         }
-        let mut out = vec![self.heads[levels - 1].forward(x.clone())];
+        let mut out = vec![conv(&self.heads[levels - 1], x.clone())];
         for l in (0..levels - 1).rev() {
             let up = interpolate(
                 x,
                 InterpolateOptions::new(InterpolateMode::Nearest).with_scale_factor([2.0, 2.0]),
             );
             x = self.decoder[l].forward(Tensor::cat(vec![up, skips[l].clone()], 1));
-            out.push(self.heads[l].forward(x.clone()));
+            out.push(conv(&self.heads[l], x.clone()));
         }
         out.reverse();
         out
@@ -136,11 +175,53 @@ mod tests {
         let out = net.forward(Tensor::zeros([2, 3, 16, 24], &device));
         let dims: Vec<[usize; 4]> = out.iter().map(|t| t.dims()).collect();
         assert_eq!(dims, vec![[2, 5, 16, 24], [2, 6, 8, 12], [2, 5, 4, 6]]);
+        // The CPU path (one matrix product over the unfolded input) is the backend's convolution.
+        let x = Tensor::<4>::random([2, 4, 8, 12], burn::tensor::Distribution::Default, &device);
+        for layer in [&net.encoder[1].first, &net.heads[0]] {
+            let (ours, burns) = (conv(layer, x.clone()), layer.forward(x.clone()));
+            assert_eq!(ours.dims(), burns.dims());
+            let diff: f32 = (ours - burns).abs().max().into_scalar();
+            assert!(diff < 1e-5, "largest difference {diff}");
+        }
         assert!(check_input_size(24, 16, 3).is_ok());
         assert!(
             check_input_size(30, 16, 3)
                 .expect_err("must be refused")
                 .contains("divisible by 4")
         );
+    }
+
+    #[test]
+    fn cpu_convolution_has_the_backends_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(2);
+        assert!(
+            device.clone().inner() == Device::flex(),
+            "the CPU path is the one tested"
+        );
+        let layer = ConvBlock::new(3, 4, &device).first;
+        let x = Tensor::<4>::random([2, 3, 6, 10], burn::tensor::Distribution::Default, &device)
+            .require_grad();
+        let grads = |y: Tensor<4>| {
+            let g = (y.clone() * y).sum().backward();
+            let w = layer.weight.grad(&g).expect("weight gradient");
+            let b = layer
+                .bias
+                .as_ref()
+                .and_then(|b| b.grad(&g))
+                .expect("bias gradient");
+            let xg = x.grad(&g).expect("input gradient");
+            [w.flatten::<1>(0, 3), b, xg.flatten::<1>(0, 3)]
+        };
+        let ours = grads(conv(&layer, x.clone()));
+        let burns = grads(layer.forward(x.clone()));
+        for (a, b) in ours.into_iter().zip(burns) {
+            let scale: f32 = b.clone().abs().max().into_scalar();
+            let diff: f32 = (a - b).abs().max().into_scalar();
+            assert!(
+                scale > 0.0 && diff < 1e-4 * scale,
+                "gradient off by {diff} of {scale}"
+            );
+        }
     }
 }
