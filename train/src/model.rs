@@ -42,38 +42,46 @@ impl ConvBlock {
 }
 
 /// `conv.forward(x)` for the network's 3x3 ("same" padding) and 1x1 convolutions, with the same
-/// parameters and the same result up to rounding. On the CPU it is one matrix product over the
-/// image's 3x3 neighbourhoods (im2col from nine shifted views of the zero-padded input): Flex's own
-/// convolution computes the weight gradient as a convolution with an image-sized kernel, which made
-/// the backward pass ~5x slower than the forward (`relockit bench train`, issue 18). On other
-/// devices (CUDA) the backend's convolution is used: the unfolded input is 9x the activation, too
-/// much memory at the paper's sizes.
+/// parameters and the same result up to rounding. On the CPU it is made of matrix products: Flex's
+/// own convolution computes the weight gradient as a convolution with an image-sized kernel, which
+/// made the backward pass ~5x slower than the forward (`relockit bench train`, issue 18). A 3x3
+/// convolution unfolds only the three horizontal taps (`[B, 3C, H + 2, W]`, rows `kx C + c`, from
+/// the zero-padded input); the three vertical taps are then row offsets of that tensor flattened,
+/// views a strided matrix product reads without a copy: three products with `K = 3C` summed
+/// instead of one with `K = 9C` over a 9x unfolded copy. On other devices (CUDA) the backend's
+/// convolution is used: the unfolded input is 3x the activation, too much memory at the paper's
+/// sizes.
 fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     if x.device().inner() != Device::flex() {
         return conv.forward(x);
     }
     let [b, c, h, w] = x.dims();
     let [o, _, kh, kw] = conv.weight.dims();
-    let cols = match (kh, kw) {
-        (1, 1) => x.reshape([b, c, h * w]),
+    let weight = conv.weight.val();
+    let mut y = match (kh, kw) {
+        (1, 1) => weight.reshape([1, o, c]).matmul(x.reshape([b, c, h * w])),
         (3, 3) => {
             let p = x.pad((1, 1, 1, 1), PadMode::Constant(0.0));
-            // Row 9 c + 3 ky + kx would follow the weight's [o, c, ky, kx] layout but interleave
-            // the taps; rows (3 ky + kx) c + c keep each tap one block (the weight is permuted).
             let taps = (0..3)
-                .flat_map(|dy| (0..3).map(move |dx| (dy, dx)))
-                .map(|(dy, dx)| p.clone().slice([0..b, 0..c, dy..dy + h, dx..dx + w]))
+                .map(|dx| p.clone().slice([0..b, 0..c, 0..h + 2, dx..dx + w]))
                 .collect();
-            Tensor::cat(taps, 1).reshape([b, 9 * c, h * w])
+            let cols = Tensor::cat(taps, 1).reshape([b, 3 * c, (h + 2) * w]);
+            (0..3)
+                .map(|dy| {
+                    let rows = cols.clone().slice([0..b, 0..3 * c, dy * w..(dy + h) * w]);
+                    let w_dy = weight
+                        .clone()
+                        .slice([0..o, 0..c, dy..dy + 1, 0..3])
+                        .reshape([o, c, 3])
+                        .swap_dims(1, 2)
+                        .reshape([1, o, 3 * c]);
+                    w_dy.matmul(rows)
+                })
+                .reduce(|a, b| a + b)
+                .unwrap_or_else(|| Tensor::zeros([b, o, h * w], &cols.device()))
         }
         _ => return conv.forward(x),
     };
-    let weight = conv
-        .weight
-        .val()
-        .permute([0, 2, 3, 1])
-        .reshape([1, o, c * kh * kw]);
-    let mut y = weight.matmul(cols);
     if let Some(bias) = &conv.bias {
         y = y + bias.val().reshape([1, o, 1]);
     }
