@@ -328,6 +328,10 @@ pub enum BenchCommand {
         /// `bench/torch_unet_step.py`.
         #[arg(long)]
         json: bool,
+        /// Use the backend's own convolution on the CPU instead of relockit's matrix-product
+        /// formulation (to measure the difference).
+        #[arg(long)]
+        backend_conv: bool,
     },
     /// Time each registration stage on a fixed synthetic street pair with a known transform; the
     /// clouds are written as PLY for `bench/open3d_align.py`.

@@ -158,8 +158,10 @@ fn run(cli: &Cli) -> Result<()> {
                     device,
                     inference_sizes,
                     json,
+                    backend_conv,
                 },
         } => {
+            relockit_train::model::use_backend_conv(*backend_conv);
             let cfg = train::resolve_config(preset, config.as_deref(), None, None, None)?;
             let size = size.unwrap_or(if preset == "paper" { 512 } else { 128 });
             train::bench(&cfg, size, *steps, device, inference_sizes, *json)

@@ -139,6 +139,7 @@ pub fn bench(
             "size": size,
             "device": device,
             "threads": threads,
+            "backend_conv": relockit_train::model::backend_conv(),
             "steps": steps,
             "step_s": r.step_s,
             "forward_s": r.forward_s,
@@ -150,13 +151,18 @@ pub fn bench(
         return Ok(());
     }
     println!(
-        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {threads} threads):",
+        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {threads} threads, {} convolution):",
         cfg.data.batch_pairs,
         cfg.model.widths,
         cfg.model.feature_dim,
         cfg.model.feature_dims,
         cfg.data.positives,
         cfg.data.negatives,
+        if relockit_train::model::backend_conv() {
+            "the backend's"
+        } else {
+            "relockit's"
+        },
     );
     println!(
         "  median {:.3} s per step (forward {:.3} s, backward + Adam {:.3} s) -> {:.2} pairs/s",

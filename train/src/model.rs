@@ -7,6 +7,8 @@
 //! bottleneck) gives that level's D-channel feature map, so the pyramid has one map per level:
 //! level `l` is `[B, D, H / 2^l, W / 2^l]` and lines up with `PinholeCamera::at_level(l)`.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::prelude::*;
@@ -41,6 +43,21 @@ impl ConvBlock {
     }
 }
 
+/// Use the backend's convolution on the CPU too (`relockit bench train --backend-conv`: the
+/// comparison behind the matrix-product formulation).
+static BACKEND_CONV: AtomicBool = AtomicBool::new(false);
+
+/// Makes every later forward pass use the backend's own convolution (`true`) or, on the CPU, the
+/// matrix-product formulation of [`conv`] (`false`, the default).
+pub fn use_backend_conv(yes: bool) {
+    BACKEND_CONV.store(yes, Ordering::Relaxed);
+}
+
+/// Whether [`use_backend_conv`] is on.
+pub fn backend_conv() -> bool {
+    BACKEND_CONV.load(Ordering::Relaxed)
+}
+
 /// `conv.forward(x)` for the network's 3x3 ("same" padding) and 1x1 convolutions, with the same
 /// parameters and the same result up to rounding. On the CPU it is made of matrix products: Flex's
 /// own convolution computes the weight gradient as a convolution with an image-sized kernel, which
@@ -52,7 +69,7 @@ impl ConvBlock {
 /// convolution is used: the unfolded input is 3x the activation, too much memory at the paper's
 /// sizes.
 fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    if x.device().inner() != Device::flex() {
+    if x.device().inner() != Device::flex() || BACKEND_CONV.load(Ordering::Relaxed) {
         return conv.forward(x);
     }
     let [b, c, h, w] = x.dims();
