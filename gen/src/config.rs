@@ -84,6 +84,9 @@ pub struct RenderConfig {
     pub height: u32,
     pub hfov_deg: f64,
     pub spp: u32,
+    /// Denoise every image (Intel Open Image Denoise, RT filter with albedo and normal passes,
+    /// before fog, precipitation and tone mapping); depth is never touched.
+    pub denoise: bool,
     /// Path-tracer bounce limit.
     pub max_bounces: u32,
     /// Depth beyond this is stored as invalid, metres (at most 255 with the default scale).
@@ -226,6 +229,7 @@ impl Default for RenderConfig {
             height: 128,
             hfov_deg: 90.0,
             spp: 16,
+            denoise: true,
             max_bounces: 5,
             max_depth_m: 200.0,
             depth_scale: relockit_core::depth::DEFAULT_DEPTH_SCALE,

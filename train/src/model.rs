@@ -53,6 +53,11 @@ pub fn use_backend_conv(yes: bool) {
     BACKEND_CONV.store(yes, Ordering::Relaxed);
 }
 
+/// The largest unfolded input [`conv`] makes (autodiff keeps it for the backward pass); a larger
+/// layer (the paper preset's 8 pairs of 512x512 on the CPU) uses the backend's convolution, which
+/// keeps only its input.
+const UNFOLD_LIMIT_BYTES: usize = 512 << 20;
+
 /// Whether [`use_backend_conv`] is on.
 pub fn backend_conv() -> bool {
     BACKEND_CONV.load(Ordering::Relaxed)
@@ -74,6 +79,9 @@ fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     }
     let [b, c, h, w] = x.dims();
     let [o, _, kh, kw] = conv.weight.dims();
+    if kh == 3 && b * 3 * c * (h + 2) * w * 4 > UNFOLD_LIMIT_BYTES {
+        return conv.forward(x);
+    }
     let weight = conv.weight.val();
     let mut y = match (kh, kw) {
         (1, 1) => weight.reshape([1, o, c]).matmul(x.reshape([b, c, h * w])),

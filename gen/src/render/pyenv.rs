@@ -1,7 +1,8 @@
 //! The Python environment of the Mitsuba worker: created by relockit on first use (a venv with
 //! pinned versions in a cache folder, reused afterwards), and the choice of Mitsuba variant.
 //!
-//! - `RELOCKIT_PYTHON`: use this interpreter as it is (it must import mitsuba and numpy).
+//! - `RELOCKIT_PYTHON`: use this interpreter as it is (it must import mitsuba and numpy, and
+//!   pyoidn when `[render] denoise` is on).
 //! - `RELOCKIT_CACHE_DIR` (else `$XDG_CACHE_HOME/relockit`, else `~/.cache/relockit`): where the venv lives.
 //! - `RELOCKIT_MITSUBA_VARIANT`: force a variant (`llvm_ad_rgb` or `scalar_rgb`).
 
@@ -14,6 +15,19 @@ use crate::{GenError, Result};
 pub const MITSUBA_VERSION: &str = "3.9.1";
 pub const DRJIT_VERSION: &str = "1.5.0";
 const NUMPY_SPEC: &str = "numpy>=1.26,<3";
+/// Intel Open Image Denoise's Python binding (ships the library; `[render] denoise`).
+pub const PYOIDN_VERSION: &str = "2.5.1.0";
+
+/// What the venv is made of: the `.complete` marker holds this list, and a venv whose marker
+/// differs (made by an older relockit) gets the missing packages installed.
+fn requirements() -> Vec<String> {
+    vec![
+        format!("mitsuba=={MITSUBA_VERSION}"),
+        format!("drjit=={DRJIT_VERSION}"),
+        NUMPY_SPEC.to_string(),
+        format!("pyoidn=={PYOIDN_VERSION}"),
+    ]
+}
 
 /// The interpreter and variant the worker runs with, and why that variant.
 #[derive(Clone, Debug)]
@@ -83,7 +97,9 @@ fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
     let dir = cache.join(format!("mitsuba-{MITSUBA_VERSION}-drjit-{DRJIT_VERSION}"));
     let python = dir.join("bin").join("python");
     let marker = dir.join(".complete");
-    if marker.is_file() && python.is_file() {
+    let wanted = requirements().join("\n") + "\n";
+    let complete = || std::fs::read_to_string(&marker).is_ok_and(|m| m == wanted);
+    if complete() && python.is_file() {
         return Ok(python);
     }
     std::fs::create_dir_all(cache)
@@ -93,21 +109,28 @@ fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
         .map_err(|e| GenError::Worker(format!("{}: {e}", lock_path.display())))?;
     lock.lock()
         .map_err(|e| GenError::Worker(format!("{}: cannot lock: {e}", lock_path.display())))?;
-    if marker.is_file() && python.is_file() {
+    if complete() && python.is_file() {
         return Ok(python);
     }
+    // A venv made by an older relockit (its marker lists fewer packages) is completed in place;
+    // anything else (no marker: an interrupted setup) is made again.
+    let upgrade = marker.is_file() && python.is_file();
     progress(&format!(
-        "setting up the Mitsuba {MITSUBA_VERSION} environment in {} (first use only, needs the PyPI registry)",
+        "{} the Mitsuba {MITSUBA_VERSION} environment in {} (first use only, needs the PyPI registry)",
+        if upgrade { "completing" } else { "setting up" },
         dir.display()
     ));
-    let _ = std::fs::remove_dir_all(&dir);
-    let base = std::env::var("RELOCKIT_BASE_PYTHON").unwrap_or_else(|_| "python3".into());
-    run(
-        Command::new(&base).args(["-m", "venv"]).arg(&dir),
-        &format!(
-            "creating a venv with {base} (install python3 and python3-venv, or set RELOCKIT_PYTHON)"
-        ),
-    )?;
+    if !upgrade {
+        let _ = std::fs::remove_dir_all(&dir);
+        let base = std::env::var("RELOCKIT_BASE_PYTHON").unwrap_or_else(|_| "python3".into());
+        run(
+            Command::new(&base).args(["-m", "venv"]).arg(&dir),
+            &format!(
+                "creating a venv with {base} (install python3 and python3-venv, or set RELOCKIT_PYTHON)"
+            ),
+        )?;
+    }
+    let _ = std::fs::remove_file(&marker);
     run(
         Command::new(&python)
             .args([
@@ -117,14 +140,10 @@ fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
                 "--quiet",
                 "--disable-pip-version-check",
             ])
-            .args([
-                format!("mitsuba=={MITSUBA_VERSION}"),
-                format!("drjit=={DRJIT_VERSION}"),
-                NUMPY_SPEC.to_string(),
-            ]),
-        "pip install mitsuba",
+            .args(requirements()),
+        "pip install mitsuba pyoidn",
     )?;
-    std::fs::write(&marker, b"ok\n")
+    std::fs::write(&marker, wanted.as_bytes())
         .map_err(|e| GenError::Worker(format!("{}: {e}", marker.display())))?;
     Ok(python)
 }

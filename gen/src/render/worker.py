@@ -7,9 +7,12 @@
 #                                              16 numbers (row-major 4x4) becomes a ScalarTransform4f.
 #                                              The dict holds exactly one sensor, keyed "sensor".
 #   {"cmd": "render", "to_world": [16], "spp": n, "seed": s, "max_depth_m": d,
-#    "rgb_out": path, "depth_out": path}     moves the sensor (no reload), renders linear RGB
-#                                              (float32, H x W x 3) and z-depth (float32, H x W,
-#                                              0 = no hit) into raw little-endian files.
+#    "denoise": bool, "rgb_out": path,        moves the sensor (no reload), renders linear RGB
+#    "depth_out": path}                        (float32, H x W x 3) and z-depth (float32, H x W,
+#                                              0 = no hit) into raw little-endian files. With
+#                                              "denoise", Intel Open Image Denoise's RT filter (CPU,
+#                                              HDR) cleans the linear RGB with albedo and shading
+#                                              normals from a second, AOV-only pass at the same spp.
 #   {"cmd": "stats"}                          peak resident memory of the worker (KiB)
 #   {"cmd": "quit"}
 #
@@ -17,6 +20,8 @@
 # The film must use the box filter: a sample then lands in its own pixel only, so the parallel
 # accumulation is order-independent and the same seed gives the same image (a wider filter splats
 # into neighbours from other threads, and float sums then depend on scheduling).
+# The denoiser runs with a fixed thread count (OIDN_THREADS, default 2), so a given machine gives the
+# same image for the same input.
 # Depth is an exact pass: one ray through each pixel centre, z = <hit point - camera centre, optical
 # axis> (Mitsuba starts camera rays on the near-clip plane, so the hit distance t is not usable).
 import json
@@ -59,6 +64,41 @@ def main():
 
     scene = None
     params = None
+    denoiser = {}
+
+    def denoise(color, aux):
+        if "oidn" not in denoiser:
+            try:
+                import pyoidn
+            except Exception as exc:
+                raise RuntimeError(
+                    f"render.denoise needs the pyoidn package in the worker's Python ({exc}); "
+                    "delete relockit's cached venv to have it rebuilt, pip install pyoidn into "
+                    "RELOCKIT_PYTHON, or set [render] denoise = false"
+                )
+            device = pyoidn.Device(pyoidn.OIDN_DEVICE_TYPE_CPU)
+            device.set_int("numThreads", int(os.environ.get("OIDN_THREADS", "2")))
+            device.commit()
+            denoiser.update(oidn=pyoidn, device=device)
+        pyoidn = denoiser["oidn"]
+        out = np.zeros_like(color)
+        # The filter keeps pointers into these arrays until it runs: they must outlive `execute`
+        # (temporaries passed inline are freed first, and the filter then reads garbage).
+        albedo = np.ascontiguousarray(aux[:, :, 0:3])
+        normal = np.ascontiguousarray(aux[:, :, 3:6])
+        f = pyoidn.Filter(denoiser["device"], "RT")
+        f.set_image(pyoidn.OIDN_IMAGE_COLOR, color, pyoidn.OIDN_FORMAT_FLOAT3)
+        f.set_image(pyoidn.OIDN_IMAGE_ALBEDO, albedo, pyoidn.OIDN_FORMAT_FLOAT3)
+        f.set_image(pyoidn.OIDN_IMAGE_NORMAL, normal, pyoidn.OIDN_FORMAT_FLOAT3)
+        f.set_image(pyoidn.OIDN_IMAGE_OUTPUT, out, pyoidn.OIDN_FORMAT_FLOAT3)
+        f.set_bool("hdr", True)
+        f.commit()
+        f.execute()
+        err = denoiser["device"].get_error()
+        f.release()
+        if err:
+            raise RuntimeError(f"Open Image Denoise: {err}")
+        return out
     width = height = 0
     scalar = variant.startswith("scalar")
 
@@ -119,7 +159,13 @@ def main():
                 spp = int(req["spp"])
                 seed = int(req["seed"])
                 img = mi.render(scene, seed=seed & 0x7FFFFFFF, spp=spp)
-                rgb = np.array(img, dtype=np.float32)[:, :, :3]
+                rgb = np.ascontiguousarray(np.array(img, dtype=np.float32)[:, :, :3])
+                if req.get("denoise"):
+                    # Albedo and normals only (no path tracing): cheap, and its own seed stream.
+                    if "aux" not in denoiser:
+                        denoiser["aux"] = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal"})
+                    aux = mi.render(scene, integrator=denoiser["aux"], seed=(seed ^ 0x5BD1E995) & 0x7FFFFFFF, spp=spp)
+                    rgb = denoise(rgb, np.array(aux, dtype=np.float32))
                 depth = depth_pass(float(req["max_depth_m"]))
                 # Plain file writes (not numpy's tofile, whose short-write error hides the cause):
                 # a full disk is reported as "No space left on device" with the file.

@@ -98,6 +98,8 @@ pub struct RenderRequest {
     pub spp: u32,
     pub seed: u32,
     pub max_depth_m: f64,
+    /// Denoise the linear RGB (Open Image Denoise with albedo and normals, `[render] denoise`).
+    pub denoise: bool,
     pub rgb_out: PathBuf,
     pub depth_out: PathBuf,
 }
@@ -283,6 +285,7 @@ impl Worker {
             "spp": req.spp,
             "seed": req.seed,
             "max_depth_m": req.max_depth_m,
+            "denoise": req.denoise,
             "rgb_out": req.rgb_out,
             "depth_out": req.depth_out,
         });
