@@ -1,4 +1,5 @@
-//! `relockit bench track` and `relockit bench align` (`bench train` is in `train.rs`).
+//! `relockit bench track`, `relockit bench align` and `relockit bench render` (`bench train` is in
+//! `train.rs`).
 
 use std::path::Path;
 
@@ -71,5 +72,51 @@ pub fn bench_align(out: &Path, trials: usize) -> Result<()> {
         out.display(),
         out.display()
     );
+    Ok(())
+}
+
+pub fn bench_render(
+    scene: &Path,
+    sequence: Option<&str>,
+    frames: &[usize],
+    reference_spp: u32,
+    out: &Path,
+) -> Result<()> {
+    let say = |m: &str| eprintln!("{m}");
+    let r =
+        relockit_gen::bench_render::bench_render(scene, sequence, frames, reference_spp, out, &say)
+            .with_context(|| format!("bench render {}", scene.display()))?;
+    println!(
+        "{} views of {} ({}x{}, sequence {}, frames {:?}, every camera), PSNR of the stored 8-bit images against the reference:",
+        r.cameras.len() * r.frames.len(),
+        r.scene,
+        r.width,
+        r.height,
+        r.sequence,
+        r.frames
+    );
+    println!("| mode | PSNR mean dB | min | max | images/min |");
+    println!("| --- | ---: | ---: | ---: | ---: |");
+    for m in &r.modes {
+        let p = &m.psnr_db;
+        if p.is_empty() {
+            println!("| {} | | | | {:.1} |", m.mode, m.images_per_min);
+        } else {
+            let mean = p.iter().sum::<f64>() / p.len() as f64;
+            let min = p.iter().copied().fold(f64::INFINITY, f64::min);
+            let max = p.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            println!(
+                "| {} | {mean:.2} | {min:.2} | {max:.2} | {:.1} |",
+                m.mode, m.images_per_min
+            );
+        }
+    }
+    if let [plain, denoised, ..] = &r.modes[..] {
+        println!(
+            "denoised / plain render time per image: {:.2}x",
+            plain.images_per_min / denoised.images_per_min
+        );
+    }
+    println!("images and render-bench.json in {}", out.display());
     Ok(())
 }

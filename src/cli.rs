@@ -290,6 +290,23 @@ pub enum ImportCommand {
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
+    /// Image quality and render speed with and without denoising: views of a scene at its spp,
+    /// plain and denoised, against a high-spp reference (PSNR of the stored 8-bit images).
+    Render {
+        /// The scene file (e.g. scenes/smoke.toml).
+        scene: PathBuf,
+        /// Sequence to take the views from (default: the scene's first).
+        #[arg(long)]
+        sequence: Option<String>,
+        /// Frames (comma-separated); every camera of the rig at each.
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        frames: Vec<usize>,
+        #[arg(long, default_value_t = 512)]
+        reference_spp: u32,
+        /// Where the scene files and the rendered views go.
+        #[arg(long, default_value = "bench-out/render")]
+        out: PathBuf,
+    },
     /// Time the direct tracker on a synthetic pair with exact truth: gray and D-channel features,
     /// several point counts, one core and all cores.
     Track {

@@ -169,6 +169,16 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Bench {
             what: BenchCommand::Align { out, trials },
         } => bench::bench_align(out, *trials),
+        Command::Bench {
+            what:
+                BenchCommand::Render {
+                    scene,
+                    sequence,
+                    frames,
+                    reference_spp,
+                    out,
+                },
+        } => bench::bench_render(scene, sequence.as_deref(), frames, *reference_spp, out),
         Command::AlignSequences {
             reference_dir: Some(rdir),
             query_dir: Some(qdir),

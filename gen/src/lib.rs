@@ -6,6 +6,7 @@
 //! `trajectory` (poses per sequence) → `render` (Mitsuba worker) → `postprocess` (fog, rain, sRGB)
 //! → `relockit_core::dataset` files → `recording` (Rerun).
 
+pub mod bench_render;
 pub mod config;
 pub mod lidar;
 pub mod mesh;

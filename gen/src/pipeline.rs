@@ -301,7 +301,7 @@ fn worker_peak_rss(worker: &mut Worker) -> f64 {
 }
 
 /// The manifest of the whole dataset (the same for every shard).
-fn build_manifest(
+pub(crate) fn build_manifest(
     scene: &LoadedScene,
     plan: &Plan,
     info: &crate::render::worker::WorkerInfo,
@@ -360,7 +360,7 @@ fn build_manifest(
 }
 
 /// Scene config, meshes, textures (with weather variants), poses and the manifest.
-fn write_static(
+pub(crate) fn write_static(
     layout: &Layout,
     scene: &LoadedScene,
     plan: &Plan,
@@ -423,6 +423,24 @@ fn write_static(
     Ok(())
 }
 
+/// The seed of one image's render (`salt` "mitsuba") or post-processing ("post").
+pub(crate) fn image_seed(
+    scene: &LoadedScene,
+    plan: &Plan,
+    seq: usize,
+    cam: usize,
+    frame: usize,
+    salt: &str,
+) -> u64 {
+    stable_hash(&[
+        &scene.config.seed.to_le_bytes(),
+        plan.sequences[seq].info.name.as_bytes(),
+        plan.rig.cameras[cam].name.as_bytes(),
+        &frame.to_le_bytes(),
+        salt.as_bytes(),
+    ])
+}
+
 struct Renderer<'a> {
     worker: &'a mut Worker,
     plan: &'a Plan,
@@ -443,15 +461,7 @@ impl Renderer<'_> {
     }
 
     fn seed(&self, job: &Job, salt: &str) -> u64 {
-        let seq = &self.plan.sequences[job.seq].info.name;
-        let cam = &self.plan.rig.cameras[job.cam].name;
-        stable_hash(&[
-            &self.scene.config.seed.to_le_bytes(),
-            seq.as_bytes(),
-            cam.as_bytes(),
-            &job.frame.to_le_bytes(),
-            salt.as_bytes(),
-        ])
+        image_seed(self.scene, self.plan, job.seq, job.cam, job.frame, salt)
     }
 
     /// Renders `jobs` keeping two requests in flight, so relockit's post-processing and PNG
@@ -584,7 +594,7 @@ fn simulate_lidars_of_shard(
 }
 
 /// Reads `n` little-endian f32 values the worker wrote.
-fn read_f32(path: &Path, n: usize) -> Result<Vec<f32>> {
+pub(crate) fn read_f32(path: &Path, n: usize) -> Result<Vec<f32>> {
     let bytes = std::fs::read(path).map_err(|e| relockit_core::Error::io(path, e))?;
     if bytes.len() != 4 * n {
         return Err(GenError::Worker(format!(
