@@ -172,8 +172,10 @@ fn every_weather_preset_renders() {
         clear.1 > 5.0,
         "clear noon image has no structure: {clear:?}"
     );
+    // Converged (256 spp, no denoising) this night is 0.57 of noon's mean; at 4 spp undenoised it
+    // read 0.46 (noise lowers the mean of sRGB-encoded pixels), denoised 0.59.
     assert!(
-        night.0 < 0.5 * clear.0,
+        night.0 < 0.7 * clear.0,
         "night {night:?} not darker than noon {clear:?}"
     );
     assert!(
