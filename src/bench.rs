@@ -77,23 +77,32 @@ pub fn bench_align(out: &Path, trials: usize) -> Result<()> {
 
 pub fn bench_render(
     scene: &Path,
-    sequence: Option<&str>,
+    sequences: &[String],
+    cameras: &[String],
     frames: &[usize],
     reference_spp: u32,
     out: &Path,
 ) -> Result<()> {
     let say = |m: &str| eprintln!("{m}");
-    let r =
-        relockit_gen::bench_render::bench_render(scene, sequence, frames, reference_spp, out, &say)
-            .with_context(|| format!("bench render {}", scene.display()))?;
+    let r = relockit_gen::bench_render::bench_render(
+        scene,
+        sequences,
+        cameras,
+        frames,
+        reference_spp,
+        out,
+        &say,
+    )
+    .with_context(|| format!("bench render {}", scene.display()))?;
     println!(
-        "{} views of {} ({}x{}, sequence {}, frames {:?}, every camera), PSNR of the stored 8-bit images against the reference:",
-        r.cameras.len() * r.frames.len(),
+        "{} views of {} ({}x{}; sequences {}; frames {:?}; cameras {}), PSNR of the stored 8-bit images against the reference:",
+        r.sequences.len() * r.cameras.len() * r.frames.len(),
         r.scene,
         r.width,
         r.height,
-        r.sequence,
-        r.frames
+        r.sequences.join(", "),
+        r.frames,
+        r.cameras.join(", ")
     );
     println!("| mode | PSNR mean dB | min | max | images/min |");
     println!("| --- | ---: | ---: | ---: | ---: |");

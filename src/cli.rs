@@ -295,10 +295,13 @@ pub enum BenchCommand {
     Render {
         /// The scene file (e.g. scenes/smoke.toml).
         scene: PathBuf,
-        /// Sequence to take the views from (default: the scene's first).
-        #[arg(long)]
-        sequence: Option<String>,
-        /// Frames (comma-separated); every camera of the rig at each.
+        /// Sequences to take the views from (comma-separated; default: the scene's first).
+        #[arg(long, value_delimiter = ',')]
+        sequence: Vec<String>,
+        /// Cameras (comma-separated; default: every camera of the rig).
+        #[arg(long, value_delimiter = ',')]
+        cameras: Vec<String>,
+        /// Frames (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "0")]
         frames: Vec<usize>,
         #[arg(long, default_value_t = 512)]

@@ -174,11 +174,12 @@ fn run(cli: &Cli) -> Result<()> {
                 BenchCommand::Render {
                     scene,
                     sequence,
+                    cameras,
                     frames,
                     reference_spp,
                     out,
                 },
-        } => bench::bench_render(scene, sequence.as_deref(), frames, *reference_spp, out),
+        } => bench::bench_render(scene, sequence, cameras, frames, *reference_spp, out),
         Command::AlignSequences {
             reference_dir: Some(rdir),
             query_dir: Some(qdir),

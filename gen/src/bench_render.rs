@@ -1,7 +1,8 @@
 //! `relockit bench render SCENE`: what denoising buys. A few views of the scene are rendered at its
 //! spp without and with denoising and at a high spp (the reference), each through the benchmark's
 //! own post-processing to the stored 8-bit image; printed: PSNR against the reference per mode and
-//! images per minute (Mitsuba's time per request: render, depth pass, denoising).
+//! images per minute (Mitsuba's time per request: render, depth pass, denoising). `compare.png`
+//! shows every view plain | denoised | reference.
 
 use std::path::Path;
 
@@ -31,7 +32,7 @@ pub struct ModeFigures {
 #[derive(Clone, Debug, Serialize)]
 pub struct RenderBench {
     pub scene: String,
-    pub sequence: String,
+    pub sequences: Vec<String>,
     pub frames: Vec<usize>,
     pub cameras: Vec<String>,
     pub width: u32,
@@ -57,11 +58,13 @@ pub fn psnr(a: &RgbImage, reference: &RgbImage) -> f64 {
     }
 }
 
-/// Renders frames `frames` of every camera of `sequence` (default: the first) of `scene_path` in the
-/// three modes; the static scene files and the images go to `out` (`<mode>/<camera>_<frame>.png`).
+/// Renders frames `frames` of `cameras` (none: all) of `sequences` (none: the first) of `scene_path`
+/// in the three modes; the static scene files and the images go to `out`
+/// (`mode-<k>/<sequence>_<camera>_<frame>.png`, and `compare.png`).
 pub fn bench_render(
     scene_path: &Path,
-    sequence: Option<&str>,
+    sequences: &[String],
+    cameras: &[String],
     frames: &[usize],
     reference_spp: u32,
     out: &Path,
@@ -78,30 +81,61 @@ pub fn bench_render(
         })
         .collect::<Result<_>>()?;
     let plan = build_plan(&scene, &extra)?;
-    let seq = match sequence {
-        None => 0,
-        Some(name) => plan
-            .sequences
-            .iter()
-            .position(|s| s.info.name == name)
-            .ok_or_else(|| {
-                GenError::Other(format!(
-                    "{}: no sequence '{name}' (it has: {})",
-                    scene_path.display(),
-                    plan.sequences
-                        .iter()
-                        .map(|s| s.info.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ))
-            })?,
+    let known = |what: &str, names: Vec<&str>| {
+        format!(
+            "{}: no {what} (it has: {})",
+            scene_path.display(),
+            names.join(", ")
+        )
     };
-    let s = &plan.sequences[seq];
-    if let Some(f) = frames.iter().find(|&&f| f >= s.info.num_frames) {
-        return Err(GenError::Other(format!(
-            "frame {f} is beyond sequence {} ({} frames)",
-            s.info.name, s.info.num_frames
-        )));
+    let seqs: Vec<usize> = if sequences.is_empty() {
+        vec![0]
+    } else {
+        sequences
+            .iter()
+            .map(|name| {
+                plan.sequences
+                    .iter()
+                    .position(|s| &s.info.name == name)
+                    .ok_or_else(|| {
+                        GenError::Other(known(
+                            &format!("sequence '{name}'"),
+                            plan.sequences
+                                .iter()
+                                .map(|s| s.info.name.as_str())
+                                .collect(),
+                        ))
+                    })
+            })
+            .collect::<Result<_>>()?
+    };
+    let cams: Vec<usize> = if cameras.is_empty() {
+        (0..plan.rig.cameras.len()).collect()
+    } else {
+        cameras
+            .iter()
+            .map(|name| {
+                plan.rig
+                    .cameras
+                    .iter()
+                    .position(|c| &c.name == name)
+                    .ok_or_else(|| {
+                        GenError::Other(known(
+                            &format!("camera '{name}'"),
+                            plan.rig.cameras.iter().map(|c| c.name.as_str()).collect(),
+                        ))
+                    })
+            })
+            .collect::<Result<_>>()?
+    };
+    for &q in &seqs {
+        let s = &plan.sequences[q];
+        if let Some(f) = frames.iter().find(|&&f| f >= s.info.num_frames) {
+            return Err(GenError::Other(format!(
+                "frame {f} is beyond sequence {} ({} frames)",
+                s.info.name, s.info.num_frames
+            )));
+        }
     }
     let layout = Layout::new(out);
     std::fs::create_dir_all(out).map_err(|e| relockit_core::Error::io(out, e))?;
@@ -114,18 +148,6 @@ pub fn bench_render(
     let abs = |p: std::path::PathBuf| {
         std::path::absolute(&p).map_err(|e| relockit_core::Error::io(&p, e))
     };
-    let dict = scene_dict(
-        &plan.town,
-        &abs(layout.meshes_dir())?,
-        &abs(layout.textures_dir())?,
-        &s.info.weather,
-        &s.weather,
-        r,
-    );
-    worker.load(
-        &dict,
-        &format!("loading the scene for weather {}", s.info.weather),
-    )?;
     let modes = [
         (format!("{} spp", r.spp), r.spp, false),
         (format!("{} spp, denoised", r.spp), r.spp, true),
@@ -135,10 +157,12 @@ pub fn bench_render(
             false,
         ),
     ];
-    let views: Vec<(usize, usize)> = frames
-        .iter()
-        .flat_map(|&f| (0..plan.rig.cameras.len()).map(move |c| (f, c)))
-        .collect();
+    let mut views: Vec<(usize, usize, usize)> = Vec::new();
+    for &q in &seqs {
+        for &f in frames {
+            views.extend(cams.iter().map(|&c| (q, f, c)));
+        }
+    }
     let mut images: Vec<Vec<RgbImage>> = Vec::new();
     let mut rates = Vec::new();
     for (k, (name, spp, denoise)) in modes.iter().enumerate() {
@@ -147,7 +171,24 @@ pub fn bench_render(
         std::fs::create_dir_all(&dir).map_err(|e| relockit_core::Error::io(&dir, e))?;
         let mut seconds = 0.0;
         let mut imgs = Vec::new();
-        for &(frame, cam) in &views {
+        let mut loaded = None;
+        for &(seq, frame, cam) in &views {
+            let s = &plan.sequences[seq];
+            if loaded != Some(seq) {
+                let dict = scene_dict(
+                    &plan.town,
+                    &abs(layout.meshes_dir())?,
+                    &abs(layout.textures_dir())?,
+                    &s.info.weather,
+                    &s.weather,
+                    r,
+                );
+                worker.load(
+                    &dict,
+                    &format!("loading the scene for weather {}", s.info.weather),
+                )?;
+                loaded = Some(seq);
+            }
             let c = &plan.rig.cameras[cam];
             // The reference gets its own noise; the two scene-spp modes share theirs.
             let salt = if k == 2 { "reference" } else { "mitsuba" };
@@ -177,7 +218,7 @@ pub fn bench_render(
                 image_seed(&scene, &plan, seq, cam, frame, "post"),
             );
             relockit_core::image_io::write_rgb_png(
-                &dir.join(format!("{}_{frame:06}.png", c.name)),
+                &dir.join(format!("{}_{}_{frame:06}.png", s.info.name, c.name)),
                 &img,
             )?;
             imgs.push(img);
@@ -188,6 +229,22 @@ pub fn bench_render(
         images.push(imgs);
     }
     let reference = &images[2];
+    // compare.png: a row per view, plain | denoised | reference.
+    if let Some(first) = reference.first() {
+        let (w, h) = first.dimensions();
+        let mut sheet = RgbImage::new(3 * w, h * views.len() as u32);
+        for (v, _) in views.iter().enumerate() {
+            for (k, imgs) in images.iter().enumerate() {
+                image::imageops::replace(
+                    &mut sheet,
+                    &imgs[v],
+                    i64::from(k as u32 * w),
+                    i64::from(v as u32 * h),
+                );
+            }
+        }
+        relockit_core::image_io::write_rgb_png(&out.join("compare.png"), &sheet)?;
+    }
     let figures = modes
         .iter()
         .enumerate()
@@ -209,9 +266,15 @@ pub fn bench_render(
         .collect();
     let report = RenderBench {
         scene: scene.config.name.clone(),
-        sequence: s.info.name.clone(),
+        sequences: seqs
+            .iter()
+            .map(|&q| plan.sequences[q].info.name.clone())
+            .collect(),
         frames: frames.to_vec(),
-        cameras: plan.rig.cameras.iter().map(|c| c.name.clone()).collect(),
+        cameras: cams
+            .iter()
+            .map(|&c| plan.rig.cameras[c].name.clone())
+            .collect(),
         width: r.width,
         height: r.height,
         modes: figures,
