@@ -187,3 +187,55 @@ fn every_weather_preset_renders() {
         assert!(s > 0.5 && m > 1.0, "{w}: flat image (mean {m}, std {s})");
     }
 }
+
+/// Denoising brings the scene-spp images closer to a high-spp reference of the same views, and the
+/// bench names a missing camera.
+#[test]
+fn denoising_moves_images_toward_the_reference() {
+    let body = common::tiny_scene("weathers = [\"clear_noon\"]", 48, 32, 4, 0.5);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scene = common::write_scene(dir.path(), &body);
+    let out = dir.path().join("bench");
+    let run = common::relockit()
+        .args(["bench", "render"])
+        .arg(&scene)
+        .args(["--reference-spp", "256", "--out"])
+        .arg(&out)
+        .output()
+        .expect("run relockit");
+    common::assert_ok(&run);
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("render-bench.json")).expect("render-bench.json"),
+    )
+    .expect("json");
+    let mean = |k: usize| {
+        let v: Vec<f64> = report["modes"][k]["psnr_db"]
+            .as_array()
+            .expect("psnr list")
+            .iter()
+            .map(|x| x.as_f64().expect("number"))
+            .collect();
+        assert_eq!(v.len(), 2, "both cameras of the rig at frame 0");
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let (plain, denoised) = (mean(0), mean(1));
+    assert!(
+        denoised > plain + 3.0,
+        "denoised {denoised:.2} dB is not clearly above plain {plain:.2} dB"
+    );
+    assert_eq!(report["modes"][1]["denoise"], true);
+    assert!(out.join("compare.png").is_file());
+    let bad = common::relockit()
+        .args(["bench", "render"])
+        .arg(&scene)
+        .args(["--cameras", "rear", "--out"])
+        .arg(&out)
+        .output()
+        .expect("run relockit");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("no camera 'rear'") && err.contains("front"),
+        "{err}"
+    );
+}
