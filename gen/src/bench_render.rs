@@ -10,7 +10,7 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::config::load_scene;
-use crate::pipeline::{build_manifest, image_seed, read_f32, write_static};
+use crate::pipeline::{build_manifest, extra_textures, image_seed, read_f32, write_static};
 use crate::plan::build_plan;
 use crate::render::pyenv;
 use crate::render::scene::{mitsuba_to_world, scene_dict};
@@ -71,16 +71,7 @@ pub fn bench_render(
     say: &dyn Fn(&str),
 ) -> Result<RenderBench> {
     let scene = load_scene(scene_path)?;
-    let extra: Vec<RgbImage> = scene
-        .extra_textures
-        .iter()
-        .map(|p| {
-            image::open(p)
-                .map(|i| i.to_rgb8())
-                .map_err(|e| GenError::Other(format!("{}: {e}", p.display())))
-        })
-        .collect::<Result<_>>()?;
-    let plan = build_plan(&scene, &extra)?;
+    let plan = build_plan(&scene, &extra_textures(&scene)?)?;
     let known = |what: &str, names: Vec<&str>| {
         format!(
             "{}: no {what} (it has: {})",

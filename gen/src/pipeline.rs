@@ -107,16 +107,7 @@ pub fn generate(
 ) -> Result<Summary> {
     let t_start = Instant::now();
     let scene = load_scene(scene_path)?;
-    let extra: Vec<image::RgbImage> = scene
-        .extra_textures
-        .iter()
-        .map(|p| {
-            image::open(p)
-                .map(|i| i.to_rgb8())
-                .map_err(|e| GenError::Other(format!("{}: {e}", p.display())))
-        })
-        .collect::<Result<_>>()?;
-    let plan = build_plan(&scene, &extra)?;
+    let plan = build_plan(&scene, &extra_textures(&scene)?)?;
     let layout = Layout::new(out);
     crate::out_folder::check_out_folder(&layout, scene_path)?;
     std::fs::create_dir_all(out).map_err(|e| relockit_core::Error::io(out, e))?;
@@ -298,6 +289,19 @@ fn worker_peak_rss(worker: &mut Worker) -> f64 {
         .ok()
         .and_then(|v| v.get("max_rss_kib").and_then(serde_json::Value::as_f64))
         .map_or(0.0, |k| k / 1024.0)
+}
+
+/// The scene's extra facade textures (`town.extra_facade_textures`), decoded.
+pub(crate) fn extra_textures(scene: &LoadedScene) -> Result<Vec<image::RgbImage>> {
+    scene
+        .extra_textures
+        .iter()
+        .map(|p| {
+            image::open(p)
+                .map(|i| i.to_rgb8())
+                .map_err(|e| GenError::Other(format!("{}: {e}", p.display())))
+        })
+        .collect()
 }
 
 /// The manifest of the whole dataset (the same for every shard).
