@@ -79,7 +79,7 @@ fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     }
     let [b, c, h, w] = x.dims();
     let [o, _, kh, kw] = conv.weight.dims();
-    if kh == 3 && b * 3 * c * (h + 2) * w * 4 > UNFOLD_LIMIT_BYTES {
+    if !plain(conv) || (kh == 3 && b * 3 * c * (h + 2) * w * 4 > UNFOLD_LIMIT_BYTES) {
         return conv.forward(x);
     }
     let weight = conv.weight.val();
@@ -111,6 +111,16 @@ fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         y = y + bias.val().reshape([1, o, 1]);
     }
     y.reshape([b, o, h, w])
+}
+
+/// Whether [`conv`]'s matrix products apply: the network's own layers (stride 1, no dilation, no
+/// groups, "same" padding for 3x3); anything else uses the backend's convolution.
+fn plain(conv: &Conv2d) -> bool {
+    conv.stride == [1, 1]
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+        && (conv.kernel_size == [1, 1]
+            || (conv.kernel_size == [3, 3] && matches!(conv.padding, PaddingConfig2d::Same)))
 }
 
 /// The feature network.
@@ -211,6 +221,7 @@ mod tests {
         // The CPU path (one matrix product over the unfolded input) is the backend's convolution.
         let x = Tensor::<4>::random([2, 4, 8, 12], burn::tensor::Distribution::Default, &device);
         for layer in [&net.encoder[1].first, &net.heads[0]] {
+            assert!(plain(layer), "the matrix-product path is the one compared");
             let (ours, burns) = (conv(layer, x.clone()), layer.forward(x.clone()));
             assert_eq!(ours.dims(), burns.dims());
             let diff: f32 = (ours - burns).abs().max().into_scalar();
@@ -233,6 +244,7 @@ mod tests {
             "the CPU path is the one tested"
         );
         let layer = ConvBlock::new(3, 4, &device).first;
+        assert!(plain(&layer), "the matrix-product path is the one compared");
         let x = Tensor::<4>::random([2, 3, 6, 10], burn::tensor::Distribution::Default, &device)
             .require_grad();
         let grads = |y: Tensor<4>| {
