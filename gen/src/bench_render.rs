@@ -1,7 +1,9 @@
 //! `relockit bench render SCENE`: what denoising buys. A few views of the scene are rendered at its
 //! spp without and with denoising and at a high spp (the reference), each through the benchmark's
 //! own post-processing to the stored 8-bit image; printed: PSNR against the reference per mode and
-//! images per minute (Mitsuba's time per request: render, depth pass, denoising). `compare.png`
+//! images per minute (Mitsuba's time per request: render, depth pass, denoising; for the two
+//! scene-spp modes the first render after each scene load, which compiles the kernels, is not
+//! timed). `compare.png`
 //! shows every view plain | denoised | reference.
 
 use std::path::Path;
@@ -163,6 +165,7 @@ pub fn bench_render(
         let mut seconds = 0.0;
         let mut imgs = Vec::new();
         let mut loaded = None;
+        let mut warm_up = false;
         for &(seq, frame, cam) in &views {
             let s = &plan.sequences[seq];
             if loaded != Some(seq) {
@@ -179,6 +182,7 @@ pub fn bench_render(
                     &format!("loading the scene for weather {}", s.info.weather),
                 )?;
                 loaded = Some(seq);
+                warm_up = k < 2;
             }
             let c = &plan.rig.cameras[cam];
             // The reference gets its own noise; the two scene-spp modes share theirs.
@@ -196,6 +200,12 @@ pub fn bench_render(
                 "rendering {} {} frame {frame} at {name}",
                 s.info.name, c.name
             );
+            if warm_up {
+                // The first render after a scene load compiles Mitsuba's kernels: not timed.
+                worker.send_render(&req, &what)?;
+                worker.recv_render(&what)?;
+                warm_up = false;
+            }
             worker.send_render(&req, &what)?;
             seconds += worker.recv_render(&what)?;
             let n = (c.intrinsics.width * c.intrinsics.height) as usize;
