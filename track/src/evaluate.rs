@@ -353,14 +353,14 @@ pub fn evaluate(
             }
             _ => FeatureCache::new(&[]),
         };
-        for (c, chunk) in todo.chunks(32).enumerate() {
+        for (c, chunk) in todo.chunks(CHUNK).enumerate() {
             // Features come from one network call at a time (each image's once, `FeatureCache`);
             // tracking runs pairs in parallel.
             let prepared: Vec<(usize, Result<Prepared>)> = chunk
                 .iter()
                 .enumerate()
                 .map(|(k, &i)| {
-                    let position = c * 32 + k;
+                    let position = c * CHUNK + k;
                     (
                         i,
                         prepare(ds, &pairs[i], &m.kind, cfg, &mut cache, position),
@@ -453,6 +453,10 @@ pub fn summarize(split: &str, pairs: &[Pair], all: &BTreeMap<String, Vec<PairRes
         start_distance: outputs::DistanceSpread::of(&distances),
     }
 }
+
+/// Pairs prepared (network calls, one at a time) before they are tracked in parallel; results are
+/// written after each chunk.
+const CHUNK: usize = 32;
 
 /// One image of the benchmark: sequence, camera, frame.
 type ImageKey = (String, String, usize);

@@ -91,19 +91,17 @@ fn conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
                 .map(|dx| p.clone().slice([0..b, 0..c, 0..h + 2, dx..dx + w]))
                 .collect();
             let cols = Tensor::cat(taps, 1).reshape([b, 3 * c, (h + 2) * w]);
-            (0..3)
-                .map(|dy| {
-                    let rows = cols.clone().slice([0..b, 0..3 * c, dy * w..(dy + h) * w]);
-                    let w_dy = weight
-                        .clone()
-                        .slice([0..o, 0..c, dy..dy + 1, 0..3])
-                        .reshape([o, c, 3])
-                        .swap_dims(1, 2)
-                        .reshape([1, o, 3 * c]);
-                    w_dy.matmul(rows)
-                })
-                .reduce(|a, b| a + b)
-                .unwrap_or_else(|| Tensor::zeros([b, o, h * w], &cols.device()))
+            let tap = |dy: usize| {
+                let rows = cols.clone().slice([0..b, 0..3 * c, dy * w..(dy + h) * w]);
+                let w_dy = weight
+                    .clone()
+                    .slice([0..o, 0..c, dy..dy + 1, 0..3])
+                    .reshape([o, c, 3])
+                    .swap_dims(1, 2)
+                    .reshape([1, o, 3 * c]);
+                w_dy.matmul(rows)
+            };
+            tap(0) + tap(1) + tap(2)
         }
         _ => return conv.forward(x),
     };
