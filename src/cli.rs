@@ -132,13 +132,18 @@ pub enum Command {
         no_progress: bool,
     },
     /// Open every Rerun recording under a relockit folder (benchmark, alignment, training run,
-    /// evaluation) in one viewer; without a `rerun` on the PATH, print the command instead.
+    /// evaluation) in one viewer, each with its own layout (pick one under "Sources"); without a
+    /// `rerun` on the PATH, print the command instead.
     View {
         #[arg(default_value = "benchmark")]
         folder: PathBuf,
         /// Only print the viewer command.
         #[arg(long)]
         print: bool,
+        /// Instead of opening a window, write a screenshot of each recording in its layout to this
+        /// folder (`<path under FOLDER with / as __>.png`); starts an Xvfb when there is no DISPLAY.
+        #[arg(long, value_name = "DIR", conflicts_with = "print")]
+        screenshot: Option<PathBuf>,
     },
     /// Write the feature pyramid of an image (level_L.npy, shape (H, W, D)) and a PCA picture.
     Features {

@@ -86,7 +86,14 @@ fn run(cli: &Cli) -> Result<()> {
             device,
         )
         .map(|_| ()),
-        Command::View { folder, print } => view::view(folder, *print),
+        Command::View {
+            folder,
+            print,
+            screenshot,
+        } => match screenshot {
+            Some(dir) => view::screenshots(folder, dir),
+            None => view::view(folder, *print),
+        },
         Command::Import {
             what:
                 ImportCommand::Robotcar {

@@ -159,7 +159,11 @@ pub fn align_sequences(
         pairs.iter().map(|p| (p.query_frame, p.ref_frame)).collect();
     let mut results: Vec<FrameResult> = Vec::new();
     let mut last_good: Option<(usize, usize, Pose)> = None;
-    let mut recorder = AlignRecorder::new(out, reference, query)?;
+    let contents = crate::recording::Contents {
+        truth: ds.poses(reference).is_ok() && ds.poses(query).is_ok(),
+        images: true,
+    };
+    let mut recorder = AlignRecorder::new(out, reference, query, contents)?;
     for (k, &(qf, rf)) in frames.iter().enumerate() {
         let rc = rs.accumulate(rf, cfg.window_m, cfg.accumulate_voxel_m);
         let qc = qs.accumulate(qf, cfg.window_m, cfg.accumulate_voxel_m);
@@ -279,7 +283,11 @@ pub fn align_generic(
 ) -> Result<AlignSummary> {
     let rs = crate::accumulate::load_generic(reference_dir)?;
     let qs = crate::accumulate::load_generic(query_dir)?;
-    let mut recorder = AlignRecorder::new(out, &rs.sequence, &qs.sequence)?;
+    let contents = crate::recording::Contents {
+        truth: false,
+        images: false,
+    };
+    let mut recorder = AlignRecorder::new(out, &rs.sequence, &qs.sequence, contents)?;
     // Query frames every step_m of travel.
     let mut qframes = vec![0];
     for (i, d) in qs.frame_distance.iter().enumerate() {

@@ -12,10 +12,11 @@
 use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
-use re_sdk_types::archetypes::{EncodedImage, Points2D, Points3D, Scalars};
+use re_sdk_types::archetypes::{EncodedImage, Points2D, Points3D, Scalars, SeriesLines};
 use re_sdk_types::datatypes::Rgba32;
 use relockit_core::dataset::Dataset;
 use relockit_core::pose::Pose;
+use relockit_core::viewer::{Expect, Kind, Node};
 use relockit_core::viz;
 
 use crate::grid::voxel_downsample;
@@ -23,6 +24,95 @@ use crate::register::FrameResult;
 use crate::{AlignError, Result};
 
 const MAX_IMAGE_PAIRS: usize = 3;
+
+/// Colours of the reference cloud, the query cloud at the initial guess and at the solution.
+pub const REFERENCE_RGB: [u8; 3] = [120, 120, 220];
+pub const BEFORE_RGB: [u8; 3] = [230, 140, 40];
+pub const AFTER_RGB: [u8; 3] = [60, 200, 90];
+/// Colours of the per-pair series.
+pub const ERROR_RGB: [u8; 3] = [235, 70, 70];
+pub const FITNESS_RGB: [u8; 3] = [80, 170, 240];
+
+/// What an alignment recording holds besides the clouds and the fitness.
+#[derive(Clone, Copy, Debug)]
+pub struct Contents {
+    /// The true poses are known: translation errors and trajectories.
+    pub truth: bool,
+    /// Reference/query image pairs with their correspondences.
+    pub images: bool,
+}
+
+/// The viewer layout of an alignment recording: the reference cloud and the query cloud before and
+/// after alignment in one 3D view (reference vehicle frame; a second tab shows both routes in the
+/// world frame when the truth is known) beside a reference/query image pair with its
+/// correspondences, the per-pair translation error and the fitness. The timeline is `frame`
+/// (query frame).
+pub fn viewer_layout(reference: &str, query: &str, contents: Contents) -> Node {
+    let base = format!("align/{reference}__{query}");
+    let clouds = Node::view(
+        "reference (blue), query before (orange) and after (green) alignment",
+        Kind::Spatial3D,
+        &base,
+        &[
+            "+ $origin/reference".to_owned(),
+            "+ $origin/query_before".to_owned(),
+            "+ $origin/query_after".to_owned(),
+        ],
+        Expect::Colour(REFERENCE_RGB, 0.002),
+    );
+    let mut left = vec![clouds];
+    if contents.truth {
+        left.push(Node::view(
+            "routes (world frame, truth)",
+            Kind::Spatial3D,
+            "world",
+            &[
+                format!("+ {}", viz::trajectory_entity(reference)),
+                format!("+ {}", viz::trajectory_entity(query)),
+            ],
+            Expect::Colour(REFERENCE_RGB, 0.0005),
+        ));
+    }
+    let mut right = Vec::new();
+    if contents.images {
+        let image = |role: &str| {
+            Node::view(
+                &format!("{role} image and correspondences"),
+                Kind::Spatial2D,
+                &format!("{base}/correspondences/{role}"),
+                &["+ $origin/**".to_owned()],
+                Expect::Picture,
+            )
+        };
+        right.push((
+            1.2,
+            Node::row(vec![(1.0, image("reference")), (1.0, image("query"))]),
+        ));
+    }
+    if contents.truth {
+        right.push((
+            1.0,
+            Node::view(
+                "translation error per pair (m)",
+                Kind::TimeSeries,
+                &format!("{base}/translation_error_m"),
+                &["+ $origin".to_owned()],
+                Expect::Colour(ERROR_RGB, 0.0005),
+            ),
+        ));
+    }
+    right.push((
+        1.0,
+        Node::view(
+            "fitness per pair",
+            Kind::TimeSeries,
+            &format!("{base}/fitness"),
+            &["+ $origin".to_owned()],
+            Expect::Colour(FITNESS_RGB, 0.0005),
+        ),
+    ));
+    Node::row(vec![(1.3, Node::tabs(left)), (1.0, Node::column(right))])
+}
 
 pub struct AlignRecorder {
     rec: viz::PartialRecording,
@@ -42,14 +132,42 @@ fn to_f32(points: &[Vector3<f64>]) -> Vec<[f32; 3]> {
 }
 
 impl AlignRecorder {
-    pub fn new(out: &Path, reference: &str, query: &str) -> Result<AlignRecorder> {
+    pub fn new(
+        out: &Path,
+        reference: &str,
+        query: &str,
+        contents: Contents,
+    ) -> Result<AlignRecorder> {
+        // One application id per sequence pair: the viewer keeps one layout per id, and each
+        // pair's layout names its own entities.
+        let look = viz::Look::new(
+            &format!("align-{reference}__{query}"),
+            &viewer_layout(reference, query, contents),
+            viz::FRAME_TIMELINE,
+        );
         let part = viz::PartialRecording::create(
             &out.join("recording.rrd"),
             &format!("align-{reference}-{query}"),
+            look,
         )?;
+        let base = format!("align/{reference}__{query}");
+        for (name, rgb, label) in [
+            ("translation_error_m", ERROR_RGB, "translation error (m)"),
+            ("fitness", FITNESS_RGB, "fitness"),
+        ] {
+            part.rec
+                .log_static(
+                    format!("{base}/{name}"),
+                    &SeriesLines::new()
+                        .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
+                        .with_names([label])
+                        .with_widths([2.0f32]),
+                )
+                .map_err(err)?;
+        }
         Ok(AlignRecorder {
             rec: part,
-            base: format!("align/{reference}__{query}"),
+            base,
             images_logged: 0,
         })
     }
@@ -82,10 +200,19 @@ impl AlignRecorder {
                 )
                 .map_err(err)
         };
-        log("reference", show(reference, None), [120, 120, 220])?;
-        log("query_before", show(query, guess), [230, 140, 40])?;
+        log("reference", show(reference, None), REFERENCE_RGB)?;
+        log("query_before", show(query, guess), BEFORE_RGB)?;
         if solution.is_some() {
-            log("query_after", show(query, solution), [60, 200, 90])?;
+            log("query_after", show(query, solution), AFTER_RGB)?;
+        } else {
+            // No solution for this pair: the previous pair's aligned cloud must not linger.
+            self.rec
+                .rec
+                .log(
+                    format!("{}/query_after", self.base),
+                    &re_sdk_types::archetypes::Clear::flat(),
+                )
+                .map_err(err)?;
         }
         Ok(())
     }
@@ -126,13 +253,13 @@ impl AlignRecorder {
             &self.rec.rec,
             &viz::trajectory_entity(reference),
             ref_poses,
-            [120, 120, 220],
+            REFERENCE_RGB,
         )?;
         viz::log_trajectory_static(
             &self.rec.rec,
             &viz::trajectory_entity(query),
             query_poses,
-            [230, 140, 40],
+            BEFORE_RGB,
         )?;
         Ok(())
     }

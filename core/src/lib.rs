@@ -33,6 +33,7 @@ pub mod progress;
 pub mod rig;
 pub mod solver;
 pub mod stats;
+pub mod viewer;
 pub mod viz;
 
 pub use camera::PinholeCamera;

@@ -27,7 +27,8 @@ use crate::ply::TriMesh;
 use crate::pose::Pose;
 use crate::{Error, PinholeCamera, Result};
 
-/// The application id of every relockit recording.
+/// The application id of relockit recordings; each stage adds its own suffix
+/// (`relockit-benchmark`, ...), because the Rerun viewer keeps one layout per application id.
 pub const APP_ID: &str = "relockit";
 /// Timeline of frame indices.
 pub const FRAME_TIMELINE: &str = "frame";
@@ -54,14 +55,36 @@ fn rr_err(e: impl std::fmt::Display) -> Error {
     Error::Other(format!("rerun: {e}"))
 }
 
+/// How a recording opens in the viewer: its application id (the viewer keeps one layout per
+/// application id, so recordings with different layouts need different ids) and its layout.
+pub struct Look {
+    pub app_id: String,
+    pub blueprint: re_sdk::blueprint::Blueprint,
+}
+
+impl Look {
+    /// Application id `relockit-<stage>`, the layout of `layout` on `timeline`.
+    pub fn new(stage: &str, layout: &crate::viewer::Node, timeline: &str) -> Look {
+        Look {
+            app_id: format!("{APP_ID}-{stage}"),
+            blueprint: layout.blueprint(timeline),
+        }
+    }
+}
+
 /// A recording that writes to `path` (no viewer needed); `recording_id` makes it reproducible.
+/// The blueprint of `look` is stored first in the file, so the viewer opens with that layout.
 ///
 /// The `log_time`/`log_tick` timelines are disabled so that only relockit's timelines appear.
-pub fn create_recording(path: &Path, recording_id: &str) -> Result<RecordingStream> {
+pub fn create_recording(path: &Path, recording_id: &str, look: Look) -> Result<RecordingStream> {
     crate::atomic::create_parent(path)?;
-    let rec = RecordingStreamBuilder::new(APP_ID)
+    let Look { app_id, blueprint } = look;
+    let app = re_sdk::ApplicationId::try_new(app_id.as_str())
+        .map_err(|e| Error::Other(format!("application id {app_id:?}: {e}")))?;
+    let rec = RecordingStreamBuilder::new(app)
         .recording_id(recording_id)
         .send_properties(false)
+        .with_blueprint(blueprint)
         .save(path)
         .map_err(|e| {
             Error::Other(format!(
@@ -187,7 +210,11 @@ pub fn log_encoded_image(rec: &RecordingStream, entity: &str, png: Vec<u8>) -> R
         .map_err(rr_err)
 }
 
-/// Logs 16-bit depth values with their scale (`value = metres * scale`).
+/// The depth range the colormap of depth images spans: a street seen from a car.
+pub const STREET_DEPTH_RANGE_M: [f64; 2] = [0.5, 40.0];
+
+/// Logs 16-bit depth values with their scale (`value = metres * scale`), coloured with Turbo over
+/// [`STREET_DEPTH_RANGE_M`] (invalid pixels, 0, stay transparent).
 pub fn log_depth(
     rec: &RecordingStream,
     entity: &str,
@@ -197,7 +224,14 @@ pub fn log_depth(
     scale: f64,
 ) -> Result<()> {
     let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    let img = DepthImage::from_gray16(bytes, [width, height]).with_meter(scale as f32);
+    let [near, far] = STREET_DEPTH_RANGE_M;
+    let img = DepthImage::from_gray16(bytes, [width, height])
+        .with_meter(scale as f32)
+        .with_colormap(re_sdk_types::components::Colormap::Turbo)
+        .with_depth_range(re_sdk_types::components::ValueRange::new(
+            near * scale,
+            far * scale,
+        ));
     rec.log(entity, &img).map_err(rr_err)
 }
 
@@ -260,11 +294,11 @@ pub struct PartialRecording {
 }
 
 impl PartialRecording {
-    pub fn create(path: &Path, recording_id: &str) -> Result<PartialRecording> {
+    pub fn create(path: &Path, recording_id: &str, look: Look) -> Result<PartialRecording> {
         let mut name = path.as_os_str().to_owned();
         name.push(".partial");
         let partial = PathBuf::from(name);
-        let rec = create_recording(&partial, recording_id)?;
+        let rec = create_recording(&partial, recording_id, look)?;
         Ok(PartialRecording {
             rec,
             partial,

@@ -5,7 +5,8 @@
 use std::path::Path;
 
 use image::ImageFormat;
-use relockit_core::dataset::Layout;
+use relockit_core::dataset::{Layout, SequenceInfo};
+use relockit_core::viewer::{Expect, Kind, Node, include};
 use relockit_core::viz;
 
 use crate::plan::Plan;
@@ -14,6 +15,83 @@ use crate::{GenError, Result};
 fn colour_of(group: &crate::town::MeshGroup, plan: &Plan) -> [u8; 3] {
     crate::town::material_albedo(&group.material, &plan.town)
         .map(|v| (crate::postprocess::linear_to_srgb(v).clamp(0.0, 1.0) * 255.0) as u8)
+}
+
+/// The viewer layout of a benchmark recording: the town in 3D (meshes, every trajectory, and the
+/// rig, its camera frusta and lidar scans of `featured` at the selected frame) beside the cameras
+/// of `featured` in tabs: their RGB images, their depth (Turbo colormap), and the first camera in
+/// every weather of `featured`'s route. The timeline is `frame`.
+pub fn viewer_layout(sequences: &[SequenceInfo], featured: &str, cameras: &[String]) -> Node {
+    let mut town = vec!["+ world/scene/**".to_owned()];
+    town.extend(include(
+        &sequences
+            .iter()
+            .map(|s| viz::trajectory_entity(&s.name))
+            .collect::<Vec<_>>(),
+        false,
+    ));
+    town.push(format!("+ world/{featured}/**"));
+    // Depth under a pinhole would be drawn as a point cloud: the images show it.
+    town.extend(
+        cameras
+            .iter()
+            .map(|c| format!("- {}/depth", viz::camera_entity(featured, c))),
+    );
+    let columns = if cameras.len() > 4 { 3 } else { 2 };
+    let images = |what: &str| -> Vec<Node> {
+        cameras
+            .iter()
+            .map(|c| {
+                Node::view(
+                    &format!("{c} {what}"),
+                    Kind::Spatial2D,
+                    &viz::camera_entity(featured, c),
+                    &[format!("+ $origin/{what}")],
+                    Expect::Picture,
+                )
+            })
+            .collect()
+    };
+    let route = sequences
+        .iter()
+        .find(|s| s.name == featured)
+        .map(|s| s.route.clone());
+    let weathers: Vec<Node> = match (route, cameras.first()) {
+        (Some(route), Some(cam)) => sequences
+            .iter()
+            .filter(|s| s.route == route)
+            .map(|s| {
+                Node::view(
+                    &s.weather,
+                    Kind::Spatial2D,
+                    &viz::camera_entity(&s.name, cam),
+                    &["+ $origin/rgb".to_owned()],
+                    Expect::Picture,
+                )
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
+    let mut tabs = vec![
+        Node::grid(columns, images("rgb")).named(&format!("{featured}: RGB")),
+        Node::grid(columns, images("depth")).named(&format!("{featured}: depth")),
+    ];
+    if weathers.len() > 1 {
+        let n = weathers.len() as u32;
+        tabs.push(
+            Node::grid(n.min(3), weathers).named(&format!(
+                "{}, every weather",
+                cameras.first().map(String::as_str).unwrap_or("")
+            )),
+        );
+    }
+    Node::row(vec![
+        (
+            1.1,
+            Node::view("town", Kind::Spatial3D, "world", &town, Expect::Picture),
+        ),
+        (1.0, Node::tabs(tabs)),
+    ])
 }
 
 /// What to record and where.
@@ -92,8 +170,20 @@ pub fn write_recording(job: &RecordingJob) -> Result<()> {
         path,
         scene: _,
     } = *job;
+    // The featured sequence: the first one this recording (shard) has frames of.
+    let infos: Vec<SequenceInfo> = plan.sequences.iter().map(|s| s.info.clone()).collect();
+    let featured = frames
+        .first()
+        .map(|&(si, _)| infos[si].name.clone())
+        .unwrap_or_default();
+    let cameras: Vec<String> = plan.rig.cameras.iter().map(|c| c.name.clone()).collect();
+    let look = viz::Look::new(
+        "benchmark",
+        &viewer_layout(&infos, &featured, &cameras),
+        viz::FRAME_TIMELINE,
+    );
     // Written beside the target and renamed when complete: a killed run leaves no broken recording.
-    let part = viz::PartialRecording::create(path, recording_id)?;
+    let part = viz::PartialRecording::create(path, recording_id, look)?;
     let rec = &part.rec;
     for (name, group) in &plan.town.groups {
         viz::log_mesh_static(

@@ -266,7 +266,14 @@ pub fn evaluate(
         ])
     );
     let mut all: BTreeMap<String, Vec<PairResult>> = BTreeMap::new();
-    let mut rec = crate::recording::EvalRecorder::new(out)?;
+    let recorded: Vec<crate::recording::RecordedMethod> = methods
+        .iter()
+        .map(|m| crate::recording::RecordedMethod {
+            name: m.name.clone(),
+            direct: matches!(m.kind, MethodKind::Gray | MethodKind::Features(_)),
+        })
+        .collect();
+    let mut rec = crate::recording::EvalRecorder::new(out, &recorded)?;
     for m in methods {
         let mcfg = m.config(cfg);
         let cfg = &mcfg;
@@ -376,6 +383,7 @@ pub fn evaluate(
                 {
                     rec.log_pair(ds, &m.name, &pairs[r.index], r.index, reference, t, truth)?;
                 }
+                rec.log_error(&m.name, r.index, r.translation_error_m)?;
                 tracking_s += r.ms / 1e3;
                 done.insert(r.index, r);
                 progress.inc();
@@ -407,11 +415,12 @@ pub fn evaluate(
         write_results(out, &m.name, &done)?;
         all.insert(m.name.clone(), done.into_values().collect());
     }
-    rec.finish()?;
     let summary = summarize(split, &pairs, &all);
     outputs::write_summary(out, &summary)?;
     relockit_core::atomic::write_bytes(&out.join("summary.md"), markdown(&summary).as_bytes())?;
     crate::plot::cumulative(&all, &out.join("cumulative"))?;
+    rec.log_curves(&out.join("cumulative.png"))?;
+    rec.finish()?;
     Ok(summary)
 }
 

@@ -45,6 +45,12 @@ fn font() -> Result<()> {
     .map_err(TrackError::Plot)
 }
 
+/// The colour of the `k`-th method (in name order) in the plots and the recording's series.
+pub fn method_colour(k: usize) -> [u8; 3] {
+    let c = COLORS[k % COLORS.len()];
+    [c.0, c.1, c.2]
+}
+
 const COLORS: [RGBColor; 6] = [
     RGBColor(90, 90, 90),
     RGBColor(214, 39, 40),

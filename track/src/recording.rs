@@ -1,20 +1,23 @@
 //! The evaluation's Rerun recording (timeline `pair` = pair index):
 //!
 //! ```text
-//! eval/<method>/query            EncodedImage: the query image of the pair
+//! eval/<method>/query            EncodedImage: the query image of the pair (direct methods)
 //! eval/<method>/query/before     Points2D: reference points reprojected with the start (identity), red
 //! eval/<method>/query/after      Points2D: ... with the tracked pose, green
 //! eval/<method>/query/truth      Points2D: ... with the true pose, blue (small)
-//! eval/<method>/translation_error_m   Scalars
+//! eval/<method>/translation_error_m   Scalars, every method (pairs with a finite error)
+//! eval/cumulative                EncodedImage (static): the cumulative error curves
 //! ```
 
 use std::path::Path;
 
-use re_sdk_types::archetypes::{EncodedImage, Points2D, Scalars};
+use re_sdk_types::archetypes::{EncodedImage, Points2D, Scalars, SeriesLines};
+use re_sdk_types::datatypes::Rgba32;
 use relockit_core::dataset::Dataset;
 use relockit_core::pairs::Pair;
-use relockit_core::pose::{Pose, translation_error};
-use relockit_core::viz::PartialRecording;
+use relockit_core::pose::Pose;
+use relockit_core::viewer::{Expect, Kind, Node};
+use relockit_core::viz::{Look, PartialRecording};
 
 use crate::direct::{Reference, TrackResult};
 use crate::{Result, TrackError};
@@ -27,10 +30,113 @@ fn err(e: impl std::fmt::Display) -> TrackError {
     TrackError::Recording(e.to_string())
 }
 
+/// The timeline of pair indices.
+pub const PAIR_TIMELINE: &str = "pair";
+
+/// A method of the evaluation as the recording knows it.
+#[derive(Clone, Debug)]
+pub struct RecordedMethod {
+    pub name: String,
+    /// Direct tracking (gray, features): its query images and reprojected points are recorded.
+    pub direct: bool,
+}
+
+/// The colour of each method's series: the plots' colour of its place in name order.
+fn series_colour(methods: &[RecordedMethod], name: &str) -> [u8; 3] {
+    let mut names: Vec<&str> = methods.iter().map(|m| m.name.as_str()).collect();
+    names.sort_unstable();
+    let k = names.iter().position(|n| *n == name).unwrap_or(0);
+    crate::plot::method_colour(k)
+}
+
+/// The viewer layout of an evaluation recording: the query image of the selected pair with the
+/// reference points reprojected at the start (red), the tracked pose (green) and the truth
+/// (blue), one tab per direct method, beside the translation error per pair of every method and
+/// the cumulative error curves. The timeline is `pair`.
+pub fn viewer_layout(methods: &[RecordedMethod]) -> Node {
+    let queries: Vec<Node> = methods
+        .iter()
+        .filter(|m| m.direct)
+        .map(|m| {
+            Node::view(
+                &format!("{}: start (red), tracked (green), truth (blue)", m.name),
+                Kind::Spatial2D,
+                &format!("eval/{}/query", m.name),
+                &["+ $origin/**".to_owned()],
+                Expect::Picture,
+            )
+        })
+        .collect();
+    let errors = Node::view(
+        "translation error per pair (m), failures left out",
+        Kind::TimeSeries,
+        "eval",
+        &methods
+            .iter()
+            .map(|m| format!("+ eval/{}/translation_error_m", m.name))
+            .collect::<Vec<_>>(),
+        Expect::Colour(
+            series_colour(methods, methods.first().map_or("", |m| m.name.as_str())),
+            0.0005,
+        ),
+    );
+    let curves = Node::view(
+        "cumulative translation error",
+        Kind::Spatial2D,
+        "eval/cumulative",
+        &["+ $origin".to_owned()],
+        Expect::Picture,
+    );
+    let right = Node::column(vec![(1.0, errors), (1.2, curves)]);
+    if queries.is_empty() {
+        return right;
+    }
+    Node::row(vec![(1.0, Node::tabs(queries)), (1.0, right)])
+}
+
 impl EvalRecorder {
-    pub fn new(out: &Path) -> Result<EvalRecorder> {
-        let rec = PartialRecording::create(&out.join("recording.rrd"), "relockit-evaluate")?;
+    pub fn new(out: &Path, methods: &[RecordedMethod]) -> Result<EvalRecorder> {
+        let rec = PartialRecording::create(
+            &out.join("recording.rrd"),
+            "relockit-evaluate",
+            Look::new("evaluate", &viewer_layout(methods), PAIR_TIMELINE),
+        )?;
+        for m in methods {
+            let c = series_colour(methods, &m.name);
+            rec.rec
+                .log_static(
+                    format!("eval/{}/translation_error_m", m.name),
+                    &SeriesLines::new()
+                        .with_colors([Rgba32::from_rgb(c[0], c[1], c[2])])
+                        .with_names([m.name.as_str()])
+                        .with_widths([2.0f32]),
+                )
+                .map_err(err)?;
+        }
         Ok(EvalRecorder { rec })
+    }
+
+    /// The translation error of pair `index` (left out when infinite: a failed pair).
+    pub fn log_error(&mut self, method: &str, index: usize, error_m: f64) -> Result<()> {
+        if !error_m.is_finite() {
+            return Ok(());
+        }
+        let rec = &self.rec.rec;
+        rec.set_time_sequence(PAIR_TIMELINE, index as i64);
+        rec.log(
+            format!("eval/{method}/translation_error_m"),
+            &Scalars::new([error_m]),
+        )
+        .map_err(err)
+    }
+
+    /// The cumulative curves (a PNG) for every time.
+    pub fn log_curves(&mut self, png: &Path) -> Result<()> {
+        let bytes = std::fs::read(png).map_err(|e| relockit_core::Error::io(png, e))?;
+        self.rec
+            .rec
+            .log_static("eval/cumulative", &EncodedImage::from_file_contents(bytes))
+            .map_err(err)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -45,7 +151,7 @@ impl EvalRecorder {
         truth_refcam_from_querycam: &Pose,
     ) -> Result<()> {
         let rec = &self.rec.rec;
-        rec.set_time_sequence("pair", index as i64);
+        rec.set_time_sequence(PAIR_TIMELINE, index as i64);
         let base = format!("eval/{method}/query");
         let path = ds
             .layout
@@ -77,12 +183,6 @@ impl EvalRecorder {
             )
             .map_err(err)?;
         }
-        let te = translation_error(&t.refcam_from_querycam, truth_refcam_from_querycam);
-        rec.log(
-            format!("eval/{method}/translation_error_m"),
-            &Scalars::new([te]),
-        )
-        .map_err(err)?;
         Ok(())
     }
 

@@ -13,14 +13,90 @@
 
 use std::path::{Path, PathBuf};
 
-use re_sdk_types::archetypes::{EncodedImage, Scalars};
+use re_sdk_types::archetypes::{EncodedImage, Scalars, SeriesLines};
+use re_sdk_types::datatypes::Rgba32;
 
-use relockit_core::viz::PartialRecording;
+use relockit_core::viewer::{Expect, Kind, Node};
+use relockit_core::viz::{Look, PartialRecording};
 
 use crate::{Error, Result};
 
 /// The timeline of optimizer steps.
 pub const STEP_TIMELINE: &str = "step";
+
+/// Series colours: `(entity under train/, label, colour)`.
+pub const SERIES: [(&str, &str, [u8; 3]); 7] = [
+    ("loss/total", "total", [235, 70, 70]),
+    ("loss/positive", "positive (contrastive)", [240, 160, 60]),
+    ("loss/negative", "negative (contrastive)", [170, 110, 230]),
+    ("loss/gn", "Gauss-Newton", [60, 200, 90]),
+    ("val/total", "validation total", [240, 240, 240]),
+    ("val/gn_distance_px", "GN distance on validation (px)", [80, 170, 240]),
+    ("lr", "learning rate", [220, 200, 80]),
+];
+
+fn colour(entity: &str) -> [u8; 3] {
+    SERIES
+        .iter()
+        .find(|(e, _, _)| *e == entity)
+        .map(|s| s.2)
+        .unwrap_or([255, 255, 255])
+}
+
+/// The viewer layout of a training recording: the loss terms, the validation metric (the best
+/// checkpoint's) and the learning rate as time series on `step`, beside the last picture of a
+/// validation pair (its two RGB images above, the PCA of their level-0 features below).
+pub fn viewer_layout() -> Node {
+    let series = |name: &str, contents: &[&str], rgb: [u8; 3]| {
+        Node::view(
+            name,
+            Kind::TimeSeries,
+            "train",
+            &contents
+                .iter()
+                .map(|c| format!("+ train/{c}"))
+                .collect::<Vec<_>>(),
+            Expect::Colour(rgb, 0.0005),
+        )
+    };
+    Node::row(vec![
+        (
+            1.0,
+            Node::column(vec![
+                (
+                    1.3,
+                    series(
+                        "loss terms (training) and validation loss",
+                        &["loss/**", "val/total"],
+                        colour("loss/total"),
+                    ),
+                ),
+                (
+                    1.0,
+                    series(
+                        "validation: GN distance (px), picks the best checkpoint",
+                        &["val/gn_distance_px"],
+                        colour("val/gn_distance_px"),
+                    ),
+                ),
+                (
+                    0.7,
+                    series("learning rate", &["lr"], colour("lr")),
+                ),
+            ]),
+        ),
+        (
+            1.0,
+            Node::view(
+                "validation pair: RGB a | RGB b, PCA of their features below",
+                Kind::Spatial2D,
+                "train/features",
+                &["+ $origin/**".to_owned()],
+                Expect::Picture,
+            ),
+        ),
+    ])
+}
 
 pub struct TrainRecorder {
     rec: Option<PartialRecording>,
@@ -34,10 +110,23 @@ impl TrainRecorder {
     /// A recorder writing to `<run>/recording.rrd` (or one that does nothing when `enabled` is false).
     pub fn new(run: &Path, enabled: bool) -> Result<TrainRecorder> {
         let rec = if enabled {
-            Some(PartialRecording::create(
+            let part = PartialRecording::create(
                 &run.join("recording.rrd"),
                 "relockit-train",
-            )?)
+                Look::new("train", &viewer_layout(), STEP_TIMELINE),
+            )?;
+            for (entity, label, rgb) in SERIES {
+                part.rec
+                    .log_static(
+                        format!("train/{entity}"),
+                        &SeriesLines::new()
+                            .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
+                            .with_names([label])
+                            .with_widths([2.0f32]),
+                    )
+                    .map_err(err)?;
+            }
+            Some(part)
         } else {
             None
         };

@@ -1,0 +1,546 @@
+//! Viewer layouts and headless screenshots.
+//!
+//! One [`Node`] tree describes a recording's layout twice: as the Rerun blueprint stored first in
+//! the `.rrd` (so the viewer opens with it, no layout to arrange), and as the rectangles its views
+//! occupy in the viewer's window, so that a headless screenshot ([`screenshot`]) can be checked
+//! view by view ([`check_screenshot`]): an image view must show a picture, a 3D view or a plot the
+//! colour its data is drawn in.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use re_sdk::blueprint::{
+    Blueprint, BlueprintPanel, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView,
+    Spatial3DView, Tabs, TimePanel, TimeSeriesView, Vertical,
+};
+use re_sdk_types::blueprint::components::{PanelState, PlayState};
+
+use crate::{Error, Result};
+
+/// What a view shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Spatial3D,
+    Spatial2D,
+    TimeSeries,
+}
+
+/// What a screenshot of the view must contain for the view to count as filled.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Expect {
+    /// An image: most of the view differs from its background.
+    Picture,
+    /// Data drawn in this colour (a trajectory, a series, a point cloud) covers at least the given
+    /// fraction of the view.
+    Colour([u8; 3], f64),
+}
+
+#[derive(Clone, Debug)]
+pub struct ViewSpec {
+    pub name: String,
+    pub kind: Kind,
+    pub origin: String,
+    /// Rerun entity-path queries (`+ path/**`, `- path`); `$origin` is the view's origin.
+    pub contents: Vec<String>,
+    pub expect: Expect,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// Side by side, widths in proportion to the shares.
+    Horizontal,
+    /// Stacked, heights in proportion to the shares.
+    Vertical,
+    /// A grid of this many columns, equal cells.
+    Grid(u32),
+    /// One child at a time (the first is shown); the tab labels are the children's names.
+    Tabs,
+}
+
+#[derive(Clone, Debug)]
+pub enum Node {
+    View(ViewSpec),
+    Container {
+        split: Split,
+        name: Option<String>,
+        children: Vec<(f32, Node)>,
+    },
+}
+
+/// A rectangle as fractions of the viewport: `[x0, y0, x1, y1]`.
+pub type Rect = [f64; 4];
+
+impl Node {
+    pub fn view(name: &str, kind: Kind, origin: &str, contents: &[String], expect: Expect) -> Node {
+        Node::View(ViewSpec {
+            name: name.to_owned(),
+            kind,
+            origin: origin.to_owned(),
+            contents: contents.to_vec(),
+            expect,
+        })
+    }
+
+    fn container(split: Split, children: Vec<(f32, Node)>) -> Node {
+        Node::Container {
+            split,
+            name: None,
+            children,
+        }
+    }
+
+    /// Children side by side, `(share, child)`.
+    pub fn row(children: Vec<(f32, Node)>) -> Node {
+        Node::container(Split::Horizontal, children)
+    }
+
+    /// Children stacked, `(share, child)`.
+    pub fn column(children: Vec<(f32, Node)>) -> Node {
+        Node::container(Split::Vertical, children)
+    }
+
+    pub fn grid(columns: u32, children: Vec<Node>) -> Node {
+        Node::container(
+            Split::Grid(columns.max(1)),
+            children.into_iter().map(|c| (1.0, c)).collect(),
+        )
+    }
+
+    pub fn tabs(children: Vec<Node>) -> Node {
+        Node::container(Split::Tabs, children.into_iter().map(|c| (1.0, c)).collect())
+    }
+
+    /// Names a container (its tab label when it is a tab).
+    pub fn named(self, label: &str) -> Node {
+        match self {
+            Node::Container {
+                split, children, ..
+            } => Node::Container {
+                split,
+                name: Some(label.to_owned()),
+                children,
+            },
+            view => view,
+        }
+    }
+
+    fn to_container_like(&self) -> ContainerLike {
+        match self {
+            Node::View(v) => match v.kind {
+                Kind::Spatial3D => Spatial3DView::new(&v.name)
+                    .with_origin(v.origin.as_str())
+                    .with_contents(v.contents.iter().cloned())
+                    .into(),
+                Kind::Spatial2D => Spatial2DView::new(&v.name)
+                    .with_origin(v.origin.as_str())
+                    .with_contents(v.contents.iter().cloned())
+                    .into(),
+                Kind::TimeSeries => TimeSeriesView::new(&v.name)
+                    .with_origin(v.origin.as_str())
+                    .with_contents(v.contents.iter().cloned())
+                    .into(),
+            },
+            Node::Container {
+                split,
+                name,
+                children,
+            } => {
+                let kids: Vec<ContainerLike> =
+                    children.iter().map(|(_, c)| c.to_container_like()).collect();
+                let shares: Vec<f32> = children.iter().map(|(s, _)| *s).collect();
+                let label = name.clone().unwrap_or_default();
+                match split {
+                    Split::Horizontal => Horizontal::new(kids)
+                        .with_column_shares(shares)
+                        .with_name(label)
+                        .into(),
+                    Split::Vertical => Vertical::new(kids)
+                        .with_row_shares(shares)
+                        .with_name(label)
+                        .into(),
+                    Split::Grid(c) => Grid::new(kids)
+                        .with_grid_columns(*c)
+                        .with_name(label)
+                        .into(),
+                    Split::Tabs => Tabs::new(kids).with_name(label).into(),
+                }
+            }
+        }
+    }
+
+    /// The blueprint of this layout: no automatic views, the side panels hidden, the time panel
+    /// collapsed to its scrubber on `timeline`, following the data to its end (so that a finished
+    /// recording opens at its last frame, step or pair, where every view has data).
+    pub fn blueprint(&self, timeline: &str) -> Blueprint {
+        Blueprint::new(self.to_container_like())
+            .with_auto_views(false)
+            .with_auto_layout(false)
+            .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Hidden))
+            .with_selection_panel(SelectionPanel::from_state(PanelState::Hidden))
+            .with_time_panel(
+                TimePanel::new()
+                    .with_state(PanelState::Collapsed)
+                    .with_timeline(timeline)
+                    .with_play_state(PlayState::Following),
+            )
+    }
+
+    /// Every view with the rectangle it occupies when this node fills `rect` (views of hidden tabs
+    /// are left out).
+    pub fn visible_views(&self, rect: Rect) -> Vec<(&ViewSpec, Rect)> {
+        let mut out = Vec::new();
+        self.collect(rect, &mut out);
+        out
+    }
+
+    /// Every view of the layout, hidden tabs included.
+    pub fn all_views(&self) -> Vec<&ViewSpec> {
+        match self {
+            Node::View(v) => vec![v],
+            Node::Container { children, .. } => {
+                children.iter().flat_map(|(_, c)| c.all_views()).collect()
+            }
+        }
+    }
+
+    fn collect<'a>(&'a self, r: Rect, out: &mut Vec<(&'a ViewSpec, Rect)>) {
+        let [x0, y0, x1, y1] = r;
+        match self {
+            Node::View(v) => out.push((v, r)),
+            Node::Container {
+                split, children, ..
+            } => {
+                let total: f64 = children.iter().map(|(s, _)| f64::from(*s)).sum();
+                let mut at = 0.0;
+                match split {
+                    Split::Horizontal | Split::Vertical => {
+                        for (s, c) in children {
+                            let a = at / total;
+                            at += f64::from(*s);
+                            let b = at / total;
+                            let sub = if *split == Split::Horizontal {
+                                [x0 + a * (x1 - x0), y0, x0 + b * (x1 - x0), y1]
+                            } else {
+                                [x0, y0 + a * (y1 - y0), x1, y0 + b * (y1 - y0)]
+                            };
+                            c.collect(sub, out);
+                        }
+                    }
+                    Split::Grid(cols) => {
+                        let cols = *cols as usize;
+                        let rows = children.len().div_ceil(cols).max(1);
+                        let (w, h) = ((x1 - x0) / cols as f64, (y1 - y0) / rows as f64);
+                        for (k, (_, c)) in children.iter().enumerate() {
+                            let (i, j) = ((k % cols) as f64, (k / cols) as f64);
+                            c.collect(
+                                [x0 + i * w, y0 + j * h, x0 + (i + 1.0) * w, y0 + (j + 1.0) * h],
+                                out,
+                            );
+                        }
+                    }
+                    Split::Tabs => {
+                        if let Some((_, first)) = children.first() {
+                            first.collect(r, out);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Entity-path queries: `+ path` for each path (with `/**` appended when `subtree`).
+pub fn include(paths: &[String], subtree: bool) -> Vec<String> {
+    paths
+        .iter()
+        .map(|p| {
+            if subtree {
+                format!("+ {p}/**")
+            } else {
+                format!("+ {p}")
+            }
+        })
+        .collect()
+}
+
+/// The window size of [`screenshot`], in points (the viewer renders at twice that).
+pub const WINDOW: (u32, u32) = (1600, 1000);
+
+/// An X server started for one screenshot, stopped when dropped.
+struct Xvfb(Child);
+
+impl Drop for Xvfb {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `Xvfb` on a free display and returns it with the display's name.
+fn start_xvfb() -> Result<(Xvfb, String)> {
+    use std::io::Read;
+    let mut child = Command::new("Xvfb")
+        .args(["-displayfd", "1", "-nolisten", "tcp", "-screen", "0"])
+        .arg(format!("{}x{}x24", WINDOW.0 * 2, WINDOW.1 * 2))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .map_err(|e| {
+            Error::Other(format!(
+                "cannot start Xvfb ({e}): install it (Debian: apt-get install xvfb mesa-vulkan-drivers) or set DISPLAY"
+            ))
+        })?;
+    // `-displayfd 1` writes the display number and a newline once the server accepts clients.
+    let mut stdout = child.stdout.take().expect("piped");
+    let mut text = String::new();
+    let mut byte = [0u8; 1];
+    while stdout.read(&mut byte).unwrap_or(0) == 1 && byte[0] != b'\n' {
+        text.push(byte[0] as char);
+    }
+    let guard = Xvfb(child);
+    let number: u32 = text
+        .trim()
+        .parse()
+        .map_err(|_| Error::Other(format!("Xvfb did not report a display (got {text:?})")))?;
+    Ok((guard, format!(":{number}")))
+}
+
+/// Renders `recordings` in the real Rerun viewer (`rerun`, the CLI of the SDK version relockit
+/// writes) and writes what its window shows to `png`. Without a `DISPLAY` an `Xvfb` is started
+/// for it (Mesa's software Vulkan driver renders). The viewer's config and caches go to a
+/// temporary folder, so nothing under the home folder changes.
+pub fn screenshot(rerun: &Path, recordings: &[PathBuf], png: &Path) -> Result<()> {
+    crate::atomic::create_parent(png)?;
+    static COUNT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let home = std::env::temp_dir().join(format!(
+        "relockit-viewer-{}-{}",
+        std::process::id(),
+        COUNT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&home);
+    std::fs::create_dir_all(&home).map_err(|e| Error::io(&home, e))?;
+    let result = run_viewer(rerun, recordings, png, &home);
+    let _ = std::fs::remove_dir_all(&home);
+    result
+}
+
+fn run_viewer(rerun: &Path, recordings: &[PathBuf], png: &Path, home: &Path) -> Result<()> {
+    let (_xvfb, display) = match std::env::var("DISPLAY") {
+        Ok(d) if !d.is_empty() => (None, d),
+        _ => {
+            let (x, d) = start_xvfb()?;
+            (Some(x), d)
+        }
+    };
+    let _ = std::fs::remove_file(png);
+    let runtime = home.join("runtime");
+    std::fs::create_dir_all(&runtime).map_err(|e| Error::io(&runtime, e))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let _ = std::fs::set_permissions(&runtime, std::fs::Permissions::from_mode(0o700));
+    }
+    let log = home.join("viewer.log");
+    let log_file = std::fs::File::create(&log).map_err(|e| Error::io(&log, e))?;
+    let mut child = Command::new(rerun)
+        .args(["--port", "auto", "--window-size"])
+        .arg(format!("{}x{}", WINDOW.0, WINDOW.1))
+        .arg("--screenshot-to")
+        .arg(png)
+        .args(recordings)
+        .env("DISPLAY", &display)
+        .env("XDG_CONFIG_HOME", home.join("config"))
+        .env("XDG_DATA_HOME", home.join("data"))
+        .env("XDG_CACHE_HOME", home.join("cache"))
+        .env("XDG_RUNTIME_DIR", &runtime)
+        .env("WAYLAND_DISPLAY", "")
+        .stdin(Stdio::null())
+        .stdout(log_file.try_clone().map_err(|e| Error::io(&log, e))?)
+        .stderr(log_file)
+        .spawn()
+        .map_err(|e| {
+            Error::Other(format!(
+                "cannot run the Rerun viewer {} ({e}): pip install rerun-sdk==0.36.3, or set RELOCKIT_RERUN",
+                rerun.display()
+            ))
+        })?;
+    let limit = Duration::from_secs(600);
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().map_err(|e| Error::io(rerun, e))? {
+            break Some(s);
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    // The viewer exits with 102 after writing the screenshot.
+    if png.is_file() {
+        return Ok(());
+    }
+    let tail: String = {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(15)..].join("\n")
+    };
+    Err(Error::Other(format!(
+        "the Rerun viewer wrote no screenshot to {} ({}); its last lines:\n{tail}",
+        png.display(),
+        match status {
+            Some(s) => format!("it exited with {s}"),
+            None => format!("killed after {} s", limit.as_secs()),
+        }
+    )))
+}
+
+/// The viewport (the views' area) in a screenshot of a layout from [`Node::blueprint`], as
+/// fractions of the window: below the top bar, above the collapsed time panel (measured on
+/// rerun 0.36.3 at [`WINDOW`]).
+pub const VIEWPORT: Rect = [0.0, 0.03, 1.0, 0.95];
+
+/// One view's verdict in a screenshot.
+#[derive(Clone, Debug)]
+pub struct ViewCheck {
+    pub name: String,
+    pub ok: bool,
+    /// What was measured, in words.
+    pub detail: String,
+}
+
+/// Checks every visible view of `layout` in the screenshot `png` against its [`Expect`]: the
+/// central part of each view's rectangle (away from its title bar and borders) is measured.
+pub fn check_screenshot(png: &Path, layout: &Node) -> Result<Vec<ViewCheck>> {
+    let img = image::open(png)
+        .map_err(|e| Error::format(png, format!("cannot read the screenshot: {e}")))?
+        .into_rgb8();
+    let (w, h) = (f64::from(img.width()), f64::from(img.height()));
+    let mut out = Vec::new();
+    for (view, [x0, y0, x1, y1]) in layout.visible_views(VIEWPORT) {
+        let (dx, dy) = (x1 - x0, y1 - y0);
+        let (a0, a1) = ((x0 + 0.12 * dx) * w, (x1 - 0.12 * dx) * w);
+        let (b0, b1) = ((y0 + 0.2 * dy) * h, (y1 - 0.12 * dy) * h);
+        let mut pixels = Vec::new();
+        for y in (b0 as u32)..(b1 as u32).min(img.height()) {
+            for x in (a0 as u32)..(a1 as u32).min(img.width()) {
+                pixels.push(img.get_pixel(x, y).0);
+            }
+        }
+        let n = pixels.len().max(1) as f64;
+        let (ok, detail) = match view.expect {
+            Expect::Picture => {
+                // The most common colour (quantised) is the background; a picture differs from it.
+                let mut counts = std::collections::HashMap::new();
+                for p in &pixels {
+                    *counts.entry(p.map(|c| c / 16)).or_insert(0usize) += 1;
+                }
+                let mode = counts.values().copied().max().unwrap_or(0);
+                let other = 1.0 - mode as f64 / n;
+                (
+                    other > 0.25,
+                    format!(
+                        "{:.0} % of the view differs from its most common colour (> 25 % expected)",
+                        other * 100.0
+                    ),
+                )
+            }
+            Expect::Colour(rgb, min) => {
+                let near = pixels
+                    .iter()
+                    .filter(|p| {
+                        p.iter()
+                            .zip(rgb)
+                            .all(|(a, b)| (i32::from(*a) - i32::from(b)).abs() <= 40)
+                    })
+                    .count() as f64
+                    / n;
+                (
+                    near >= min,
+                    format!(
+                        "{:.2} % of the view is drawn in {rgb:?} (>= {:.2} % expected)",
+                        near * 100.0,
+                        min * 100.0
+                    ),
+                )
+            }
+        };
+        out.push(ViewCheck {
+            name: view.name.clone(),
+            ok,
+            detail,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v(name: &str) -> Node {
+        Node::view(name, Kind::Spatial2D, "/", &[], Expect::Picture)
+    }
+
+    #[test]
+    fn rectangles_follow_the_shares_grids_and_first_tabs() {
+        let layout = Node::row(vec![
+            (3.0, v("left")),
+            (
+                1.0,
+                Node::column(vec![
+                    (1.0, Node::grid(2, vec![v("a"), v("b"), v("c")])),
+                    (1.0, Node::tabs(vec![v("shown"), v("hidden")])),
+                ]),
+            ),
+        ]);
+        let views = layout.visible_views([0.0, 0.0, 1.0, 1.0]);
+        let by_name: std::collections::BTreeMap<&str, Rect> =
+            views.iter().map(|(v, r)| (v.name.as_str(), *r)).collect();
+        assert_eq!(by_name.len(), 5, "{by_name:?}");
+        assert_eq!(by_name["left"], [0.0, 0.0, 0.75, 1.0]);
+        assert_eq!(by_name["a"], [0.75, 0.0, 0.875, 0.25]);
+        assert_eq!(by_name["b"], [0.875, 0.0, 1.0, 0.25]);
+        assert_eq!(by_name["c"], [0.75, 0.25, 0.875, 0.5]);
+        assert_eq!(by_name["shown"], [0.75, 0.5, 1.0, 1.0]);
+        assert!(!by_name.contains_key("hidden"));
+        assert_eq!(layout.all_views().len(), 6);
+    }
+
+    #[test]
+    fn a_screenshot_check_tells_pictures_and_colours_from_empty_views() {
+        // Left half a noisy picture, right half empty background with a thin red line.
+        let (w, h) = (200u32, 100u32);
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            if x < w / 2 {
+                let v = ((x * 7 + y * 13) % 256) as u8;
+                image::Rgb([v, v, v])
+            } else if y == h / 2 || y == h / 2 + 1 {
+                image::Rgb([230, 40, 40])
+            } else {
+                image::Rgb([20, 20, 24])
+            }
+        });
+        let dir = tempfile::tempdir().expect("tempdir");
+        let png = dir.path().join("shot.png");
+        img.save(&png).expect("save");
+        let layout = |left: Expect, right: Expect| {
+            Node::row(vec![
+                (1.0, Node::view("left", Kind::Spatial2D, "/", &[], left)),
+                (1.0, Node::view("right", Kind::TimeSeries, "/", &[], right)),
+            ])
+        };
+        let checks =
+            check_screenshot(&png, &layout(Expect::Picture, Expect::Colour([230, 40, 40], 0.01)))
+                .expect("check");
+        assert!(checks.iter().all(|c| c.ok), "{checks:?}");
+        let checks = check_screenshot(
+            &png,
+            &layout(Expect::Colour([230, 40, 40], 0.01), Expect::Picture),
+        )
+        .expect("check");
+        assert!(checks.iter().all(|c| !c.ok), "{checks:?}");
+    }
+}
