@@ -2,8 +2,9 @@
 # The whole test suite, on a new machine too: installs what is missing, then runs cargo test.
 #
 # - Debian's libllvm19 (Mitsuba's fast llvm_ad_rgb variant; without it relockit falls back to
-#   scalar_rgb), python3-venv and fonts-dejavu-core (the labels of the evaluation's plots), when
-#   run as root on Debian/Ubuntu and they are missing.
+#   scalar_rgb), python3-venv, fonts-dejavu-core (the labels of the evaluation's plots) and
+#   mesa-vulkan-drivers (the Rerun viewer renders headless with Mesa's software Vulkan, for the
+#   tests' screenshots), when run as root on Debian/Ubuntu and they are missing.
 # - The rerun CLI (PyPI rerun-sdk==0.36.3, the SDK version relockit links) in a venv under the
 #   cache folder, for `rerun rrd verify` in the tests.
 # - relockit creates its own Mitsuba venv on first use (same cache folder).
@@ -26,6 +27,7 @@ need=()
 have_llvm19 || need+=(libllvm19)
 have_venv || need+=(python3-venv)
 [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || [ -n "${RELOCKIT_FONT:-}" ] || need+=(fonts-dejavu-core)
+compgen -G '/usr/share/vulkan/icd.d/lvp_icd*.json' >/dev/null || need+=(mesa-vulkan-drivers)
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "installing ${need[*]}"

@@ -141,7 +141,8 @@ pub enum Command {
         #[arg(long)]
         print: bool,
         /// Instead of opening a window, write a screenshot of each recording in its layout to this
-        /// folder (`<path under FOLDER with / as __>.png`); starts an Xvfb when there is no DISPLAY.
+        /// folder (`<path under FOLDER with / as __>.png`); the viewer runs headless (no display
+        /// needed, a Vulkan driver such as Mesa's software one renders).
         #[arg(long, value_name = "DIR", conflicts_with = "print")]
         screenshot: Option<PathBuf>,
     },

@@ -310,4 +310,58 @@ fn reproduce_smoke_resumes_and_redoes_damaged_files() {
     );
     assert!(relockit_core::npy::read_npy_f32_array(&npy).is_ok());
     check_report(&out);
+    check_layouts_in_the_viewer(&bench);
+}
+
+/// Every stage's recording opens in the real viewer with its layout, each visible view filled.
+fn check_layouts_in_the_viewer(bench: &Path) {
+    let ds = relockit_core::dataset::Dataset::open(bench).expect("open");
+    let seqs = &ds.manifest.sequences;
+    let cams: Vec<String> = ds.manifest.rig.0.cameras.iter().map(|c| c.name.clone()).collect();
+    common::check_in_viewer(
+        &bench.join("recording.rrd"),
+        &relockit_gen::recording::viewer_layout(seqs, &seqs[0].name, &cams),
+        "benchmark",
+    );
+    let adir = first_alignment(bench).expect("alignment");
+    let folder = adir.file_name().expect("name").to_string_lossy().into_owned();
+    let (reference, query) = seqs
+        .iter()
+        .flat_map(|a| seqs.iter().map(move |b| (a, b)))
+        .find(|(a, b)| format!("{}__{}", a.name, b.name) == folder)
+        .expect("the alignment folder names two sequences");
+    let contents = relockit_align::recording::Contents {
+        truth: true,
+        images: true,
+    };
+    common::check_in_viewer(
+        &adir.join("recording.rrd"),
+        &relockit_align::recording::viewer_layout(&reference.name, &query.name, contents),
+        "alignment",
+    );
+    common::check_in_viewer(
+        &bench.join("training/gn/recording.rrd"),
+        &relockit_train::recording::viewer_layout(),
+        "training",
+    );
+    let eval = bench.join("evaluation/test");
+    let mut methods: Vec<relockit_track::recording::RecordedMethod> = std::fs::read_dir(&eval)
+        .expect("evaluation folder")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("results.csv").is_file())
+        .map(|p| {
+            let name = p.file_name().expect("name").to_string_lossy().into_owned();
+            relockit_track::recording::RecordedMethod {
+                direct: name != "identity" && name != "indirect",
+                name,
+            }
+        })
+        .collect();
+    methods.sort_by_key(|m| m.name.clone());
+    assert!(methods.iter().filter(|m| m.direct).count() >= 3, "{methods:?}");
+    common::check_in_viewer(
+        &eval.join("recording.rrd"),
+        &relockit_track::recording::viewer_layout(&methods),
+        "evaluation",
+    );
 }

@@ -2,13 +2,12 @@
 //!
 //! One [`Node`] tree describes a recording's layout twice: as the Rerun blueprint stored first in
 //! the `.rrd` (so the viewer opens with it, no layout to arrange), and as the rectangles its views
-//! occupy in the viewer's window, so that a headless screenshot ([`screenshot`]) can be checked
-//! view by view ([`check_screenshot`]): an image view must show a picture, a 3D view or a plot the
-//! colour its data is drawn in.
+//! occupy in the viewer's window, so that a screenshot of the headless viewer ([`screenshot`]) can
+//! be checked view by view ([`check_screenshot`]): an image view must show a picture, a 3D view or
+//! a plot the colour its data is drawn in.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 use re_sdk::blueprint::{
     Blueprint, BlueprintPanel, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView,
@@ -264,52 +263,95 @@ pub fn include(paths: &[String], subtree: bool) -> Vec<String> {
         .collect()
 }
 
-/// The window size of [`screenshot`], in points (the viewer renders at twice that).
+/// The window size of [`screenshot`], in points.
 pub const WINDOW: (u32, u32) = (1600, 1000);
 
-/// An X server started for one screenshot, stopped when dropped.
-struct Xvfb(Child);
+/// Asks the viewer for screenshots until two in a row are identical (every recording loaded, the
+/// time cursor at rest), then keeps that one. Runs with the Python of the `rerun-sdk` package
+/// whose `rerun` is used (its `ViewerClient`, the only client of the viewer's screenshot call).
+const SETTLE: &str = r#"
+import os, shutil, sys, time
+from rerun.experimental import ViewerClient
+port, prefix, out, limit = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+t0 = time.time()
+client = None
+while client is None:
+    try:
+        client = ViewerClient(f"rerun+http://127.0.0.1:{port}/proxy")
+    except Exception as e:
+        if time.time() - t0 > 60:
+            sys.exit(f"cannot connect to the viewer on port {port}: {e}")
+        time.sleep(0.5)
+previous, k = None, 0
+while True:
+    shot = f"{prefix}-{k}.png"
+    try:
+        client.save_screenshot(shot)
+    except Exception as e:
+        if time.time() - t0 > limit:
+            sys.exit(f"the viewer took no screenshot: {e}")
+        time.sleep(1)
+        continue
+    # The viewer writes the file after the call returns: wait for the PNG's end chunk.
+    data = None
+    for _ in range(600):
+        if os.path.exists(shot):
+            data = open(shot, "rb").read()
+            if data.endswith(b"IEND\xaeB`\x82"):
+                break
+        data = None
+        time.sleep(0.1)
+    if data is not None and data == previous:
+        shutil.copyfile(shot, out)
+        break
+    if time.time() - t0 > limit:
+        sys.exit(f"the viewer's picture did not settle within {limit:.0f} s")
+    previous, k = data, k + 1
+    time.sleep(2)
+"#;
 
-impl Drop for Xvfb {
+/// The Python interpreter of the `rerun` CLI: the `rerun-sdk` package installs `rerun` as a Python
+/// script, whose first line names it.
+fn python_of(rerun: &Path) -> Result<PathBuf> {
+    let resolved = if rerun.components().count() > 1 {
+        rerun.to_path_buf()
+    } else {
+        std::env::var_os("PATH")
+            .and_then(|p| {
+                std::env::split_paths(&p)
+                    .map(|d| d.join(rerun))
+                    .find(|c| c.is_file())
+            })
+            .unwrap_or_else(|| rerun.to_path_buf())
+    };
+    let head = std::fs::read(&resolved).map_err(|e| Error::io(&resolved, e))?;
+    let first = head.split(|b| *b == b'\n').next().unwrap_or_default();
+    let text = String::from_utf8_lossy(first);
+    match text.strip_prefix("#!") {
+        Some(interp) if interp.contains("python") => {
+            Ok(PathBuf::from(interp.split_whitespace().next().unwrap_or("python3")))
+        }
+        _ => Err(Error::Other(format!(
+            "{}: not the rerun-sdk Python package's `rerun` (screenshots need its Python client): pip install rerun-sdk==0.36.3",
+            resolved.display()
+        ))),
+    }
+}
+
+/// A child process killed when dropped.
+struct Killed(Child);
+
+impl Drop for Killed {
     fn drop(&mut self) {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
 }
 
-/// Starts `Xvfb` on a free display and returns it with the display's name.
-fn start_xvfb() -> Result<(Xvfb, String)> {
-    use std::io::Read;
-    let mut child = Command::new("Xvfb")
-        .args(["-displayfd", "1", "-nolisten", "tcp", "-screen", "0"])
-        .arg(format!("{}x{}x24", WINDOW.0 * 2, WINDOW.1 * 2))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .map_err(|e| {
-            Error::Other(format!(
-                "cannot start Xvfb ({e}): install it (Debian: apt-get install xvfb mesa-vulkan-drivers) or set DISPLAY"
-            ))
-        })?;
-    // `-displayfd 1` writes the display number and a newline once the server accepts clients.
-    let mut stdout = child.stdout.take().expect("piped");
-    let mut text = String::new();
-    let mut byte = [0u8; 1];
-    while stdout.read(&mut byte).unwrap_or(0) == 1 && byte[0] != b'\n' {
-        text.push(byte[0] as char);
-    }
-    let guard = Xvfb(child);
-    let number: u32 = text
-        .trim()
-        .parse()
-        .map_err(|_| Error::Other(format!("Xvfb did not report a display (got {text:?})")))?;
-    Ok((guard, format!(":{number}")))
-}
-
 /// Renders `recordings` in the real Rerun viewer (`rerun`, the CLI of the SDK version relockit
-/// writes) and writes what its window shows to `png`. Without a `DISPLAY` an `Xvfb` is started
-/// for it (Mesa's software Vulkan driver renders). The viewer's config and caches go to a
-/// temporary folder, so nothing under the home folder changes.
+/// writes), headless (no window or X server; a Vulkan driver, e.g. Mesa's software `lavapipe`,
+/// renders), and writes what it shows once every recording is loaded to `png`. The viewer's
+/// config and caches go to a temporary folder, so nothing under the home folder changes.
 pub fn screenshot(rerun: &Path, recordings: &[PathBuf], png: &Path) -> Result<()> {
     crate::atomic::create_parent(png)?;
     static COUNT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -326,60 +368,52 @@ pub fn screenshot(rerun: &Path, recordings: &[PathBuf], png: &Path) -> Result<()
 }
 
 fn run_viewer(rerun: &Path, recordings: &[PathBuf], png: &Path, home: &Path) -> Result<()> {
-    let (_xvfb, display) = match std::env::var("DISPLAY") {
-        Ok(d) if !d.is_empty() => (None, d),
-        _ => {
-            let (x, d) = start_xvfb()?;
-            (Some(x), d)
-        }
-    };
-    let _ = std::fs::remove_file(png);
-    let runtime = home.join("runtime");
-    std::fs::create_dir_all(&runtime).map_err(|e| Error::io(&runtime, e))?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let _ = std::fs::set_permissions(&runtime, std::fs::Permissions::from_mode(0o700));
-    }
+    let python = python_of(rerun)?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map_err(|e| Error::Other(format!("no free local port for the viewer: {e}")))?
+        .port();
     let log = home.join("viewer.log");
     let log_file = std::fs::File::create(&log).map_err(|e| Error::io(&log, e))?;
-    let mut child = Command::new(rerun)
-        .args(["--port", "auto", "--window-size"])
-        .arg(format!("{}x{}", WINDOW.0, WINDOW.1))
-        .arg("--screenshot-to")
-        .arg(png)
-        .args(recordings)
-        .env("DISPLAY", &display)
-        .env("XDG_CONFIG_HOME", home.join("config"))
-        .env("XDG_DATA_HOME", home.join("data"))
-        .env("XDG_CACHE_HOME", home.join("cache"))
-        .env("XDG_RUNTIME_DIR", &runtime)
-        .env("WAYLAND_DISPLAY", "")
-        .stdin(Stdio::null())
-        .stdout(log_file.try_clone().map_err(|e| Error::io(&log, e))?)
-        .stderr(log_file)
-        .spawn()
-        .map_err(|e| {
-            Error::Other(format!(
-                "cannot run the Rerun viewer {} ({e}): pip install rerun-sdk==0.36.3, or set RELOCKIT_RERUN",
-                rerun.display()
-            ))
-        })?;
-    let limit = Duration::from_secs(600);
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().map_err(|e| Error::io(rerun, e))? {
-            break Some(s);
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            let _ = child.wait();
-            break None;
-        }
-        std::thread::sleep(Duration::from_millis(100));
+    let env = |c: &mut Command| {
+        c.env("XDG_CONFIG_HOME", home.join("config"))
+            .env("XDG_DATA_HOME", home.join("data"))
+            .env("XDG_CACHE_HOME", home.join("cache"))
+            .stdin(Stdio::null());
     };
-    // The viewer exits with 102 after writing the screenshot.
-    if png.is_file() {
+    let mut viewer = Command::new(rerun);
+    viewer
+        .args(["--headless", "--hide-welcome-screen", "--port"])
+        .arg(port.to_string())
+        .arg("--window-size")
+        .arg(format!("{}x{}", WINDOW.0, WINDOW.1))
+        .args(recordings)
+        .stdout(log_file.try_clone().map_err(|e| Error::io(&log, e))?)
+        .stderr(log_file);
+    env(&mut viewer);
+    let viewer = Killed(viewer.spawn().map_err(|e| {
+        Error::Other(format!(
+            "cannot run the Rerun viewer {} ({e}): pip install rerun-sdk==0.36.3, or set RELOCKIT_RERUN",
+            rerun.display()
+        ))
+    })?);
+    let _ = std::fs::remove_file(png);
+    let mut client = Command::new(&python);
+    client
+        .arg("-c")
+        .arg(SETTLE)
+        .arg(port.to_string())
+        .arg(home.join("shot"))
+        .arg(png)
+        .arg("300")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    env(&mut client);
+    let out = client
+        .output()
+        .map_err(|e| Error::Other(format!("cannot run {} ({e})", python.display())))?;
+    drop(viewer);
+    if out.status.success() && png.is_file() {
         return Ok(());
     }
     let tail: String = {
@@ -388,19 +422,20 @@ fn run_viewer(rerun: &Path, recordings: &[PathBuf], png: &Path, home: &Path) -> 
         lines[lines.len().saturating_sub(15)..].join("\n")
     };
     Err(Error::Other(format!(
-        "the Rerun viewer wrote no screenshot to {} ({}); its last lines:\n{tail}",
-        png.display(),
-        match status {
-            Some(s) => format!("it exited with {s}"),
-            None => format!("killed after {} s", limit.as_secs()),
-        }
+        "no screenshot of {} in the Rerun viewer: {}\nthe viewer's last lines:\n{tail}",
+        recordings
+            .iter()
+            .map(|r| r.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        String::from_utf8_lossy(&out.stderr).trim()
     )))
 }
 
 /// The viewport (the views' area) in a screenshot of a layout from [`Node::blueprint`], as
 /// fractions of the window: below the top bar, above the collapsed time panel (measured on
 /// rerun 0.36.3 at [`WINDOW`]).
-pub const VIEWPORT: Rect = [0.0, 0.03, 1.0, 0.95];
+pub const VIEWPORT: Rect = [0.0, 0.03, 1.0, 0.965];
 
 /// One view's verdict in a screenshot.
 #[derive(Clone, Debug)]

@@ -5,7 +5,7 @@
 //! ```text
 //! world                                    ViewCoordinates RIGHT_HAND_Z_UP (static)
 //! world/scene/<group>                      Mesh3D, world frame (static)
-//! world/<seq>/trajectory                   LineStrips3D of the vehicle path (static)
+//! world/<seq>/trajectory                   LineStrips3D of the vehicle path, drawn 0.3 m up (static)
 //! world/<seq>/vehicle                      Transform3D world_from_vehicle (per frame)
 //! world/<seq>/vehicle/<cam>                Transform3D vehicle_from_cam (static) + Pinhole
 //! world/<seq>/vehicle/<cam>/rgb            EncodedImage (PNG)
@@ -162,7 +162,11 @@ pub fn log_mesh_static(
     rec.log_static(entity, &m).map_err(rr_err)
 }
 
-/// Logs the positions of `poses` as one line strip.
+/// How far above the vehicle origin a trajectory is drawn, so that the road does not hide it.
+pub const TRAJECTORY_LIFT_M: f64 = 0.3;
+
+/// Logs the positions of `poses` as one line strip, [`TRAJECTORY_LIFT_M`] above them, 3 points
+/// wide at any zoom.
 pub fn log_trajectory_static(
     rec: &RecordingStream,
     entity: &str,
@@ -173,14 +177,14 @@ pub fn log_trajectory_static(
         .iter()
         .map(|p| {
             let t = p.translation.vector;
-            [t.x as f32, t.y as f32, t.z as f32]
+            [t.x as f32, t.y as f32, (t.z + TRAJECTORY_LIFT_M) as f32]
         })
         .collect();
     let lines = LineStrips3D::new([strip])
         .with_colors([re_sdk_types::datatypes::Rgba32::from_rgb(
             rgb[0], rgb[1], rgb[2],
         )])
-        .with_radii([0.05f32]);
+        .with_radii([re_sdk_types::components::Radius::new_ui_points(1.5)]);
     rec.log_static(entity, &lines).map_err(rr_err)
 }
 

@@ -17,6 +17,9 @@ fn colour_of(group: &crate::town::MeshGroup, plan: &Plan) -> [u8; 3] {
         .map(|v| (crate::postprocess::linear_to_srgb(v).clamp(0.0, 1.0) * 255.0) as u8)
 }
 
+/// The colour of the trajectories.
+pub const TRAJECTORY_RGB: [u8; 3] = [230, 120, 20];
+
 /// The viewer layout of a benchmark recording: the town in 3D (meshes, every trajectory, and the
 /// rig, its camera frusta and lidar scans of `featured` at the selected frame) beside the cameras
 /// of `featured` in tabs: their RGB images, their depth (Turbo colormap), and the first camera in
@@ -88,7 +91,13 @@ pub fn viewer_layout(sequences: &[SequenceInfo], featured: &str, cameras: &[Stri
     Node::row(vec![
         (
             1.1,
-            Node::view("town", Kind::Spatial3D, "world", &town, Expect::Picture),
+            Node::view(
+                "town",
+                Kind::Spatial3D,
+                "world",
+                &town,
+                Expect::Colour(TRAJECTORY_RGB, 0.0005),
+            ),
         ),
         (1.0, Node::tabs(tabs)),
     ])
@@ -199,7 +208,7 @@ pub fn write_recording(job: &RecordingJob) -> Result<()> {
             rec,
             &viz::trajectory_entity(name),
             &seq.poses,
-            [230, 120, 20],
+            TRAJECTORY_RGB,
         )?;
         for cam in &plan.rig.cameras {
             let e = viz::camera_entity(name, &cam.name);

@@ -228,3 +228,39 @@ pub fn rough_init(truth: &nalgebra::Isometry3<f64>) -> String {
         truth.rotation.euler_angles().2.to_degrees() + 2.0
     )
 }
+
+/// Opens `rrd` in the real Rerun viewer headless (`relockit_core::viewer::screenshot`; Mesa's
+/// software Vulkan renders, which `scripts/test.sh` installs) and checks every visible view of
+/// `layout` in the screenshot: image views show a picture, 3D views and plots the colour of their
+/// data. With `RELOCKIT_SCREENSHOTS=DIR` the screenshot is also written, scaled to 960 px wide, to
+/// `DIR/view-<stage>.png` (the README's pictures).
+pub fn check_in_viewer(rrd: &Path, layout: &relockit_core::viewer::Node, stage: &str) {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let png = tmp.path().join(format!("{stage}.png"));
+    relockit_core::viewer::screenshot(&rerun_cli(), &[rrd.to_path_buf()], &png)
+        .unwrap_or_else(|e| panic!("{stage}: {e}"));
+    let checks = relockit_core::viewer::check_screenshot(&png, layout).expect("check");
+    if let Some(dir) = std::env::var_os("RELOCKIT_SCREENSHOTS") {
+        let dir = PathBuf::from(dir);
+        std::fs::create_dir_all(&dir).expect("mkdir screenshots");
+        let img = image::open(&png).expect("screenshot");
+        let small = img.resize(960, 960, image::imageops::FilterType::Triangle);
+        small
+            .save(dir.join(format!("view-{stage}.png")))
+            .expect("save screenshot");
+    }
+    for c in &checks {
+        eprintln!("{stage}: {}: {} ({})", c.name, if c.ok { "ok" } else { "EMPTY" }, c.detail);
+    }
+    let failed: Vec<String> = checks
+        .iter()
+        .filter(|c| !c.ok)
+        .map(|c| format!("  {}: {}", c.name, c.detail))
+        .collect();
+    assert!(
+        !checks.is_empty() && failed.is_empty(),
+        "{stage} ({}): views without their data in the viewer:\n{}\nall: {checks:#?}",
+        rrd.display(),
+        failed.join("\n")
+    );
+}
