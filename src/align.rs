@@ -185,13 +185,14 @@ pub fn lidar_odometry(
     Ok(())
 }
 
-/// `align-sequences BENCHMARK (--reference SEQ --query SEQ | --all)`.
+/// `align-sequences BENCHMARK (--reference SEQ --query SEQ | --all [--shard I/N])`; `all` holds
+/// the shard of `--all`.
 #[allow(clippy::too_many_arguments)]
 pub fn align_benchmark(
     benchmark: Option<&Path>,
     reference: Option<&str>,
     query: Option<&str>,
-    all: bool,
+    all: Option<relockit_core::shard::Shard>,
     init: Option<&str>,
     cfg: &AlignConfig,
     out: Option<&Path>,
@@ -200,10 +201,22 @@ pub fn align_benchmark(
     let Some(benchmark) = benchmark else {
         bail!("give a benchmark folder, or --reference-dir, --query-dir and --out")
     };
-    let pairs: Vec<(String, String)> = if all {
+    let pairs: Vec<(String, String)> = if let Some(shard) = all {
         let ds = relockit_core::dataset::Dataset::open(benchmark)
             .with_context(|| format!("opening {}", benchmark.display()))?;
-        all_alignment_pairs(&ds)
+        let every = all_alignment_pairs(&ds);
+        let range = shard.range(every.len());
+        if shard != relockit_core::shard::Shard::ALL {
+            eprintln!(
+                "shard {}/{}: sequence pairs {}..{} of {}",
+                shard.index,
+                shard.count,
+                range.start,
+                range.end,
+                every.len()
+            );
+        }
+        every[range].to_vec()
     } else {
         match (reference, query) {
             (Some(r), Some(q)) => vec![(r.to_string(), q.to_string())],

@@ -57,7 +57,9 @@ pub fn screenshots(dir: &Path, out: &Path) -> Result<()> {
         bail!("{}: no .rrd recordings", dir.display());
     }
     let Some(bin) = rerun_on_path() else {
-        bail!("no `rerun` on the PATH: pip install rerun-sdk==0.36.3 (the version relockit writes) or set RELOCKIT_RERUN");
+        bail!(
+            "no `rerun` on the PATH: pip install rerun-sdk==0.36.3 (the version relockit writes) or set RELOCKIT_RERUN"
+        );
     };
     for f in &files {
         let png = out.join(screenshot_name(dir, f));

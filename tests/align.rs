@@ -143,6 +143,48 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     assert!(has(alignment::PairKind::Intra) && has(alignment::PairKind::Inter));
     common::rrd_verify(&adir.join("recording.rrd"));
 
+    // `--all --shard I/N`, as the tasks of a batch scheduler's array run it: each shard aligns its
+    // slice of the sequence pairs (here one of the two routes' each) into the shared folder, and a
+    // pair aligned in a shard comes out byte-identical to the same pair aligned alone.
+    let sout = dir.path().join("alignment-shards");
+    let sarg = sout.to_str().expect("utf-8 path");
+    let folders = || -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(&sout)
+            .expect("shard output")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    common::assert_ok(&align(&bench, &["--all", "--shard", "1/2", "--out", sarg]));
+    assert_eq!(folders().len(), 1, "{:?}", folders());
+    common::assert_ok(&align(&bench, &["--all", "--shard", "0/2", "--out", sarg]));
+    assert_eq!(
+        folders(),
+        [
+            "other__clear_noon__other__wet_noon",
+            "r__clear_noon__r__wet_noon"
+        ]
+    );
+    assert_eq!(
+        std::fs::read(sout.join("r__clear_noon__r__wet_noon/poses.csv")).expect("shard poses"),
+        std::fs::read(adir.join("poses.csv")).expect("poses"),
+        "a pair aligned in a shard differs from the same pair aligned alone"
+    );
+    let lone = align(
+        &bench,
+        &[
+            "--reference",
+            "r__clear_noon",
+            "--query",
+            "r__wet_noon",
+            "--shard",
+            "0/2",
+        ],
+    );
+    let e = String::from_utf8_lossy(&lone.stderr);
+    assert!(!lone.status.success() && e.contains("--all"), "{e}");
+
     // The same pair accumulated along lidar odometry (from the 3D scans) instead of the drifting
     // odometry file. Measured here: median 0.10 m (0.15 m along the odometry file), but max
     // 1.13 m: this drive starts at full speed and the odometry stalls for its first scans (as

@@ -317,14 +317,26 @@ fn reproduce_smoke_resumes_and_redoes_damaged_files() {
 fn check_layouts_in_the_viewer(bench: &Path) {
     let ds = relockit_core::dataset::Dataset::open(bench).expect("open");
     let seqs = &ds.manifest.sequences;
-    let cams: Vec<String> = ds.manifest.rig.0.cameras.iter().map(|c| c.name.clone()).collect();
+    let cams: Vec<String> = ds
+        .manifest
+        .rig
+        .0
+        .cameras
+        .iter()
+        .map(|c| c.name.clone())
+        .collect();
     common::check_in_viewer(
         &bench.join("recording.rrd"),
         &relockit_gen::recording::viewer_layout(seqs, &seqs[0].name, &cams),
         "benchmark",
+        relockit_core::viz::FRAME_TIMELINE,
     );
     let adir = first_alignment(bench).expect("alignment");
-    let folder = adir.file_name().expect("name").to_string_lossy().into_owned();
+    let folder = adir
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .into_owned();
     let (reference, query) = seqs
         .iter()
         .flat_map(|a| seqs.iter().map(move |b| (a, b)))
@@ -338,11 +350,13 @@ fn check_layouts_in_the_viewer(bench: &Path) {
         &adir.join("recording.rrd"),
         &relockit_align::recording::viewer_layout(&reference.name, &query.name, contents),
         "alignment",
+        relockit_core::viz::FRAME_TIMELINE,
     );
     common::check_in_viewer(
         &bench.join("training/gn/recording.rrd"),
         &relockit_train::recording::viewer_layout(),
         "training",
+        relockit_train::recording::STEP_TIMELINE,
     );
     let eval = bench.join("evaluation/test");
     let mut methods: Vec<relockit_track::recording::RecordedMethod> = std::fs::read_dir(&eval)
@@ -358,10 +372,14 @@ fn check_layouts_in_the_viewer(bench: &Path) {
         })
         .collect();
     methods.sort_by_key(|m| m.name.clone());
-    assert!(methods.iter().filter(|m| m.direct).count() >= 3, "{methods:?}");
+    assert!(
+        methods.iter().filter(|m| m.direct).count() >= 3,
+        "{methods:?}"
+    );
     common::check_in_viewer(
         &eval.join("recording.rrd"),
         &relockit_track::recording::viewer_layout(&methods),
         "evaluation",
+        relockit_track::recording::PAIR_TIMELINE,
     );
 }

@@ -31,6 +31,7 @@ pub mod pose;
 pub mod pose_io;
 pub mod progress;
 pub mod rig;
+pub mod shard;
 pub mod solver;
 pub mod stats;
 pub mod viewer;

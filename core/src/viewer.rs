@@ -107,7 +107,10 @@ impl Node {
     }
 
     pub fn tabs(children: Vec<Node>) -> Node {
-        Node::container(Split::Tabs, children.into_iter().map(|c| (1.0, c)).collect())
+        Node::container(
+            Split::Tabs,
+            children.into_iter().map(|c| (1.0, c)).collect(),
+        )
     }
 
     /// Names a container (its tab label when it is a tab).
@@ -145,8 +148,10 @@ impl Node {
                 name,
                 children,
             } => {
-                let kids: Vec<ContainerLike> =
-                    children.iter().map(|(_, c)| c.to_container_like()).collect();
+                let kids: Vec<ContainerLike> = children
+                    .iter()
+                    .map(|(_, c)| c.to_container_like())
+                    .collect();
                 let shares: Vec<f32> = children.iter().map(|(s, _)| *s).collect();
                 let label = name.clone().unwrap_or_default();
                 match split {
@@ -193,6 +198,57 @@ impl Node {
         out
     }
 
+    /// The layouts that show each hidden tab: for every tab container and every tab but its first,
+    /// a copy of this layout with that tab moved to the front (the shown one), the others in order.
+    /// With the layout itself they show every view at least once.
+    pub fn tab_variants(&self) -> Vec<Node> {
+        let mut sizes = Vec::new();
+        self.tab_sizes(&mut sizes);
+        let mut out = Vec::new();
+        for (t, n) in sizes.into_iter().enumerate() {
+            for k in 1..n {
+                let mut v = self.clone();
+                v.bring_forward(t, k, &mut 0);
+                out.push(v);
+            }
+        }
+        out
+    }
+
+    fn tab_sizes(&self, out: &mut Vec<usize>) {
+        if let Node::Container {
+            split, children, ..
+        } = self
+        {
+            if *split == Split::Tabs {
+                out.push(children.len());
+            }
+            for (_, c) in children {
+                c.tab_sizes(out);
+            }
+        }
+    }
+
+    /// Moves tab `k` of the `target`-th tab container (depth first, as `tab_sizes` counts) to the
+    /// front.
+    fn bring_forward(&mut self, target: usize, k: usize, seen: &mut usize) {
+        if let Node::Container {
+            split, children, ..
+        } = self
+        {
+            if *split == Split::Tabs {
+                if *seen == target {
+                    let tab = children.remove(k);
+                    children.insert(0, tab);
+                }
+                *seen += 1;
+            }
+            for (_, c) in children.iter_mut() {
+                c.bring_forward(target, k, seen);
+            }
+        }
+    }
+
     /// Every view of the layout, hidden tabs included.
     pub fn all_views(&self) -> Vec<&ViewSpec> {
         match self {
@@ -233,7 +289,12 @@ impl Node {
                         for (k, (_, c)) in children.iter().enumerate() {
                             let (i, j) = ((k % cols) as f64, (k / cols) as f64);
                             c.collect(
-                                [x0 + i * w, y0 + j * h, x0 + (i + 1.0) * w, y0 + (j + 1.0) * h],
+                                [
+                                    x0 + i * w,
+                                    y0 + j * h,
+                                    x0 + (i + 1.0) * w,
+                                    y0 + (j + 1.0) * h,
+                                ],
                                 out,
                             );
                         }
@@ -267,12 +328,15 @@ pub fn include(paths: &[String], subtree: bool) -> Vec<String> {
 pub const WINDOW: (u32, u32) = (1600, 1000);
 
 /// Asks the viewer for screenshots until two in a row are identical (every recording loaded, the
-/// time cursor at rest), then keeps that one. Runs with the Python of the `rerun-sdk` package
+/// time cursor at rest; and, when a fifth argument names a picture, different from it: a new
+/// layout applied), then keeps that one. Runs with the Python of the `rerun-sdk` package
 /// whose `rerun` is used (its `ViewerClient`, the only client of the viewer's screenshot call).
 const SETTLE: &str = r#"
 import os, shutil, sys, time
 from rerun.experimental import ViewerClient
 port, prefix, out, limit = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+# A picture the settled one must differ from (the previous layout's, after a new blueprint).
+before = open(sys.argv[5], "rb").read() if len(sys.argv) > 5 else None
 t0 = time.time()
 client = None
 while client is None:
@@ -301,7 +365,7 @@ while True:
                 break
         data = None
         time.sleep(0.1)
-    if data is not None and data == previous:
+    if data is not None and data == previous and data != before:
         shutil.copyfile(shot, out)
         break
     if time.time() - t0 > limit:
@@ -328,9 +392,9 @@ fn python_of(rerun: &Path) -> Result<PathBuf> {
     let first = head.split(|b| *b == b'\n').next().unwrap_or_default();
     let text = String::from_utf8_lossy(first);
     match text.strip_prefix("#!") {
-        Some(interp) if interp.contains("python") => {
-            Ok(PathBuf::from(interp.split_whitespace().next().unwrap_or("python3")))
-        }
+        Some(interp) if interp.contains("python") => Ok(PathBuf::from(
+            interp.split_whitespace().next().unwrap_or("python3"),
+        )),
         _ => Err(Error::Other(format!(
             "{}: not the rerun-sdk Python package's `rerun` (screenshots need its Python client): pip install rerun-sdk==0.36.3",
             resolved.display()
@@ -353,7 +417,28 @@ impl Drop for Killed {
 /// renders), and writes what it shows once every recording is loaded to `png`. The viewer's
 /// config and caches go to a temporary folder, so nothing under the home folder changes.
 pub fn screenshot(rerun: &Path, recordings: &[PathBuf], png: &Path) -> Result<()> {
-    crate::atomic::create_parent(png)?;
+    in_viewer_home(|home| run_viewer(rerun, recordings, png, &[], home))
+}
+
+/// As [`screenshot`] for one recording, then once more for each `(layout, png)` of `more`: the
+/// layout is sent to the running viewer as the active blueprint of the recording's application
+/// (so the recording loads once), and the picture is taken when it has changed and settled. For
+/// the views a layout keeps in hidden tabs ([`Node::tab_variants`]).
+pub fn screenshot_layouts(
+    rerun: &Path,
+    recording: &Path,
+    png: &Path,
+    timeline: &str,
+    more: &[(Node, PathBuf)],
+) -> Result<()> {
+    let sends: Vec<(Blueprint, PathBuf)> = more
+        .iter()
+        .map(|(n, p)| (n.blueprint(timeline), p.clone()))
+        .collect();
+    in_viewer_home(|home| run_viewer(rerun, &[recording.to_path_buf()], png, &sends, home))
+}
+
+fn in_viewer_home(f: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     static COUNT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let home = std::env::temp_dir().join(format!(
         "relockit-viewer-{}-{}",
@@ -362,13 +447,67 @@ pub fn screenshot(rerun: &Path, recordings: &[PathBuf], png: &Path) -> Result<()
     ));
     let _ = std::fs::remove_dir_all(&home);
     std::fs::create_dir_all(&home).map_err(|e| Error::io(&home, e))?;
-    let result = run_viewer(rerun, recordings, png, &home);
+    let result = f(&home);
     let _ = std::fs::remove_dir_all(&home);
     result
 }
 
-fn run_viewer(rerun: &Path, recordings: &[PathBuf], png: &Path, home: &Path) -> Result<()> {
+/// The application and recording of an `.rrd`: the store of its first recording message.
+fn store_of(rrd: &Path) -> Result<re_sdk::StoreId> {
+    use re_sdk::external::re_log_encoding::DecoderApp;
+    let file = std::fs::File::open(rrd).map_err(|e| Error::io(rrd, e))?;
+    for msg in DecoderApp::decode_lazy(std::io::BufReader::new(file)) {
+        let msg = msg.map_err(|e| Error::Other(format!("{}: {e}", rrd.display())))?;
+        if msg.store_id().is_recording() {
+            return Ok(msg.store_id().clone());
+        }
+    }
+    Err(Error::Other(format!(
+        "{}: no recording in the file",
+        rrd.display()
+    )))
+}
+
+/// Makes `blueprint` the active layout of `store`'s application in the viewer on `port`.
+fn send_layout(port: u16, store: &re_sdk::StoreId, blueprint: &Blueprint) -> Result<()> {
+    let fail = |what: &str, e: String| Error::Other(format!("viewer on port {port}: {what}: {e}"));
+    let rec = re_sdk::RecordingStreamBuilder::new(store.application_id().clone())
+        .recording_id(store.recording_id().clone())
+        .send_properties(false)
+        .connect_grpc_opts(format!("rerun+http://127.0.0.1:{port}/proxy"))
+        .map_err(|e| fail("cannot connect", e.to_string()))?;
+    blueprint
+        .send(
+            &rec,
+            re_sdk::blueprint::BlueprintActivation {
+                make_active: true,
+                make_default: false,
+            },
+        )
+        .map_err(|e| fail("cannot send the layout", e.to_string()))?;
+    rec.flush_with_timeout(std::time::Duration::from_secs(60))
+        .map_err(|e| fail("the layout did not arrive", e.to_string()))?;
+    Ok(())
+}
+
+fn run_viewer(
+    rerun: &Path,
+    recordings: &[PathBuf],
+    png: &Path,
+    more: &[(Blueprint, PathBuf)],
+    home: &Path,
+) -> Result<()> {
+    crate::atomic::create_parent(png)?;
     let python = python_of(rerun)?;
+    let store = match (more.is_empty(), recordings) {
+        (true, _) => None,
+        (false, [one]) => Some(store_of(one)?),
+        (false, _) => {
+            return Err(Error::Other(
+                "more layouts need exactly one recording".into(),
+            ));
+        }
+    };
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .map_err(|e| Error::Other(format!("no free local port for the viewer: {e}")))?
@@ -397,39 +536,53 @@ fn run_viewer(rerun: &Path, recordings: &[PathBuf], png: &Path, home: &Path) -> 
             rerun.display()
         ))
     })?);
-    let _ = std::fs::remove_file(png);
-    let mut client = Command::new(&python);
-    client
-        .arg("-c")
-        .arg(SETTLE)
-        .arg(port.to_string())
-        .arg(home.join("shot"))
-        .arg(png)
-        .arg("300")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    env(&mut client);
-    let out = client
-        .output()
-        .map_err(|e| Error::Other(format!("cannot run {} ({e})", python.display())))?;
-    drop(viewer);
-    if out.status.success() && png.is_file() {
-        return Ok(());
-    }
-    let tail: String = {
-        let text = std::fs::read_to_string(&log).unwrap_or_default();
-        let lines: Vec<&str> = text.lines().collect();
-        lines[lines.len().saturating_sub(15)..].join("\n")
+    // One settled picture per layout: the recording's own, then each sent one (which must differ
+    // from the picture before it).
+    let settle = |png: &Path, before: Option<&Path>, k: usize| -> Result<()> {
+        let _ = std::fs::remove_file(png);
+        let mut client = Command::new(&python);
+        client
+            .arg("-c")
+            .arg(SETTLE)
+            .arg(port.to_string())
+            .arg(home.join(format!("shot{k}")))
+            .arg(png)
+            .arg("300")
+            .args(before)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        env(&mut client);
+        let out = client
+            .output()
+            .map_err(|e| Error::Other(format!("cannot run {} ({e})", python.display())))?;
+        if out.status.success() && png.is_file() {
+            return Ok(());
+        }
+        let tail: String = {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            lines[lines.len().saturating_sub(15)..].join("\n")
+        };
+        Err(Error::Other(format!(
+            "no screenshot of {} in the Rerun viewer: {}\nthe viewer's last lines:\n{tail}",
+            recordings
+                .iter()
+                .map(|r| r.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        )))
     };
-    Err(Error::Other(format!(
-        "no screenshot of {} in the Rerun viewer: {}\nthe viewer's last lines:\n{tail}",
-        recordings
-            .iter()
-            .map(|r| r.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", "),
-        String::from_utf8_lossy(&out.stderr).trim()
-    )))
+    settle(png, None, 0)?;
+    let mut before = png.to_path_buf();
+    for (k, (blueprint, shot)) in more.iter().enumerate() {
+        crate::atomic::create_parent(shot)?;
+        send_layout(port, store.as_ref().expect("one recording"), blueprint)?;
+        settle(shot, Some(&before), k + 1)?;
+        before = shot.clone();
+    }
+    drop(viewer);
+    Ok(())
 }
 
 /// The viewport (the views' area) in a screenshot of a layout from [`Node::blueprint`], as
@@ -545,6 +698,39 @@ mod tests {
     }
 
     #[test]
+    fn tab_variants_show_every_hidden_tab_once() {
+        let layout = Node::row(vec![
+            (1.0, Node::tabs(vec![v("a1"), v("a2"), v("a3")])),
+            (
+                1.0,
+                Node::column(vec![(1.0, Node::tabs(vec![v("b1"), v("b2")]))]),
+            ),
+        ]);
+        let shown = |n: &Node| -> Vec<String> {
+            n.visible_views([0.0, 0.0, 1.0, 1.0])
+                .iter()
+                .map(|(v, _)| v.name.clone())
+                .collect()
+        };
+        assert_eq!(shown(&layout), ["a1", "b1"]);
+        let variants: Vec<Vec<String>> = layout.tab_variants().iter().map(shown).collect();
+        assert_eq!(variants, [["a2", "b1"], ["a3", "b1"], ["a1", "b2"]]);
+        // The other tabs keep their order behind the one brought forward.
+        let third = &layout.tab_variants()[1];
+        let Node::Container { children, .. } = third else {
+            panic!("a row")
+        };
+        let names: Vec<&str> = children[0]
+            .1
+            .all_views()
+            .iter()
+            .map(|v| v.name.as_str())
+            .collect();
+        assert_eq!(names, ["a3", "a1", "a2"]);
+        assert!(v("alone").tab_variants().is_empty());
+    }
+
+    #[test]
     fn a_screenshot_check_tells_pictures_and_colours_from_empty_views() {
         // Left half a noisy picture, right half empty background with a thin red line.
         let (w, h) = (200u32, 100u32);
@@ -567,9 +753,11 @@ mod tests {
                 (1.0, Node::view("right", Kind::TimeSeries, "/", &[], right)),
             ])
         };
-        let checks =
-            check_screenshot(&png, &layout(Expect::Picture, Expect::Colour([230, 40, 40], 0.01)))
-                .expect("check");
+        let checks = check_screenshot(
+            &png,
+            &layout(Expect::Picture, Expect::Colour([230, 40, 40], 0.01)),
+        )
+        .expect("check");
         assert!(checks.iter().all(|c| c.ok), "{checks:?}");
         let checks = check_screenshot(
             &png,

@@ -20,7 +20,6 @@ pub mod raycast;
 pub mod recording;
 pub mod render;
 pub mod sensors;
-pub mod shard;
 pub mod textures;
 pub mod town;
 pub mod trajectory;

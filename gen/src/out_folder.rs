@@ -8,8 +8,8 @@ use std::path::Path;
 use relockit_core::atomic;
 use relockit_core::dataset::{Layout, Manifest};
 
-use crate::shard::Shard;
 use crate::{GenError, Result};
+use relockit_core::shard::Shard;
 
 /// `HOST-PID`: names what belongs to this process in a folder shared with others.
 pub(crate) fn process_tag() -> String {

@@ -28,7 +28,7 @@ use crate::render::worker::{RenderRequest, Worker};
 use crate::textures::{SurfaceKind, weather_changes, weather_variant};
 use crate::{GenError, Result, stable_hash};
 
-pub use crate::shard::Shard;
+pub use relockit_core::shard::Shard;
 
 /// Options of one run.
 #[derive(Clone, Debug)]
@@ -43,7 +43,7 @@ pub struct GenerateOptions {
 impl Default for GenerateOptions {
     fn default() -> Self {
         GenerateOptions {
-            shard: Shard { index: 0, count: 1 },
+            shard: Shard::ALL,
             max_images: None,
             progress: true,
         }
@@ -140,11 +140,7 @@ pub fn generate(
         .enumerate()
         .flat_map(|(si, s)| (0..s.info.num_frames).map(move |f| (si, f)))
         .collect();
-    let (lo, hi) = (
-        items.len() * opts.shard.index / opts.shard.count,
-        items.len() * (opts.shard.index + 1) / opts.shard.count,
-    );
-    let shard_items = &items[lo..hi];
+    let shard_items = &items[opts.shard.range(items.len())];
     let n_cams = plan.rig.cameras.len();
     // An image counts as done only when both files decode at the camera's size (a PNG cut off by
     // a full disk or a copy is rendered again, and named).

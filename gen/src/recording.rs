@@ -81,12 +81,10 @@ pub fn viewer_layout(sequences: &[SequenceInfo], featured: &str, cameras: &[Stri
     ];
     if weathers.len() > 1 {
         let n = weathers.len() as u32;
-        tabs.push(
-            Node::grid(n.min(3), weathers).named(&format!(
-                "{}, every weather",
-                cameras.first().map(String::as_str).unwrap_or("")
-            )),
-        );
+        tabs.push(Node::grid(n.min(3), weathers).named(&format!(
+            "{}, every weather",
+            cameras.first().map(String::as_str).unwrap_or("")
+        )));
     }
     Node::row(vec![
         (

@@ -229,17 +229,34 @@ pub fn rough_init(truth: &nalgebra::Isometry3<f64>) -> String {
     )
 }
 
-/// Opens `rrd` in the real Rerun viewer headless (`relockit_core::viewer::screenshot`; Mesa's
-/// software Vulkan renders, which `scripts/test.sh` installs) and checks every visible view of
-/// `layout` in the screenshot: image views show a picture, 3D views and plots the colour of their
-/// data. With `RELOCKIT_SCREENSHOTS=DIR` the screenshot is also written, scaled to 960 px wide, to
-/// `DIR/view-<stage>.png` (the README's pictures).
-pub fn check_in_viewer(rrd: &Path, layout: &relockit_core::viewer::Node, stage: &str) {
+/// Opens `rrd` in the real Rerun viewer headless (`relockit_core::viewer::screenshot_layouts`;
+/// Mesa's software Vulkan renders, which `scripts/test.sh` installs) and checks every visible view
+/// of `layout` in the screenshot, then the views of each hidden tab in the same layout with that
+/// tab shown (sent to the viewer as a new blueprint): image views must show a picture, 3D views
+/// and plots the colour of their data. With `RELOCKIT_SCREENSHOTS=DIR` the first screenshot is
+/// also written, scaled to 960 px wide, to `DIR/view-<stage>.png` (the README's pictures).
+pub fn check_in_viewer(
+    rrd: &Path,
+    layout: &relockit_core::viewer::Node,
+    stage: &str,
+    timeline: &str,
+) {
     let tmp = tempfile::tempdir().expect("tempdir");
     let png = tmp.path().join(format!("{stage}.png"));
-    relockit_core::viewer::screenshot(&rerun_cli(), &[rrd.to_path_buf()], &png)
+    let variants: Vec<(relockit_core::viewer::Node, PathBuf)> = layout
+        .tab_variants()
+        .into_iter()
+        .enumerate()
+        .map(|(k, v)| (v, tmp.path().join(format!("{stage}-tab{}.png", k + 1))))
+        .collect();
+    let t0 = std::time::Instant::now();
+    relockit_core::viewer::screenshot_layouts(&rerun_cli(), rrd, &png, timeline, &variants)
         .unwrap_or_else(|e| panic!("{stage}: {e}"));
-    let checks = relockit_core::viewer::check_screenshot(&png, layout).expect("check");
+    eprintln!(
+        "{stage}: {} screenshots in {:.1} s",
+        variants.len() + 1,
+        t0.elapsed().as_secs_f64()
+    );
     if let Some(dir) = std::env::var_os("RELOCKIT_SCREENSHOTS") {
         let dir = PathBuf::from(dir);
         std::fs::create_dir_all(&dir).expect("mkdir screenshots");
@@ -249,18 +266,37 @@ pub fn check_in_viewer(rrd: &Path, layout: &relockit_core::viewer::Node, stage: 
             .save(dir.join(format!("view-{stage}.png")))
             .expect("save screenshot");
     }
-    for c in &checks {
-        eprintln!("{stage}: {}: {} ({})", c.name, if c.ok { "ok" } else { "EMPTY" }, c.detail);
+    let mut checks = Vec::new();
+    for (shot, node, label) in std::iter::once((&png, layout, "layout".to_owned())).chain(
+        variants
+            .iter()
+            .enumerate()
+            .map(|(k, (v, p))| (p, v, format!("hidden tab {}", k + 1))),
+    ) {
+        for c in relockit_core::viewer::check_screenshot(shot, node).expect("check") {
+            eprintln!(
+                "{stage} ({label}): {}: {} ({})",
+                c.name,
+                if c.ok { "ok" } else { "EMPTY" },
+                c.detail
+            );
+            checks.push((label.clone(), c));
+        }
     }
     let failed: Vec<String> = checks
         .iter()
-        .filter(|c| !c.ok)
-        .map(|c| format!("  {}: {}", c.name, c.detail))
+        .filter(|(_, c)| !c.ok)
+        .map(|(l, c)| format!("  {l}: {}: {}", c.name, c.detail))
         .collect();
+    let names: std::collections::BTreeSet<&str> =
+        checks.iter().map(|(_, c)| c.name.as_str()).collect();
+    let all: std::collections::BTreeSet<&str> =
+        layout.all_views().iter().map(|v| v.name.as_str()).collect();
     assert!(
-        !checks.is_empty() && failed.is_empty(),
-        "{stage} ({}): views without their data in the viewer:\n{}\nall: {checks:#?}",
+        failed.is_empty() && names == all,
+        "{stage} ({}): views without their data in the viewer:\n{}\nviews never shown: {:?}",
         rrd.display(),
-        failed.join("\n")
+        failed.join("\n"),
+        all.difference(&names).collect::<Vec<_>>()
     );
 }

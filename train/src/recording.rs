@@ -31,7 +31,11 @@ pub const SERIES: [(&str, &str, [u8; 3]); 7] = [
     ("loss/negative", "negative (contrastive)", [170, 110, 230]),
     ("loss/gn", "Gauss-Newton", [60, 200, 90]),
     ("val/total", "validation total", [240, 240, 240]),
-    ("val/gn_distance_px", "GN distance on validation (px)", [80, 170, 240]),
+    (
+        "val/gn_distance_px",
+        "GN distance on validation (px)",
+        [80, 170, 240],
+    ),
     ("lr", "learning rate", [220, 200, 80]),
 ];
 
@@ -79,10 +83,7 @@ pub fn viewer_layout() -> Node {
                         colour("val/gn_distance_px"),
                     ),
                 ),
-                (
-                    0.7,
-                    series("learning rate", &["lr"], colour("lr")),
-                ),
+                (0.7, series("learning rate", &["lr"], colour("lr"))),
             ]),
         ),
         (
