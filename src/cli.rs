@@ -66,8 +66,8 @@ pub enum Command {
         all: bool,
         /// With --all: align only slice I of N of the sequence pairs (e.g. 0/4), for batch
         /// schedulers; each pair writes its own folder, so the shards need no merge.
-        #[arg(long, default_value = "0/1", requires = "all")]
-        shard: Shard,
+        #[arg(long, requires = "all")]
+        shard: Option<Shard>,
         /// Rough first pose `refvehicle_from_queryvehicle` as "tx ty tz yaw_deg" (else global registration).
         #[arg(long)]
         init: Option<String>,

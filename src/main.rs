@@ -212,7 +212,11 @@ fn run(cli: &Cli) -> Result<()> {
             benchmark.as_deref(),
             reference.as_deref(),
             query.as_deref(),
-            all.then_some(*shard),
+            match (*all, shard) {
+                (true, s) => Some(s.unwrap_or(relockit_core::shard::Shard::ALL)),
+                (false, None) => None,
+                (false, Some(_)) => anyhow::bail!("--shard splits the pairs of --all: give --all"),
+            },
             init.as_deref(),
             &align::config(config.as_deref(), *correspondences_from, *odometry)?,
             out.as_deref(),

@@ -332,7 +332,7 @@ pub const WINDOW: (u32, u32) = (1600, 1000);
 /// layout applied), then keeps that one. Runs with the Python of the `rerun-sdk` package
 /// whose `rerun` is used (its `ViewerClient`, the only client of the viewer's screenshot call).
 const SETTLE: &str = r#"
-import os, shutil, sys, time
+import os, sys, time
 from rerun.experimental import ViewerClient
 port, prefix, out, limit = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
 # A picture the settled one must differ from (the previous layout's, after a new blueprint).
@@ -349,9 +349,11 @@ while client is None:
 previous, k = None, 0
 while True:
     shot = f"{prefix}-{k}.png"
+    k += 1
     try:
         client.save_screenshot(shot)
     except Exception as e:
+        # A new name for the next try: this request may still be written later.
         if time.time() - t0 > limit:
             sys.exit(f"the viewer took no screenshot: {e}")
         time.sleep(1)
@@ -366,11 +368,14 @@ while True:
         data = None
         time.sleep(0.1)
     if data is not None and data == previous and data != before:
-        shutil.copyfile(shot, out)
+        # The bytes checked, not the file again (written to a temporary name, then renamed).
+        with open(out + ".partial", "wb") as f:
+            f.write(data)
+        os.replace(out + ".partial", out)
         break
     if time.time() - t0 > limit:
         sys.exit(f"the viewer's picture did not settle within {limit:.0f} s")
-    previous, k = data, k + 1
+    previous = data
     time.sleep(2)
 "#;
 

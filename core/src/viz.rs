@@ -165,8 +165,12 @@ pub fn log_mesh_static(
 /// How far above the vehicle origin a trajectory is drawn, so that the road does not hide it.
 pub const TRAJECTORY_LIFT_M: f64 = 0.3;
 
-/// Logs the positions of `poses` as one line strip, [`TRAJECTORY_LIFT_M`] above them, 3 points
-/// wide at any zoom.
+/// The radius a trajectory is drawn with, in the viewer's points at any zoom (wide enough to find
+/// it between the buildings with the whole town in view).
+pub const TRAJECTORY_RADIUS_PT: f32 = 3.0;
+
+/// Logs the positions of `poses` as one line strip, [`TRAJECTORY_LIFT_M`] above them,
+/// [`TRAJECTORY_RADIUS_PT`] in radius.
 pub fn log_trajectory_static(
     rec: &RecordingStream,
     entity: &str,
@@ -184,7 +188,9 @@ pub fn log_trajectory_static(
         .with_colors([re_sdk_types::datatypes::Rgba32::from_rgb(
             rgb[0], rgb[1], rgb[2],
         )])
-        .with_radii([re_sdk_types::components::Radius::new_ui_points(1.5)]);
+        .with_radii([re_sdk_types::components::Radius::new_ui_points(
+            TRAJECTORY_RADIUS_PT,
+        )]);
     rec.log_static(entity, &lines).map_err(rr_err)
 }
 

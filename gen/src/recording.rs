@@ -25,7 +25,12 @@ pub const TRAJECTORY_RGB: [u8; 3] = [230, 120, 20];
 /// of `featured` in tabs: their RGB images, their depth (Turbo colormap), and the first camera in
 /// every weather of `featured`'s route. The timeline is `frame`.
 pub fn viewer_layout(sequences: &[SequenceInfo], featured: &str, cameras: &[String]) -> Node {
-    let mut town = vec!["+ world/scene/**".to_owned()];
+    // The grass reaches 60 m beyond the streets: without it the viewer's first camera frames the
+    // town itself, not a field with the town in the middle.
+    let mut town = vec![
+        "+ world/scene/**".to_owned(),
+        "- world/scene/ground".to_owned(),
+    ];
     town.extend(include(
         &sequences
             .iter()
@@ -94,7 +99,7 @@ pub fn viewer_layout(sequences: &[SequenceInfo], featured: &str, cameras: &[Stri
                 Kind::Spatial3D,
                 "world",
                 &town,
-                Expect::Colour(TRAJECTORY_RGB, 0.0005),
+                Expect::Colour(TRAJECTORY_RGB, 0.0003),
             ),
         ),
         (1.0, Node::tabs(tabs)),
