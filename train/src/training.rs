@@ -310,8 +310,27 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let mut metrics = outputs::read_metrics_before(&opts.out, start)?;
     let mut val_rows = outputs::read_validation_before(&opts.out, start + 1)?;
     let recorder = TrainRecorder::new(&opts.out, opts.record)?;
+    // A resumed run's recording starts with the history so far (training and validation).
     for row in &metrics {
-        recorder.scalars(row.step, &[("loss/total", row.total), ("lr", row.lr)])?;
+        recorder.scalars(
+            row.step,
+            &[
+                ("loss/total", row.total),
+                ("loss/positive", row.positive),
+                ("loss/negative", row.negative),
+                ("loss/gn", row.gn),
+                ("lr", row.lr),
+            ],
+        )?;
+    }
+    for row in &val_rows {
+        recorder.scalars(
+            row.step,
+            &[
+                ("val/gn_distance_px", row.gn_distance_px),
+                ("val/total", row.total),
+            ],
+        )?;
     }
 
     let rx = data::spawn_loader(
@@ -437,6 +456,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         }
     }
     progress.finish();
+    // A run resumed after its last step trains nothing: its recording still gets the features.
+    if start >= steps
+        && let Some(b) = val_batches.first()
+    {
+        let png =
+            relockit_core::image_io::encode_rgb_png(&feature_picture(&model.valid(), b, &plain))?;
+        recorder.picture(steps, "val_pair_0", png)?;
+    }
     let recording = recorder.finish()?;
     let summary = TrainSummary {
         out: opts.out.clone(),
