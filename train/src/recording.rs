@@ -13,7 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
-use re_sdk_types::archetypes::{EncodedImage, Scalars, SeriesLines};
+use re_sdk_types::archetypes::{EncodedImage, Scalars, SeriesLines, SeriesPoints};
 use re_sdk_types::datatypes::Rgba32;
 
 use relockit_core::viewer::{Expect, Kind, Node};
@@ -60,7 +60,8 @@ pub fn viewer_layout() -> Node {
                 .iter()
                 .map(|c| format!("+ train/{c}"))
                 .collect::<Vec<_>>(),
-            Expect::Colour(rgb, 0.0005),
+            // Validation may be a single checkpoint: one 4-point marker is 0.02 % of the view.
+            Expect::Colour(rgb, 0.0001),
         )
     };
     Node::row(vec![
@@ -126,6 +127,19 @@ impl TrainRecorder {
                             .with_widths([2.0f32]),
                     )
                     .map_err(err)?;
+                // Validation comes once per checkpoint: markers too, so that a run with one
+                // checkpoint still shows its value.
+                if entity.starts_with("val/") {
+                    part.rec
+                        .log_static(
+                            format!("train/{entity}"),
+                            &SeriesPoints::new()
+                                .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
+                                .with_names([label])
+                                .with_marker_sizes([4.0f32]),
+                        )
+                        .map_err(err)?;
+                }
             }
             Some(part)
         } else {
