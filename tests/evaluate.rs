@@ -108,6 +108,25 @@ fn evaluation_scores_every_pair_and_resumes() {
             && err.contains("1 pairs that could not be prepared"),
         "{err}"
     );
+    // The resumed run's recording still holds the error of every pair scored before, and the
+    // query view a pair (here only pairs of the earlier run could be drawn).
+    let logged = relockit_core::viewer::entity_rows(&out.join("recording.rrd")).expect("rrd");
+    let (rows, _) = relockit_core::outputs::evaluation::read_results(&out, "gray").expect("rows");
+    let finite = rows
+        .iter()
+        .filter(|r| r.translation_error_m.is_finite())
+        .count();
+    assert!(finite >= 2, "{rows:?}");
+    assert_eq!(
+        logged.get("/eval/gray/translation_error_m").copied(),
+        Some(finite + 1),
+        "one row per finite error, one for the series style: {logged:?}"
+    );
+    assert_eq!(
+        logged.get("/eval/gray/query").copied(),
+        Some(1),
+        "{logged:?}"
+    );
     // Once the input is fixed, that pair is tracked for real.
     std::fs::write(&depth, &original_depth).expect("restore");
     common::assert_ok(&evaluate(&bench, &out, &[]));

@@ -358,7 +358,35 @@ fn check_layouts_in_the_viewer(bench: &Path) {
         "training",
         relockit_train::recording::STEP_TIMELINE,
     );
-    // Not yet the evaluation's: the reproduce run resumes its evaluation, and a resumed
-    // evaluation's recording holds only the pairs tracked in that run (one method's tab and the
-    // error series came out empty; see issue 20's note).
+    // The evaluation's, in the order `reproduce` evaluates its methods (its run was resumed: the
+    // recording still holds every method's errors and one pair per direct method).
+    let methods: Vec<relockit_track::recording::RecordedMethod> = [
+        "identity",
+        "indirect",
+        "gray",
+        "features-gn",
+        "features-contrastive",
+    ]
+    .iter()
+    .map(|m| {
+        assert!(
+            bench
+                .join("evaluation/test")
+                .join(m)
+                .join("results.csv")
+                .is_file(),
+            "no results of {m}"
+        );
+        relockit_track::recording::RecordedMethod {
+            name: (*m).to_owned(),
+            direct: !matches!(*m, "identity" | "indirect"),
+        }
+    })
+    .collect();
+    common::check_in_viewer(
+        &bench.join("evaluation/test/recording.rrd"),
+        &relockit_track::recording::viewer_layout(&methods),
+        "evaluation",
+        relockit_track::recording::PAIR_TIMELINE,
+    );
 }

@@ -6,6 +6,7 @@
 //! be checked view by view ([`check_screenshot`]): an image view must show a picture, a 3D view or
 //! a plot the colour its data is drawn in.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
@@ -471,6 +472,25 @@ fn store_of(rrd: &Path) -> Result<re_sdk::StoreId> {
         "{}: no recording in the file",
         rrd.display()
     )))
+}
+
+/// The rows logged to each entity of an `.rrd`'s recording (its blueprint left out), e.g. to
+/// check that a resumed stage's recording still holds the work of the earlier run.
+pub fn entity_rows(rrd: &Path) -> Result<BTreeMap<String, usize>> {
+    use re_sdk::external::re_log_encoding::DecoderApp;
+    use re_sdk::log::{Chunk, LogMsg};
+    let bad = |e: String| Error::Other(format!("{}: {e}", rrd.display()));
+    let file = std::fs::File::open(rrd).map_err(|e| Error::io(rrd, e))?;
+    let mut rows = BTreeMap::new();
+    for msg in DecoderApp::decode_lazy(std::io::BufReader::new(file)) {
+        if let LogMsg::ArrowMsg(store, arrow) = msg.map_err(|e| bad(e.to_string()))?
+            && store.is_recording()
+        {
+            let chunk = Chunk::from_arrow_msg(&arrow).map_err(|e| bad(e.to_string()))?;
+            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
+        }
+    }
+    Ok(rows)
 }
 
 /// Makes `blueprint` the active layout of `store`'s application in the viewer on `port`.

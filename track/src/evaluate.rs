@@ -351,6 +351,22 @@ pub fn evaluate(
         );
         // A feature method without thresholds fails here, before any pair.
         let mode = m.mode(cfg)?;
+        // The recording starts empty on every run: a resumed run logs the errors of the pairs
+        // done before, and a direct method tracks the last of them once more (it is
+        // deterministic) so its query view shows a pair even when nothing is left to do.
+        for r in done.values() {
+            rec.log_error(&m.name, r.index, r.translation_error_m)?;
+        }
+        if let Some(&i) = done.keys().next_back()
+            && matches!(m.kind, MethodKind::Gray | MethodKind::Features(_))
+        {
+            let prep = prepare(ds, &pairs[i], &m.kind, cfg, &mut FeatureCache::new(&[]), 0);
+            if let ((_, Some((t, truth))), Ok(Prepared::Direct { reference, .. })) =
+                (run_pair(ds, &pairs[i], i, &prep, mode, cfg), &prep)
+            {
+                rec.log_pair(ds, &m.name, &pairs[i], i, reference, &t, &truth)?;
+            }
+        }
         let started = Instant::now();
         let mut tracking_s = 0.0;
         let mut cache = match m.kind {
