@@ -205,6 +205,11 @@ pub enum Command {
         /// Only the first N pairs (of those).
         #[arg(long)]
         limit: Option<usize>,
+        /// Track only slice I of N of the pairs (e.g. 0/4), for batch schedulers: rows go to
+        /// OUT/shards/I-of-N/; a later evaluate into OUT without --shard takes them (when made
+        /// with the same inputs) and tracks only what no shard did.
+        #[arg(long, default_value = "0/1")]
+        shard: Shard,
         #[arg(long, default_value = "cpu")]
         device: String,
     },
@@ -214,10 +219,11 @@ pub enum Command {
     ///
     /// Re-running continues where a killed run stopped; damaged intermediate files are named and redone.
     Reproduce {
-        /// smoke (minutes), medium (hours on 2 cores) or paper (a cluster and a GPU).
+        /// smoke (minutes), medium (hours on 2 cores) or paper (a cluster and a GPU), or a scene
+        /// file (.toml; trained like smoke).
         #[arg(default_value = "smoke")]
         preset: String,
-        /// Output folder (default: runs/PRESET).
+        /// Output folder (default: runs/PRESET, runs/<scene file stem> for a scene file).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Training steps of each model (default: the preset's).
@@ -233,6 +239,48 @@ pub enum Command {
         /// No progress bars.
         #[arg(long)]
         no_progress: bool,
+        /// Run only this stage (for a cluster job; the earlier stages must be done). A plain
+        /// reproduce afterwards reuses everything, merges the evaluation's shards and writes the
+        /// report.
+        #[arg(long, value_enum)]
+        stage: Option<crate::reproduce::Stage>,
+        /// With --stage generate, align or evaluate: only slice I of N of its work.
+        #[arg(long, default_value = "0/1", requires = "stage")]
+        shard: Shard,
+    },
+    /// The `reproduce` pipeline as Slurm jobs chained by `--dependency=afterok`: generate (an
+    /// array of --shards), check, align (array), train both models (on --gpu-partition when
+    /// given), select, evaluate (array), report. Prints the plan with estimated core-hours;
+    /// --dry-run prints the scripts and sbatch lines without submitting. Running it again after a
+    /// failed job resubmits the chain, and every job resumes.
+    Slurm {
+        /// A preset (smoke, medium, paper) or a scene file (.toml).
+        preset: String,
+        /// Output folder (the one `reproduce` would write; scripts and logs in OUT/slurm/).
+        #[arg(long)]
+        out: PathBuf,
+        /// Partition of the CPU jobs (default: the cluster's default).
+        #[arg(long)]
+        partition: Option<String>,
+        /// Partition of the training, selection and evaluation jobs, with one GPU each (--device
+        /// cuda: needs a build with --features cuda); without it they run on CPUs.
+        #[arg(long)]
+        gpu_partition: Option<String>,
+        /// Tasks of each array job (generate, align, evaluate).
+        #[arg(long, default_value_t = 8)]
+        shards: usize,
+        /// CPUs per task.
+        #[arg(long, default_value_t = 2)]
+        cpus: usize,
+        /// Training steps of each model (default: the preset's).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Validation pairs that choose each model's checkpoint.
+        #[arg(long, default_value_t = 200)]
+        select_pairs: usize,
+        /// Print the plan, the job scripts and the sbatch lines; submit nothing.
+        #[arg(long)]
+        dry_run: bool,
     },
     /// Lidar odometry (KISS-ICP style: constant velocity, voxel-hash local map, adaptive threshold,
     /// robust point-to-point ICP) from a sequence's 3D lidar scans: writes a TUM trajectory

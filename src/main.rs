@@ -1,7 +1,5 @@
 //! `relockit`: one binary, one subcommand per job.
 
-use std::path::PathBuf;
-
 use anyhow::Result;
 use clap::Parser;
 
@@ -10,6 +8,7 @@ mod bench;
 mod cli;
 mod generate;
 mod reproduce;
+mod slurm;
 mod track;
 mod train;
 mod view;
@@ -72,6 +71,7 @@ fn run(cli: &Cli) -> Result<()> {
             out,
             every,
             limit,
+            shard,
             device,
         } => track::evaluate(
             benchmark,
@@ -82,6 +82,7 @@ fn run(cli: &Cli) -> Result<()> {
             relockit_track::evaluate::Subset {
                 every: *every,
                 limit: *limit,
+                shard: *shard,
             },
             device,
         )
@@ -130,15 +131,40 @@ fn run(cli: &Cli) -> Result<()> {
             select_pairs,
             device,
             no_progress,
+            stage,
+            shard,
         } => reproduce::reproduce(&reproduce::Options {
             preset: preset.clone(),
             out: out
                 .clone()
-                .unwrap_or_else(|| PathBuf::from("runs").join(preset)),
+                .unwrap_or_else(|| reproduce::default_out(preset)),
             steps: *steps,
             select_pairs: (*select_pairs).max(1),
             device: device.clone(),
             progress: !no_progress,
+            stage: *stage,
+            shard: *shard,
+        }),
+        Command::Slurm {
+            preset,
+            out,
+            partition,
+            gpu_partition,
+            shards,
+            cpus,
+            steps,
+            select_pairs,
+            dry_run,
+        } => slurm::slurm(&slurm::Options {
+            target: preset.clone(),
+            out: out.clone(),
+            partition: partition.clone(),
+            gpu_partition: gpu_partition.clone(),
+            shards: *shards,
+            cpus: (*cpus).max(1),
+            steps: *steps,
+            select_pairs: (*select_pairs).max(1),
+            dry_run: *dry_run,
         }),
         Command::Features {
             checkpoint,

@@ -129,7 +129,13 @@ pub fn evaluate(
         || benchmark.join("evaluation").join(split),
         Path::to_path_buf,
     );
-    std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
+    // A shard's config goes with its rows (`OUT/shards/I-of-N/`).
+    let dir = if subset.shard == relockit_core::shard::Shard::ALL {
+        out.clone()
+    } else {
+        relockit_track::evaluate::shard_dir(&out, subset.shard)
+    };
+    std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
     let cfg_json = serde_json::json!({
         "tool": {"name": "relockit", "version": relockit_core::TOOL_VERSION},
         "benchmark": benchmark.display().to_string(),
@@ -139,7 +145,7 @@ pub fn evaluate(
         "track": cfg,
     });
     relockit_core::atomic::write_bytes(
-        &out.join("config.json"),
+        &dir.join("config.json"),
         serde_json::to_string_pretty(&cfg_json)?.as_bytes(),
     )?;
     let say = |m: &str| eprintln!("{m}");
@@ -148,7 +154,7 @@ pub fn evaluate(
     print!("{}", relockit_track::evaluate::markdown(&s));
     println!(
         "\nresults in {} (summary.md, summary.json, cumulative.png/svg, recording.rrd)",
-        out.display()
+        dir.display()
     );
     Ok(s)
 }

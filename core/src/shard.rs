@@ -1,8 +1,9 @@
 //! `--shard I/N`: a contiguous slice of the work, for batch schedulers (`generate-benchmark` over
-//! (sequence, frame) items, `align-sequences --all` over sequence pairs).
+//! (sequence, frame) items, `align-sequences --all` over sequence pairs, `evaluate` over the pairs
+//! of a split).
 
 /// A slice `index` of `count` of the work.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct Shard {
     pub index: usize,
     pub count: usize,
@@ -37,6 +38,11 @@ impl Shard {
     /// their sizes differ by at most one.
     pub fn range(&self, len: usize) -> std::ops::Range<usize> {
         len * self.index / self.count..len * (self.index + 1) / self.count
+    }
+
+    /// The folder name of this shard's part of a stage's output: `I-of-N`.
+    pub fn folder(&self) -> String {
+        format!("{}-of-{}", self.index, self.count)
     }
 }
 

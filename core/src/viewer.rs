@@ -408,11 +408,17 @@ fn python_of(rerun: &Path) -> Result<PathBuf> {
     }
 }
 
-/// A child process killed when dropped.
+/// A child process killed when dropped, with every process of its group: the SDK's `rerun` is a
+/// Python wrapper that starts the native viewer as its child, which must not outlive it.
 struct Killed(Child);
 
 impl Drop for Killed {
     fn drop(&mut self) {
+        let _ = Command::new("kill")
+            .args(["-KILL", "--"])
+            .arg(format!("-{}", self.0.id()))
+            .stderr(Stdio::null())
+            .status();
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
@@ -554,6 +560,8 @@ fn run_viewer(
         .args(recordings)
         .stdout(log_file.try_clone().map_err(|e| Error::io(&log, e))?)
         .stderr(log_file);
+    // Its own process group, so that dropping `Killed` stops the native viewer too.
+    std::os::unix::process::CommandExt::process_group(&mut viewer, 0);
     env(&mut viewer);
     let viewer = Killed(viewer.spawn().map_err(|e| {
         Error::Other(format!(

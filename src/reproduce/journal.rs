@@ -1,4 +1,7 @@
-//! `OUT/stages.json`: per stage, seconds (summed over runs), runs, done and a note.
+//! `OUT/stages.json`: per stage, seconds (summed over runs), runs, done and a note; and, for a job
+//! that runs one stage (`reproduce --stage`, e.g. under Slurm), `OUT/jobs/<job>.json`, the same
+//! record with the host and the scheduler's job id, one file per job so that jobs running side by
+//! side never write the same file.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -14,6 +17,29 @@ pub(super) struct StageRecord {
     pub(super) runs: usize,
     pub(super) done: bool,
     pub(super) note: String,
+    /// The machine of the last run.
+    #[serde(default)]
+    pub(super) host: String,
+    /// The Slurm job of the last run (`JOBID` or `ARRAYJOBID_TASK`), when it ran under Slurm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub(super) slurm_job: Option<String>,
+}
+
+/// This machine's name.
+pub(super) fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .or_else(|_| std::env::var("HOSTNAME"))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+/// The Slurm job this process runs in, if any.
+fn slurm_job() -> Option<String> {
+    let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+    match (var("SLURM_ARRAY_JOB_ID"), var("SLURM_ARRAY_TASK_ID")) {
+        (Some(j), Some(t)) => Some(format!("{j}_{t}")),
+        _ => var("SLURM_JOB_ID"),
+    }
 }
 
 /// `OUT/stages.json`: the stages' timings and state, rewritten (atomically) at every change.
@@ -55,6 +81,8 @@ impl Stages {
         let rec = self.stages.entry(name.to_string()).or_default();
         rec.runs += 1;
         rec.done = false;
+        rec.host = hostname();
+        rec.slurm_job = slurm_job();
         self.save()?;
         let t = Instant::now();
         let r = f();

@@ -7,11 +7,18 @@
 //! OUT/benchmark/training/contrastive train --loss contrastive (the ablation)
 //! OUT/benchmark/evaluation/val-select/<run>-step-N/  select: every checkpoint on a fixed spread
 //!                                    subset of validation pairs; each run's best AUC is chosen
+//!                                    (selection.json: the choice, for the jobs after it)
 //! OUT/benchmark/evaluation/test/     evaluate: identity (no tracking), indirect, gray, both
 //!                                    models' chosen checkpoints; every statistic of the report
+//!                                    (shards/I-of-N/: an evaluation job's slice of the pairs)
 //! OUT/stages.json                    per stage: seconds (summed over runs), runs, done
+//! OUT/jobs/<stage>[-I-of-N].json     the same per job of `--stage` (host, Slurm job id)
 //! OUT/report/                        README.md, report.json, cumulative plots, configs/
 //! ```
+//!
+//! `--stage S [--shard I/N]` runs one stage (or a slice of it) alone, for a batch scheduler
+//! (`relockit slurm` chains the jobs); the earlier stages must be done. A plain `reproduce` then
+//! checks and reuses everything, merges the evaluation's shards and writes the report.
 //!
 //! Every stage is checked before its output is reused: benchmark images and depth maps must
 //! decode (a corrupt one is named, deleted and rendered again), an alignment's files and every
@@ -29,17 +36,51 @@ mod stages;
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result, anyhow, bail};
 use relockit_core::dataset::Dataset;
+use relockit_core::shard::Shard;
 
 use journal::Stages;
 use methods::method_specs;
-use preset::{preset, scene_file};
+pub use preset::resolve;
 use report::write_report;
 use select::select_stage;
 use stages::{align_stage, evaluate_stage, generate_stage, train_stage};
 
+/// One stage of the pipeline, run alone by `reproduce --stage` (a cluster job); the report is
+/// written by a plain `reproduce`, which checks and reuses every stage's output and merges the
+/// evaluation's shards.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Stage {
+    Generate,
+    Align,
+    TrainGn,
+    TrainContrastive,
+    Select,
+    Evaluate,
+}
+
+impl Stage {
+    /// The stage's name in `stages.json` and job names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Generate => "generate",
+            Stage::Align => "align",
+            Stage::TrainGn => "train-gn",
+            Stage::TrainContrastive => "train-contrastive",
+            Stage::Select => "select",
+            Stage::Evaluate => "evaluate",
+        }
+    }
+
+    /// Whether `--shard` splits this stage.
+    pub fn shards(self) -> bool {
+        matches!(self, Stage::Generate | Stage::Align | Stage::Evaluate)
+    }
+}
+
 pub struct Options {
+    /// A preset name (smoke, medium, paper) or a scene file.
     pub preset: String,
     pub out: PathBuf,
     pub steps: Option<usize>,
@@ -47,25 +88,71 @@ pub struct Options {
     pub select_pairs: usize,
     pub device: String,
     pub progress: bool,
+    /// Only this stage (the earlier ones must be done).
+    pub stage: Option<Stage>,
+    /// With `stage`: only this slice of its work.
+    pub shard: Shard,
+}
+
+/// `runs/PRESET`, or `runs/<stem>` for a scene file.
+pub fn default_out(target: &str) -> PathBuf {
+    let stem = std::path::Path::new(target)
+        .file_stem()
+        .map_or_else(|| target.to_owned(), |s| s.to_string_lossy().into_owned());
+    PathBuf::from("runs").join(stem)
 }
 
 pub fn reproduce(opts: &Options) -> Result<()> {
-    let p = preset(&opts.preset)?;
-    let scene = scene_file(p.scene)?;
+    let (p, scene) = resolve(&opts.preset)?;
     std::fs::create_dir_all(&opts.out).with_context(|| opts.out.display().to_string())?;
     let bench = opts.out.join("benchmark");
-    let mut stages = Stages::open(opts.out.join("stages.json"))?;
+    let only = opts.stage;
+    if opts.shard != Shard::ALL && !only.is_some_and(Stage::shards) {
+        bail!("--shard splits one stage: give --stage generate, align or evaluate");
+    }
+    let mut stages = match only {
+        None => Stages::open(opts.out.join("stages.json"))?,
+        Some(stage) => {
+            let jobs = opts.out.join("jobs");
+            std::fs::create_dir_all(&jobs).with_context(|| jobs.display().to_string())?;
+            let name = if opts.shard == Shard::ALL {
+                stage.name().to_owned()
+            } else {
+                format!("{}-{}", stage.name(), opts.shard.folder())
+            };
+            Stages::open(jobs.join(format!("{name}.json")))?
+        }
+    };
+    let want = |s: Stage| only.is_none_or(|o| o == s);
+    let last = |s: Stage| only == Some(s);
 
-    stages.run("generate", || generate_stage(&scene, &bench, opts.progress))?;
+    if want(Stage::Generate) {
+        stages.run("generate", || {
+            generate_stage(&scene, &bench, opts.shard, opts.progress)
+        })?;
+    }
+    if last(Stage::Generate) {
+        return Ok(());
+    }
     let ds = Dataset::open(&bench).with_context(|| format!("opening {}", bench.display()))?;
     let pairs = crate::align::all_alignment_pairs(&ds);
-    stages.run("align", || align_stage(&bench, &pairs))?;
+    if want(Stage::Align) {
+        let mine = &pairs[opts.shard.range(pairs.len())];
+        stages.run("align", || align_stage(&bench, mine))?;
+    }
+    if last(Stage::Align) {
+        return Ok(());
+    }
 
     let mut runs = Vec::new();
     use relockit_train::config::LossMode;
-    for (loss, name) in [
-        (LossMode::Both, "gn"),
-        (LossMode::Contrastive, "contrastive"),
+    for (loss, name, stage) in [
+        (LossMode::Both, "gn", Stage::TrainGn),
+        (
+            LossMode::Contrastive,
+            "contrastive",
+            Stage::TrainContrastive,
+        ),
     ] {
         let mut cfg = crate::train::resolve_config(
             p.train_preset,
@@ -80,17 +167,35 @@ pub fn reproduce(opts: &Options) -> Result<()> {
         cfg.validate()
             .map_err(|m| anyhow!("training config of preset {}: {m}", opts.preset))?;
         let run = bench.join("training").join(name);
-        stages.run(&format!("train-{name}"), || {
-            train_stage(&bench, &run, cfg, &opts.device, opts.progress)
-        })?;
+        if want(stage) {
+            stages.run(stage.name(), || {
+                train_stage(&bench, &run, cfg, &opts.device, opts.progress)
+            })?;
+        }
+        if last(stage) {
+            return Ok(());
+        }
         runs.push(run);
     }
 
-    let selection = stages.run("select", || {
-        select_stage(&bench, &runs, opts.select_pairs, &opts.device)
-    })?;
+    let selection = if want(Stage::Select) {
+        stages.run("select", || {
+            select_stage(&bench, &runs, opts.select_pairs, &opts.device)
+        })?
+    } else {
+        // A job of the evaluation alone takes the choice the select job wrote.
+        select::read_selection(&bench)?
+    };
+    if last(Stage::Select) {
+        return Ok(());
+    }
     let specs = method_specs(&runs, &selection)?;
-    let summary = stages.run("evaluate", || evaluate_stage(&bench, &specs, &opts.device))?;
+    let summary = stages.run("evaluate", || {
+        evaluate_stage(&bench, &specs, opts.shard, &opts.device)
+    })?;
+    if last(Stage::Evaluate) {
+        return Ok(());
+    }
     let so_far = stages.stages.clone();
     stages.run("report", || {
         write_report(

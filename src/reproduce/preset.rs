@@ -5,12 +5,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{Result, anyhow, bail};
 
 /// What a preset runs.
-pub(super) struct Preset {
-    pub(super) scene: &'static str,
-    pub(super) train_preset: &'static str,
-    pub(super) steps: usize,
+pub struct Preset {
+    pub scene: &'static str,
+    pub train_preset: &'static str,
+    pub steps: usize,
     /// Training crop (0: whole images).
-    pub(super) crop: Option<u32>,
+    pub crop: Option<u32>,
 }
 
 pub(super) fn preset(name: &str) -> Result<Preset> {
@@ -33,8 +33,25 @@ pub(super) fn preset(name: &str) -> Result<Preset> {
             steps: 0,
             crop: None,
         },
-        other => bail!("unknown preset {other:?}: use smoke, medium or paper"),
+        other => bail!(
+            "unknown preset {other:?}: use smoke, medium or paper, or give a scene file (.toml)"
+        ),
     })
+}
+
+/// The preset and scene file of `reproduce`'s first argument: a preset name, or a scene file
+/// (`.toml`), which gets the smoke preset's training (300 steps on whole images).
+pub fn resolve(target: &str) -> Result<(Preset, PathBuf)> {
+    let path = Path::new(target);
+    if path.extension().is_some_and(|e| e == "toml") || path.is_file() {
+        if !path.is_file() {
+            bail!("scene file {target} not found");
+        }
+        return Ok((preset("smoke")?, path.to_path_buf()));
+    }
+    let p = preset(target)?;
+    let scene = scene_file(p.scene)?;
+    Ok((p, scene))
 }
 
 /// The scene file of a preset: `scenes/NAME` under the working directory, else the repository's.

@@ -96,6 +96,35 @@ pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
     })
 }
 
+/// The records of the cluster jobs (`OUT/jobs/<job>.json`, one stage each), by job name.
+fn read_jobs(dir: &Path) -> BTreeMap<String, StageRecord> {
+    let mut jobs = BTreeMap::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return jobs;
+    };
+    for path in entries.filter_map(|e| e.ok().map(|e| e.path())) {
+        let Some(name) = path
+            .file_stem()
+            .filter(|_| path.extension().is_some_and(|e| e == "json"))
+        else {
+            continue;
+        };
+        let records: Option<BTreeMap<String, StageRecord>> = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+        match records.and_then(|r| r.into_values().next()) {
+            Some(r) => {
+                jobs.insert(name.to_string_lossy().into_owned(), r);
+            }
+            None => eprintln!(
+                "warning: {} is unreadable; left out of the report",
+                path.display()
+            ),
+        }
+    }
+    jobs
+}
+
 /// `1970-01-01` style date of now (UTC).
 pub(super) fn utc_date() -> String {
     let secs = std::time::SystemTime::now()
@@ -203,13 +232,20 @@ pub(super) fn write_report(
         .collect::<Result<_>>()?;
     let train_rows: Vec<TrainRow> = runs.iter().map(|r| train_row(r)).collect::<Result<_>>()?;
 
+    let scene_hash = format!(
+        "{:016x}",
+        relockit_core::hash::fnv1a_parts(&[
+            &std::fs::read(scene).with_context(|| scene.display().to_string())?
+        ])
+    );
     let mut md = format!(
-        "# relockit reproduce {} — report\n\nWritten {} by relockit {} on {}.\nScene `{}`; benchmark `{}`.\n\n",
+        "# relockit reproduce {} — report\n\nWritten {} by relockit {} on {}.\nScene `{}` (FNV-1a {}); benchmark `{}`.\n\n",
         opts.preset,
         utc_date(),
         relockit_core::TOOL_VERSION,
         machine(),
         scene.display(),
+        scene_hash,
         bench.display()
     );
     let _ = writeln!(
@@ -295,6 +331,22 @@ pub(super) fn write_report(
             s.note.replace('|', "\\|")
         );
     }
+    let jobs = read_jobs(&opts.out.join("jobs"));
+    if !jobs.is_empty() {
+        md.push_str("\n## Cluster jobs (`reproduce --stage`, one record per job in `jobs/`)\n\n| job | host | Slurm job | seconds | runs | done | note |\n| --- | --- | --- | ---: | ---: | --- | --- |\n");
+        for (name, s) in &jobs {
+            let _ = writeln!(
+                md,
+                "| {name} | {} | {} | {:.0} | {} | {} | {} |",
+                s.host,
+                s.slurm_job.as_deref().unwrap_or("-"),
+                s.seconds,
+                s.runs,
+                if s.done { "yes" } else { "no" },
+                s.note.replace('|', "\\|")
+            );
+        }
+    }
     let _ = writeln!(
         md,
         "\n## Versions and configs\n\n```json\n{}\n```\n\nThe resolved scene, alignment, training and evaluation configs are in `configs/`.",
@@ -303,6 +355,7 @@ pub(super) fn write_report(
     relockit_core::atomic::write_bytes(&dir.join("README.md"), md.as_bytes())?;
     let json = serde_json::json!({
         "preset": opts.preset,
+        "scene": {"file": scene.display().to_string(), "fnv1a": scene_hash},
         "date": utc_date(),
         "machine": machine(),
         "versions": versions,
@@ -311,6 +364,7 @@ pub(super) fn write_report(
         "alignment": align_rows,
         "training": train_rows,
         "stages": stages,
+        "jobs": jobs,
     });
     relockit_core::atomic::write_bytes(
         &dir.join("report.json"),

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use relockit_core::dataset::Dataset;
 use relockit_track::evaluate::Subset;
 use serde::{Deserialize, Serialize};
@@ -52,7 +52,7 @@ pub(super) fn select_stage(
     let n = relockit_track::evaluate::load_pairs(&ds, "val")?.len();
     let subset = Subset {
         every: n.div_ceil(pairs.max(1)).max(1),
-        limit: None,
+        ..Subset::ALL
     };
     let mut sel = Selection {
         pairs: n.div_ceil(subset.every),
@@ -112,5 +112,29 @@ pub(super) fn select_stage(
         .collect::<Vec<_>>()
         .join(", ");
     let note = format!("{} validation pairs; {note}", sel.pairs);
+    relockit_core::atomic::write_bytes(
+        &selection_file(bench),
+        serde_json::to_string_pretty(&sel)?.as_bytes(),
+    )?;
     Ok((sel, note))
+}
+
+/// Where the select stage writes its choice.
+fn selection_file(bench: &Path) -> PathBuf {
+    bench
+        .join("evaluation")
+        .join("val-select")
+        .join("selection.json")
+}
+
+/// The choice of the select stage, for a job that runs the evaluation alone.
+pub(super) fn read_selection(bench: &Path) -> Result<Selection> {
+    let path = selection_file(bench);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "{}: no checkpoint choice; run the select stage first (reproduce --stage select)",
+            path.display()
+        )
+    })?;
+    serde_json::from_str(&text).with_context(|| format!("{}: unreadable", path.display()))
 }

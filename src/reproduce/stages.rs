@@ -5,13 +5,22 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, bail};
 use rayon::prelude::*;
 use relockit_core::dataset::Dataset;
+use relockit_core::shard::Shard;
 use relockit_track::evaluate::{Subset, Summary};
 
 /// Benchmark images and depth maps that do not decode are named and deleted, then
-/// `generate-benchmark` (resumable) renders whatever is missing.
-pub(super) fn generate_stage(scene: &Path, bench: &Path, progress: bool) -> Result<((), String)> {
+/// `generate-benchmark` (resumable) renders whatever is missing. A shard (a cluster job) only
+/// renders its slice; the whole stage, run after the shards, checks every file.
+pub(super) fn generate_stage(
+    scene: &Path,
+    bench: &Path,
+    shard: Shard,
+    progress: bool,
+) -> Result<((), String)> {
     let mut removed = 0;
-    if let Ok(ds) = Dataset::open(bench) {
+    if shard == Shard::ALL
+        && let Ok(ds) = Dataset::open(bench)
+    {
         let mut files = Vec::new();
         for s in &ds.manifest.sequences {
             for c in &ds.manifest.rig().cameras {
@@ -45,7 +54,7 @@ pub(super) fn generate_stage(scene: &Path, bench: &Path, progress: bool) -> Resu
         removed = bad.len();
     }
     let opts = relockit_gen::pipeline::GenerateOptions {
-        shard: relockit_gen::pipeline::Shard { index: 0, count: 1 },
+        shard,
         max_images: None,
         progress,
     };
@@ -145,13 +154,20 @@ pub(super) fn train_stage(
     ))
 }
 
+/// The test evaluation of `specs`; a shard (a cluster job) tracks its slice of the pairs into
+/// `evaluation/test/shards/I-of-N/`, and the whole stage takes the shards' rows first.
 pub(super) fn evaluate_stage(
     bench: &Path,
     specs: &[String],
+    shard: Shard,
     device: &str,
 ) -> Result<(Summary, String)> {
     let out = bench.join("evaluation").join("test");
-    let s = crate::track::evaluate(bench, "test", specs, None, Some(&out), Subset::ALL, device)?;
+    let subset = Subset {
+        shard,
+        ..Subset::ALL
+    };
+    let s = crate::track::evaluate(bench, "test", specs, None, Some(&out), subset, device)?;
     // Every method must have a row for every pair (failures included).
     for (m, by) in &s.scores {
         let n = by.get("all").map_or(0, |sc| sc.pairs);

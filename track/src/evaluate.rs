@@ -14,13 +14,14 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rayon::prelude::*;
 use relockit_core::dataset::Dataset;
 use relockit_core::pairs::{Pair, read_pairs};
 use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
+pub use relockit_core::shard::Shard;
 use serde::Serialize;
 
 use crate::direct::{Mode, Pyramid, Reference, TrackConfig, TrackResult, track};
@@ -226,17 +227,84 @@ fn run_prepared(prep: &Prepared, mode: Mode, cfg: &TrackConfig) -> TrackResult {
 
 /// Which pairs of a split to evaluate: every `every`-th (1: all), then at most `limit`. A result's
 /// `index` is its position in this subset; its id columns name the pair.
+///
+/// `shard` (not [`Shard::ALL`]) tracks only that slice of the subset's pairs, for batch
+/// schedulers: its rows go to `OUT/shards/I-of-N/<method>/` with the inputs the whole evaluation
+/// would record, and an evaluation of the whole subset into `OUT` takes every shard's rows made
+/// with its own inputs before it tracks what is left ([`merge_shards`]).
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct Subset {
     pub every: usize,
     pub limit: Option<usize>,
+    pub shard: Shard,
 }
 
 impl Subset {
     pub const ALL: Subset = Subset {
         every: 1,
         limit: None,
+        shard: Shard::ALL,
     };
+}
+
+/// The folder of a shard's part of the evaluation into `out`.
+pub fn shard_dir(out: &Path, shard: Shard) -> PathBuf {
+    out.join("shards").join(shard.folder())
+}
+
+/// Adds to `done` the rows of `method` from every shard folder under `out/shards/` whose
+/// `inputs.json` equals `inputs` (folders in name order; a pair already in `done`, or in an
+/// earlier folder, keeps its row), so the merge does not depend on the order the shards finished.
+/// Returns how many rows were taken.
+fn merge_shards(
+    out: &Path,
+    method: &str,
+    inputs: &outputs::Inputs,
+    done: &mut BTreeMap<usize, PairResult>,
+    say: &dyn Fn(&str),
+) -> Result<usize> {
+    let root = out.join("shards");
+    let Ok(entries) = std::fs::read_dir(&root) else {
+        return Ok(0);
+    };
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    let mut taken = 0;
+    for dir in dirs {
+        if !outputs::results_path(&dir, method).is_file() {
+            continue;
+        }
+        match outputs::read_inputs(&dir, method) {
+            Some(theirs) if theirs.differences(inputs).is_empty() => {}
+            Some(theirs) => {
+                say(&format!(
+                    "{}: made with other inputs ({}): not merged",
+                    outputs::results_path(&dir, method).display(),
+                    theirs.differences(inputs).join(", ")
+                ));
+                continue;
+            }
+            None => continue,
+        }
+        let (rows, bad) = outputs::read_results(&dir, method)?;
+        if !bad.is_empty() {
+            say(&format!(
+                "warning: {}: {} rows could not be read; their pairs are tracked again",
+                outputs::results_path(&dir, method).display(),
+                bad.len()
+            ));
+        }
+        for r in rows {
+            if let std::collections::btree_map::Entry::Vacant(v) = done.entry(r.index) {
+                v.insert(r);
+                taken += 1;
+            }
+        }
+    }
+    Ok(taken)
 }
 
 /// Evaluates `methods` on `split`; `say` gets progress lines.
@@ -256,6 +324,14 @@ pub fn evaluate(
     if let Some(n) = subset.limit {
         pairs.truncate(n);
     }
+    // A shard tracks its slice of the pairs into its own folder; the whole evaluation merges the
+    // shards' rows first.
+    let sharded = subset.shard != Shard::ALL;
+    let range = subset.shard.range(pairs.len());
+    let root = out;
+    let part = shard_dir(root, subset.shard);
+    let out = if sharded { part.as_path() } else { root };
+    std::fs::create_dir_all(out).map_err(|e| relockit_core::Error::io(out, e))?;
     let benchmark_fingerprint = format!(
         "{:016x}",
         relockit_core::hash::fnv1a_parts(&[
@@ -316,6 +392,19 @@ pub fn evaluate(
         }
         let mut done: BTreeMap<usize, PairResult> =
             rows.into_iter().map(|r| (r.index, r)).collect();
+        if sharded {
+            done.retain(|i, _| range.contains(i));
+        } else {
+            let merged = merge_shards(root, &m.name, &inputs, &mut done, say)?;
+            if merged > 0 {
+                say(&format!(
+                    "{}: {merged} rows taken from the shards in {}",
+                    m.name,
+                    root.join("shards").display()
+                ));
+                write_results(out, &m.name, &done)?;
+            }
+        }
         // A row counts only for the pair it names (the split or the subset may have changed), and
         // a pair whose inputs could not be read (no iteration ran) is tried again: its files may
         // have been fixed.
@@ -338,12 +427,12 @@ pub fn evaluate(
                 "{}: {} of {} pairs already done, resuming",
                 m.name,
                 done.len(),
-                pairs.len()
+                range.len()
             ));
         }
-        let todo: Vec<usize> = (0..pairs.len()).filter(|i| !done.contains_key(i)).collect();
+        let todo: Vec<usize> = range.clone().filter(|i| !done.contains_key(i)).collect();
         let progress = relockit_core::progress::Progress::new(
-            pairs.len(),
+            range.len(),
             done.len(),
             true,
             &format!("tracked ({})", m.name),
@@ -431,7 +520,7 @@ pub fn evaluate(
         write_results(out, &m.name, &done)?;
         all.insert(m.name.clone(), done.into_values().collect());
     }
-    let summary = summarize(split, &pairs, &all);
+    let summary = summarize(split, &pairs[range], &all);
     outputs::write_summary(out, &summary)?;
     relockit_core::atomic::write_bytes(&out.join("summary.md"), markdown(&summary).as_bytes())?;
     crate::plot::cumulative(&all, &out.join("cumulative"))?;

@@ -30,6 +30,9 @@ fn err(e: impl std::fmt::Display) -> TrackError {
     TrackError::Recording(e.to_string())
 }
 
+/// The most reference points drawn per set on a query image.
+const DRAWN_POINTS: usize = 400;
+
 /// The timeline of pair indices.
 pub const PAIR_TIMELINE: &str = "pair";
 
@@ -75,8 +78,13 @@ pub fn viewer_layout(methods: &[RecordedMethod]) -> Node {
             .iter()
             .map(|m| format!("+ eval/{}/translation_error_m", m.name))
             .collect::<Vec<_>>(),
+        // The viewer draws the series in entity order, the last name on top: its colour is the
+        // one a filled plot always shows (the others may hide under it).
         Expect::Colour(
-            series_colour(methods, methods.first().map_or("", |m| m.name.as_str())),
+            series_colour(
+                methods,
+                methods.iter().map(|m| m.name.as_str()).max().unwrap_or(""),
+            ),
             0.0005,
         ),
     );
@@ -160,20 +168,23 @@ impl EvalRecorder {
         rec.log(base.as_str(), &EncodedImage::from_file_contents(png))
             .map_err(err)?;
         let cam = &reference.pyramid.cams[0];
-        let pts = |pose: &Pose| reprojected(reference, pose, cam);
+        // At most DRAWN_POINTS of the reference points (evenly spread over the list), small, so
+        // that the three sets and the image stay readable on small images.
+        let stride = reference.points[0].len().div_ceil(DRAWN_POINTS).max(1);
+        let pts = |pose: &Pose| reprojected(reference, pose, cam, stride);
         let sets = [
-            ("before", pts(&Pose::identity()), [230u8, 60, 60], 1.0f32),
+            ("before", pts(&Pose::identity()), [230u8, 60, 60], 0.6f32),
             (
                 "after",
                 pts(&t.refcam_from_querycam.inverse()),
                 [60, 220, 60],
-                1.0,
+                0.6,
             ),
             (
                 "truth",
                 pts(&truth_refcam_from_querycam.inverse()),
                 [70, 110, 250],
-                0.5,
+                0.4,
             ),
         ];
         for (name, p2, color, radius) in sets {
@@ -191,15 +202,18 @@ impl EvalRecorder {
     }
 }
 
-/// Reference points reprojected into the query image with `querycam_from_refcam`.
+/// Every `stride`-th reference point reprojected into the query image with
+/// `querycam_from_refcam` (those in front of the camera).
 pub fn reprojected(
     prep_ref: &Reference,
     querycam_from_refcam: &Pose,
     cam: &relockit_core::camera::PinholeCamera,
+    stride: usize,
 ) -> Vec<[f32; 2]> {
     let pts = &prep_ref.points[0];
     let c0 = &prep_ref.pyramid.cams[0];
     (0..pts.len())
+        .step_by(stride.max(1))
         .filter_map(|i| {
             let p = c0.unproject(&nalgebra::Point2::new(pts.u[i], pts.v[i]), pts.z[i]);
             cam.project(&(querycam_from_refcam * p))
