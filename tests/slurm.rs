@@ -86,19 +86,58 @@ fn json(path: &Path) -> serde_json::Value {
     .expect("json")
 }
 
-/// The report's result tables: tracking, the checkpoint choice, alignment and training without
-/// the timings.
+/// The report's result tables: tracking, the checkpoint choice, alignment and training, without
+/// the timings (`seconds`, `*_ms`).
 fn tables(report: &serde_json::Value) -> serde_json::Value {
-    let mut training = report["training"].clone();
-    for row in training.as_array_mut().expect("training rows") {
-        row.as_object_mut().expect("row").remove("seconds");
+    fn untimed(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.retain(|k, _| k != "seconds" && !k.ends_with("_ms"));
+                m.values_mut().for_each(untimed);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(untimed),
+            _ => {}
+        }
     }
-    serde_json::json!({
+    let mut t = serde_json::json!({
         "tracking": report["tracking"],
         "checkpoint_selection": report["checkpoint_selection"],
         "alignment": report["alignment"],
-        "training": training,
-    })
+        "training": report["training"],
+    });
+    untimed(&mut t);
+    t
+}
+
+/// Where two JSON values differ (numbers beyond a relative 1e-9), one line per place.
+fn differences(a: &serde_json::Value, b: &serde_json::Value, at: &str, out: &mut Vec<String>) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            for k in x.keys().chain(y.keys().filter(|k| !x.contains_key(*k))) {
+                match (x.get(k), y.get(k)) {
+                    (Some(u), Some(v)) => differences(u, v, &format!("{at}/{k}"), out),
+                    (u, v) => out.push(format!("{at}/{k}: {u:?} vs {v:?}")),
+                }
+            }
+        }
+        (Value::Array(x), Value::Array(y)) if x.len() == y.len() => {
+            for (k, (u, v)) in x.iter().zip(y).enumerate() {
+                differences(u, v, &format!("{at}[{k}]"), out);
+            }
+        }
+        (Value::Number(x), Value::Number(y)) => {
+            let (x, y) = (
+                x.as_f64().unwrap_or(f64::NAN),
+                y.as_f64().unwrap_or(f64::NAN),
+            );
+            if (x - y).abs() > 1e-9 * x.abs().max(y.abs()).max(1e-12) {
+                out.push(format!("{at}: {x} vs {y}"));
+            }
+        }
+        _ if a != b => out.push(format!("{at}: {a} vs {b}")),
+        _ => {}
+    }
 }
 
 fn slurm_logs(out: &Path) -> String {
@@ -207,9 +246,17 @@ fn slurm_jobs_give_the_one_process_result() {
         );
     }
     // The same tables.
-    assert_eq!(
-        tables(&json(&one.join("report/report.json"))),
-        tables(&json(&report))
+    let mut diffs = Vec::new();
+    differences(
+        &tables(&json(&one.join("report/report.json"))),
+        &tables(&json(&report)),
+        "",
+        &mut diffs,
+    );
+    assert!(
+        diffs.is_empty(),
+        "the report tables differ (one process, Slurm):\n{}",
+        diffs.join("\n")
     );
     // Every job of the chain left its record, and the report lists them with their Slurm ids.
     let r = json(&report);
@@ -218,7 +265,8 @@ fn slurm_jobs_give_the_one_process_result() {
         "generate-0-of-3",
         "generate-2-of-3",
         "generate",
-        "align",
+        "align-0-of-3",
+        "align-2-of-3",
         "train-gn",
         "train-contrastive",
         "select",
