@@ -237,3 +237,70 @@ fn view_lists_every_recording_of_a_folder() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no .rrd recordings"));
 }
+
+/// `evaluate --shard I/N` tracks a slice into `OUT/shards/I-of-N/`; an evaluation without it takes
+/// the shards' rows and tracks nothing again, and its rows are those of a one-process evaluation.
+#[test]
+fn shards_merge_into_the_one_process_rows() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let body = common::tiny_scene(
+        "weathers = [\"clear_noon\", \"wet_cloudy_sunset\"]",
+        48,
+        36,
+        2,
+        4.0,
+    );
+    let scene = common::write_scene(dir.path(), &body);
+    let bench = dir.path().join("bench");
+    common::assert_ok(&common::generate(&scene, &bench, &[]));
+    let methods = ["--method", "gray", "--method", "identity"];
+    let one = dir.path().join("one");
+    common::assert_ok(&evaluate(&bench, &one, &methods));
+    let split = dir.path().join("split");
+    // The second shard first: the merge must not depend on the order shards finish in.
+    for shard in ["1/2", "0/2"] {
+        let mut args = methods.to_vec();
+        args.extend(["--shard", shard]);
+        common::assert_ok(&evaluate(&bench, &split, &args));
+    }
+    assert!(!split.join("gray/results.csv").exists(), "a shard writes only its own folder");
+    let o = evaluate(&bench, &split, &methods);
+    common::assert_ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("rows taken from the shards"), "{err}");
+    let untimed = |out: &Path, m: &str| -> Vec<String> {
+        let (rows, bad) = relockit_core::outputs::evaluation::read_results(out, m).expect("rows");
+        assert!(bad.is_empty(), "{bad:?}");
+        rows.into_iter()
+            .map(|mut r| {
+                r.ms = 0.0;
+                format!("{r:?}")
+            })
+            .collect()
+    };
+    for m in ["gray", "identity"] {
+        let (a, b) = (untimed(&one, m), untimed(&split, m));
+        assert!(a.len() >= 4, "{m}: {} rows", a.len());
+        assert_eq!(a, b, "{m}: the merged rows differ from one process's");
+        assert!(
+            err.contains(&format!("{m}: {0} of {0} pairs already done", a.len())),
+            "{m}: every pair came from the shards: {err}"
+        );
+        let (first, _) = relockit_core::outputs::evaluation::read_results(
+            &split.join("shards/0-of-2"),
+            m,
+        )
+        .expect("shard rows");
+        assert_eq!(first.len(), a.len() / 2, "{m}: shard 0 of 2");
+    }
+    let s1: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(one.join("summary.json")).expect("summary"),
+    )
+    .expect("json");
+    let s2: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(split.join("summary.json")).expect("summary"),
+    )
+    .expect("json");
+    assert_eq!(s1["scores"]["gray"]["all"]["auc"], s2["scores"]["gray"]["all"]["auc"]);
+    assert_eq!(s1["pairs"], s2["pairs"]);
+}

@@ -12,7 +12,7 @@
 use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
-use re_sdk_types::archetypes::{EncodedImage, Points2D, Points3D, Scalars, SeriesLines};
+use re_sdk_types::archetypes::{EncodedImage, Points2D, Points3D, Scalars};
 use re_sdk_types::datatypes::Rgba32;
 use relockit_core::dataset::Dataset;
 use relockit_core::pose::Pose;
@@ -155,15 +155,7 @@ impl AlignRecorder {
             ("translation_error_m", ERROR_RGB, "translation error (m)"),
             ("fitness", FITNESS_RGB, "fitness"),
         ] {
-            part.rec
-                .log_static(
-                    format!("{base}/{name}"),
-                    &SeriesLines::new()
-                        .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
-                        .with_names([label])
-                        .with_widths([2.0f32]),
-                )
-                .map_err(err)?;
+            viz::style_series(&part.rec, &format!("{base}/{name}"), rgb, label, false)?;
         }
         Ok(AlignRecorder {
             rec: part,

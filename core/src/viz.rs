@@ -19,9 +19,10 @@ use std::path::{Path, PathBuf};
 
 use re_sdk::{RecordingStream, RecordingStreamBuilder};
 use re_sdk_types::archetypes::{
-    DepthImage, EncodedImage, LineStrips3D, Mesh3D, Pinhole, Transform3D, ViewCoordinates,
+    DepthImage, EncodedImage, LineStrips3D, Mesh3D, Pinhole, SeriesLines, SeriesPoints,
+    Transform3D, ViewCoordinates,
 };
-use re_sdk_types::datatypes::Quaternion;
+use re_sdk_types::datatypes::{Quaternion, Rgba32};
 
 use crate::ply::TriMesh;
 use crate::pose::Pose;
@@ -115,6 +116,39 @@ fn transform(pose: &Pose) -> Transform3D {
 }
 
 /// Logs `parent_from_child` at `entity` (time-varying).
+/// The fixed look of the time series at `entity` (static): a line in `rgb`, 2 ui-points wide,
+/// named `label` in the legend, and with `markers` also a marker at every value (for series with
+/// few values, e.g. one per checkpoint, which a line alone would not show). The viewer checks
+/// look for these colours.
+pub fn style_series(
+    rec: &RecordingStream,
+    entity: &str,
+    rgb: [u8; 3],
+    label: &str,
+    markers: bool,
+) -> Result<()> {
+    let color = Rgba32::from_rgb(rgb[0], rgb[1], rgb[2]);
+    rec.log_static(
+        entity,
+        &SeriesLines::new()
+            .with_colors([color])
+            .with_names([label])
+            .with_widths([2.0f32]),
+    )
+    .map_err(rr_err)?;
+    if markers {
+        rec.log_static(
+            entity,
+            &SeriesPoints::new()
+                .with_colors([color])
+                .with_names([label])
+                .with_marker_sizes([4.0f32]),
+        )
+        .map_err(rr_err)?;
+    }
+    Ok(())
+}
+
 pub fn log_pose(rec: &RecordingStream, entity: &str, parent_from_child: &Pose) -> Result<()> {
     rec.log(entity, &transform(parent_from_child))
         .map_err(rr_err)

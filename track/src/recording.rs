@@ -11,8 +11,7 @@
 
 use std::path::Path;
 
-use re_sdk_types::archetypes::{EncodedImage, Points2D, Scalars, SeriesLines};
-use re_sdk_types::datatypes::Rgba32;
+use re_sdk_types::archetypes::{EncodedImage, Points2D, Scalars};
 use relockit_core::dataset::Dataset;
 use relockit_core::pairs::Pair;
 use relockit_core::pose::Pose;
@@ -111,15 +110,13 @@ impl EvalRecorder {
         )?;
         for m in methods {
             let c = series_colour(methods, &m.name);
-            rec.rec
-                .log_static(
-                    format!("eval/{}/translation_error_m", m.name),
-                    &SeriesLines::new()
-                        .with_colors([Rgba32::from_rgb(c[0], c[1], c[2])])
-                        .with_names([m.name.as_str()])
-                        .with_widths([2.0f32]),
-                )
-                .map_err(err)?;
+            relockit_core::viz::style_series(
+                &rec.rec,
+                &format!("eval/{}/translation_error_m", m.name),
+                c,
+                &m.name,
+                false,
+            )?;
         }
         Ok(EvalRecorder { rec })
     }

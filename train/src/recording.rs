@@ -13,8 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
-use re_sdk_types::archetypes::{EncodedImage, Scalars, SeriesLines, SeriesPoints};
-use re_sdk_types::datatypes::Rgba32;
+use re_sdk_types::archetypes::{EncodedImage, Scalars};
 
 use relockit_core::viewer::{Expect, Kind, Node};
 use relockit_core::viz::{Look, PartialRecording};
@@ -118,28 +117,15 @@ impl TrainRecorder {
                 Look::new("train", &viewer_layout(), STEP_TIMELINE),
             )?;
             for (entity, label, rgb) in SERIES {
-                part.rec
-                    .log_static(
-                        format!("train/{entity}"),
-                        &SeriesLines::new()
-                            .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
-                            .with_names([label])
-                            .with_widths([2.0f32]),
-                    )
-                    .map_err(err)?;
                 // Validation comes once per checkpoint: markers too, so that a run with one
                 // checkpoint still shows its value.
-                if entity.starts_with("val/") {
-                    part.rec
-                        .log_static(
-                            format!("train/{entity}"),
-                            &SeriesPoints::new()
-                                .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
-                                .with_names([label])
-                                .with_marker_sizes([4.0f32]),
-                        )
-                        .map_err(err)?;
-                }
+                relockit_core::viz::style_series(
+                    &part.rec,
+                    &format!("train/{entity}"),
+                    rgb,
+                    label,
+                    entity.starts_with("val/"),
+                )?;
             }
             Some(part)
         } else {
