@@ -263,7 +263,10 @@ fn shards_merge_into_the_one_process_rows() {
         args.extend(["--shard", shard]);
         common::assert_ok(&evaluate(&bench, &split, &args));
     }
-    assert!(!split.join("gray/results.csv").exists(), "a shard writes only its own folder");
+    assert!(
+        !split.join("gray/results.csv").exists(),
+        "a shard writes only its own folder"
+    );
     let o = evaluate(&bench, &split, &methods);
     common::assert_ok(&o);
     let err = String::from_utf8_lossy(&o.stderr);
@@ -286,21 +289,21 @@ fn shards_merge_into_the_one_process_rows() {
             err.contains(&format!("{m}: {0} of {0} pairs already done", a.len())),
             "{m}: every pair came from the shards: {err}"
         );
-        let (first, _) = relockit_core::outputs::evaluation::read_results(
-            &split.join("shards/0-of-2"),
-            m,
-        )
-        .expect("shard rows");
+        let (first, _) =
+            relockit_core::outputs::evaluation::read_results(&split.join("shards/0-of-2"), m)
+                .expect("shard rows");
         assert_eq!(first.len(), a.len() / 2, "{m}: shard 0 of 2");
     }
-    let s1: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(one.join("summary.json")).expect("summary"),
-    )
-    .expect("json");
+    let s1: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(one.join("summary.json")).expect("summary"))
+            .expect("json");
     let s2: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(split.join("summary.json")).expect("summary"),
     )
     .expect("json");
-    assert_eq!(s1["scores"]["gray"]["all"]["auc"], s2["scores"]["gray"]["all"]["auc"]);
+    assert_eq!(
+        s1["scores"]["gray"]["all"]["auc"],
+        s2["scores"]["gray"]["all"]["auc"]
+    );
     assert_eq!(s1["pairs"], s2["pairs"]);
 }
