@@ -247,6 +247,10 @@ pub enum Command {
         /// With --stage generate, align or evaluate: only slice I of N of its work.
         #[arg(long, default_value = "0/1", requires = "stage")]
         shard: Shard,
+        /// Training config (TOML) of both models instead of the preset's (a scene file gets
+        /// the preset nearest to its image width); --steps still overrides its steps.
+        #[arg(long)]
+        train_config: Option<PathBuf>,
     },
     /// The `reproduce` pipeline as Slurm jobs chained by `--dependency=afterok`: generate (an
     /// array of --shards), check, align (array), train both models (on --gpu-partition when
@@ -278,6 +282,9 @@ pub enum Command {
         /// Validation pairs that choose each model's checkpoint.
         #[arg(long, default_value_t = 200)]
         select_pairs: usize,
+        /// Training config (TOML) of both models, as for reproduce.
+        #[arg(long)]
+        train_config: Option<PathBuf>,
         /// Print the plan, the job scripts and the sbatch lines; submit nothing.
         #[arg(long)]
         dry_run: bool,

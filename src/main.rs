@@ -133,6 +133,7 @@ fn run(cli: &Cli) -> Result<()> {
             no_progress,
             stage,
             shard,
+            train_config,
         } => reproduce::reproduce(&reproduce::Options {
             preset: preset.clone(),
             out: out
@@ -144,6 +145,7 @@ fn run(cli: &Cli) -> Result<()> {
             progress: !no_progress,
             stage: *stage,
             shard: *shard,
+            train_config: train_config.clone(),
         }),
         Command::Slurm {
             preset,
@@ -154,6 +156,7 @@ fn run(cli: &Cli) -> Result<()> {
             cpus,
             steps,
             select_pairs,
+            train_config,
             dry_run,
         } => slurm::slurm(&slurm::Options {
             target: preset.clone(),
@@ -164,6 +167,7 @@ fn run(cli: &Cli) -> Result<()> {
             cpus: (*cpus).max(1),
             steps: *steps,
             select_pairs: (*select_pairs).max(1),
+            train_config: train_config.clone(),
             dry_run: *dry_run,
         }),
         Command::Features {

@@ -33,6 +33,7 @@ pub struct Options {
     pub cpus: usize,
     pub steps: Option<usize>,
     pub select_pairs: usize,
+    pub train_config: Option<PathBuf>,
     pub dry_run: bool,
 }
 
@@ -267,6 +268,17 @@ fn script(job: &Job, opts: &Options, target: &str, exe: &Path, out: &Path) -> St
     ];
     if let Some(n) = opts.steps {
         cmd.extend(["--steps".into(), n.to_string()]);
+    }
+    if let Some(f) = &opts.train_config {
+        cmd.extend([
+            "--train-config".into(),
+            quote(
+                &absolute(f)
+                    .unwrap_or_else(|_| f.clone())
+                    .display()
+                    .to_string(),
+            ),
+        ]);
     }
     if let Some(stage) = job.stage {
         cmd.extend(["--stage".into(), stage.name().into()]);

@@ -1,6 +1,7 @@
-//! `relockit slurm` on a real one-node Slurm cluster (`scripts/slurm-local.sh`): the pipeline of a
-//! small scene as chained jobs with several shards per stage must give the benchmark of a
-//! one-process `reproduce` byte for byte and the same report tables, and the report names the jobs.
+//! `relockit reproduce SCENE.toml` on a scene file that is no preset, then `relockit slurm` on a
+//! real one-node Slurm cluster (`scripts/slurm-local.sh`): the pipeline of the same scene as
+//! chained jobs with several shards per stage must give the benchmark of the one-process
+//! `reproduce` byte for byte and the same report tables, and the report names the jobs.
 //! Where Slurm cannot be started (not root, no packages) the test says why and skips; with
 //! `RELOCKIT_REQUIRE_SLURM=1` (CI) it fails instead.
 
@@ -161,9 +162,6 @@ fn slurm_logs(out: &Path) -> String {
 #[test]
 fn slurm_jobs_give_the_one_process_result() {
     let tmp = tempfile::tempdir().expect("tempdir");
-    let Some(cluster) = start_cluster(&tmp.path().join("cluster")) else {
-        return;
-    };
     let scene = small_scene(tmp.path());
     let args = ["--steps", "12", "--select-pairs", "20"];
 
@@ -181,6 +179,22 @@ fn slurm_jobs_give_the_one_process_result() {
             .expect("reproduce"),
     );
     eprintln!("one-process reproduce: {:.0} s", t0.elapsed().as_secs_f64());
+    // A scene file that is no preset runs end to end, and its report names it with its hash.
+    let r = json(&one.join("report/report.json"));
+    assert_eq!(
+        r["scene"]["file"].as_str(),
+        Some(scene.to_str().expect("utf-8"))
+    );
+    assert_eq!(
+        r["scene"]["fnv1a"].as_str().map(str::len),
+        Some(16),
+        "{}",
+        r["scene"]
+    );
+
+    let Some(cluster) = start_cluster(&tmp.path().join("cluster")) else {
+        return;
+    };
 
     let out = tmp.path().join("cluster-run");
     let t0 = Instant::now();

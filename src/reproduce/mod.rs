@@ -92,6 +92,9 @@ pub struct Options {
     pub stage: Option<Stage>,
     /// With `stage`: only this slice of its work.
     pub shard: Shard,
+    /// Both models' training config (the loss is set per model; `steps` still overrides),
+    /// instead of the preset's.
+    pub train_config: Option<PathBuf>,
 }
 
 /// `runs/PRESET`, or `runs/<stem>` for a scene file.
@@ -104,6 +107,19 @@ pub fn default_out(target: &str) -> PathBuf {
 
 pub fn reproduce(opts: &Options) -> Result<()> {
     let (p, scene) = resolve(&opts.preset)?;
+    if p.name != opts.preset {
+        eprintln!(
+            "scene file {}: {}",
+            scene.display(),
+            match &opts.train_config {
+                Some(f) => format!("trained with {}", f.display()),
+                None => format!(
+                    "trained with the {} preset's settings (the nearest image width)",
+                    p.name
+                ),
+            }
+        );
+    }
     std::fs::create_dir_all(&opts.out).with_context(|| opts.out.display().to_string())?;
     let bench = opts.out.join("benchmark");
     let only = opts.stage;
@@ -154,16 +170,24 @@ pub fn reproduce(opts: &Options) -> Result<()> {
             Stage::TrainContrastive,
         ),
     ] {
-        let mut cfg = crate::train::resolve_config(
-            p.train_preset,
-            None,
-            Some(loss),
-            opts.steps.or((p.steps > 0).then_some(p.steps)),
-            None,
-        )?;
-        if let Some(c) = p.crop {
-            cfg.data.crop = c;
-        }
+        let cfg = match &opts.train_config {
+            Some(file) => {
+                crate::train::resolve_config("default", Some(file), Some(loss), opts.steps, None)?
+            }
+            None => {
+                let mut cfg = crate::train::resolve_config(
+                    p.train_preset,
+                    None,
+                    Some(loss),
+                    opts.steps.or((p.steps > 0).then_some(p.steps)),
+                    None,
+                )?;
+                if let Some(c) = p.crop {
+                    cfg.data.crop = c;
+                }
+                cfg
+            }
+        };
         cfg.validate()
             .map_err(|m| anyhow!("training config of preset {}: {m}", opts.preset))?;
         let run = bench.join("training").join(name);

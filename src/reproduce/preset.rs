@@ -6,6 +6,7 @@ use anyhow::{Result, anyhow, bail};
 
 /// What a preset runs.
 pub struct Preset {
+    pub name: &'static str,
     pub scene: &'static str,
     pub train_preset: &'static str,
     pub steps: usize,
@@ -16,18 +17,21 @@ pub struct Preset {
 pub(super) fn preset(name: &str) -> Result<Preset> {
     Ok(match name {
         "smoke" => Preset {
+            name: "smoke",
             scene: "smoke.toml",
             train_preset: "default",
             steps: 300,
             crop: None,
         },
         "medium" => Preset {
+            name: "medium",
             scene: "medium.toml",
             train_preset: "default",
             steps: 1000,
             crop: Some(128),
         },
         "paper" => Preset {
+            name: "paper",
             scene: "paper.toml",
             train_preset: "paper",
             steps: 0,
@@ -40,14 +44,25 @@ pub(super) fn preset(name: &str) -> Result<Preset> {
 }
 
 /// The preset and scene file of `reproduce`'s first argument: a preset name, or a scene file
-/// (`.toml`), which gets the smoke preset's training (300 steps on whole images).
+/// (`.toml`), which gets the training of the preset nearest to its image width (smoke 128,
+/// medium 256, paper 512 pixels; nearest on a log scale).
 pub fn resolve(target: &str) -> Result<(Preset, PathBuf)> {
     let path = Path::new(target);
     if path.extension().is_some_and(|e| e == "toml") || path.is_file() {
         if !path.is_file() {
             bail!("scene file {target} not found");
         }
-        return Ok((preset("smoke")?, path.to_path_buf()));
+        let scene = relockit_gen::config::load_scene(path)
+            .map_err(|e| anyhow!("scene file {target}: {e}"))?;
+        let width = f64::from(scene.config.render.width.max(1));
+        let nearest = [("smoke", 128.0), ("medium", 256.0), ("paper", 512.0)]
+            .into_iter()
+            .min_by(|a, b| {
+                let d = |w: f64| (width / w).ln().abs();
+                d(a.1).total_cmp(&d(b.1))
+            })
+            .map_or("smoke", |(n, _)| n);
+        return Ok((preset(nearest)?, path.to_path_buf()));
     }
     let p = preset(target)?;
     let scene = scene_file(p.scene)?;

@@ -77,14 +77,14 @@ pub fn viewer_layout(methods: &[RecordedMethod]) -> Node {
             .iter()
             .map(|m| format!("+ eval/{}/translation_error_m", m.name))
             .collect::<Vec<_>>(),
-        // The viewer draws the series in entity order, the last name on top: its colour is the
-        // one a filled plot always shows (the others may hide under it).
+        // The series overlap and hide each other (the first, `identity`, lay wholly under the
+        // others on smoke): the check asks for a line's worth of the last name's colour.
         Expect::Colour(
             series_colour(
                 methods,
                 methods.iter().map(|m| m.name.as_str()).max().unwrap_or(""),
             ),
-            0.0005,
+            0.0001,
         ),
     );
     let curves = Node::view(
