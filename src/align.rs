@@ -24,15 +24,18 @@ pub fn parse_init(s: &str) -> Result<relockit_core::pose::Pose> {
 
 /// Every query sequence with its route's reference-weather sequence: `(reference, query)`.
 pub fn all_alignment_pairs(ds: &relockit_core::dataset::Dataset) -> Vec<(String, String)> {
-    let m = &ds.manifest;
+    alignment_pairs(&ds.manifest.sequences, &ds.manifest.reference_weather)
+}
+
+/// Every (reference, query) sequence pair `--all` aligns among `seqs`: each sequence of the
+/// reference weather with every other sequence of its route.
+pub fn alignment_pairs(
+    seqs: &[relockit_core::dataset::SequenceInfo],
+    reference_weather: &str,
+) -> Vec<(String, String)> {
     let mut v = Vec::new();
-    for r in m
-        .sequences
-        .iter()
-        .filter(|s| s.weather == m.reference_weather)
-    {
-        for q in m
-            .sequences
+    for r in seqs.iter().filter(|s| s.weather == reference_weather) {
+        for q in seqs
             .iter()
             .filter(|s| s.route == r.route && s.name != r.name)
         {

@@ -84,28 +84,22 @@ fn size_of(scene: &Path) -> Result<Size> {
     let r = &s.config.render;
     let pixels = f64::from(r.width) * f64::from(r.height);
     let reference = s.config.reference_weather();
-    let mut sequence_pairs = 0;
-    let mut query_frames = 0;
-    for q in plan
-        .sequences
-        .iter()
-        .filter(|q| q.info.weather != reference)
-    {
-        let refs = plan
-            .sequences
+    let infos: Vec<_> = plan.sequences.iter().map(|q| q.info.clone()).collect();
+    let aligned = crate::align::alignment_pairs(&infos, reference);
+    let frames_of = |name: &str| {
+        infos
             .iter()
-            .filter(|r| r.info.weather == reference && r.info.route == q.info.route)
-            .count();
-        sequence_pairs += refs;
-        query_frames += refs * q.info.num_frames;
-    }
+            .find(|i| i.name == name)
+            .map_or(0, |i| i.num_frames)
+    };
+    let query_frames = aligned.iter().map(|(_, q)| frames_of(q)).sum();
     let pairs = relockit_gen::pairs::build_pairs(&plan, &s.config.pairs, reference);
     let count = |split: &str| pairs.get(split).map_or(0, Vec::len);
     Ok(Size {
         images: frames * cams,
         msamples: (frames * cams) as f64 * pixels * f64::from(r.spp) / 1e6,
         pixels,
-        sequence_pairs,
+        sequence_pairs: aligned.len(),
         query_frames,
         test_pairs: count("test"),
         val_pairs: count("val"),

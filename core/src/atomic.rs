@@ -11,16 +11,20 @@ use crate::{Error, Result};
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
-/// This machine's name (for temp files in folders shared between machines).
-pub fn host() -> String {
+/// This machine's name as the kernel gives it, if it can be read.
+pub fn hostname() -> Option<String> {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|h| {
-            h.trim()
-                .chars()
-                .filter(|c| c.is_ascii_alphanumeric())
-                .collect()
-        })
-        .unwrap_or_else(|_| "host".into())
+        .ok()
+        .map(|h| h.trim().to_owned())
+}
+
+/// This machine's name in letters and digits only (for temp files in folders shared between
+/// machines).
+pub fn host() -> String {
+    hostname().map_or_else(
+        || "host".into(),
+        |h| h.chars().filter(|c| c.is_ascii_alphanumeric()).collect(),
+    )
 }
 
 /// The temporary sibling that `path` is first written to: `.NAME.tmp-HOST-PID-N`.

@@ -115,7 +115,6 @@ fn transform(pose: &Pose) -> Transform3D {
     )
 }
 
-/// Logs `parent_from_child` at `entity` (time-varying).
 /// The fixed look of the time series at `entity` (static): a line in `rgb`, 2 ui-points wide,
 /// named `label` in the legend, and with `markers` also a marker at every value (for series with
 /// few values, e.g. one per checkpoint, which a line alone would not show). The viewer checks
@@ -149,6 +148,7 @@ pub fn style_series(
     Ok(())
 }
 
+/// Logs `parent_from_child` at `entity` (time-varying).
 pub fn log_pose(rec: &RecordingStream, entity: &str, parent_from_child: &Pose) -> Result<()> {
     rec.log(entity, &transform(parent_from_child))
         .map_err(rr_err)

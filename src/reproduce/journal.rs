@@ -25,14 +25,6 @@ pub(super) struct StageRecord {
     pub(super) slurm_job: Option<String>,
 }
 
-/// This machine's name.
-pub(super) fn hostname() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|s| s.trim().to_string())
-        .or_else(|_| std::env::var("HOSTNAME"))
-        .unwrap_or_else(|_| "unknown".into())
-}
-
 /// The Slurm job this process runs in, if any.
 fn slurm_job() -> Option<String> {
     let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
@@ -81,7 +73,9 @@ impl Stages {
         let rec = self.stages.entry(name.to_string()).or_default();
         rec.runs += 1;
         rec.done = false;
-        rec.host = hostname();
+        rec.host = relockit_core::atomic::hostname()
+            .or_else(|| std::env::var("HOSTNAME").ok())
+            .unwrap_or_else(|| "unknown".into());
         rec.slurm_job = slurm_job();
         self.save()?;
         let t = Instant::now();

@@ -97,10 +97,10 @@ pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
 }
 
 /// The records of the cluster jobs (`OUT/jobs/<job>.json`, one stage each), by job name.
-fn read_jobs(dir: &Path) -> BTreeMap<String, StageRecord> {
+fn read_jobs(dir: &Path) -> Result<BTreeMap<String, StageRecord>> {
     let mut jobs = BTreeMap::new();
     let Ok(entries) = std::fs::read_dir(dir) else {
-        return jobs;
+        return Ok(jobs);
     };
     for path in entries.filter_map(|e| e.ok().map(|e| e.path())) {
         let Some(name) = path
@@ -109,20 +109,16 @@ fn read_jobs(dir: &Path) -> BTreeMap<String, StageRecord> {
         else {
             continue;
         };
-        let records: Option<BTreeMap<String, StageRecord>> = std::fs::read_to_string(&path)
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok());
-        match records.and_then(|r| r.into_values().next()) {
-            Some(r) => {
-                jobs.insert(name.to_string_lossy().into_owned(), r);
-            }
-            None => eprintln!(
-                "warning: {} is unreadable; left out of the report",
-                path.display()
-            ),
+        // An unreadable record is named by the journal's reader and left out.
+        if let Some(r) = super::journal::Stages::open(path.clone())?
+            .stages
+            .into_values()
+            .next()
+        {
+            jobs.insert(name.to_string_lossy().into_owned(), r);
         }
     }
-    jobs
+    Ok(jobs)
 }
 
 /// `1970-01-01` style date of now (UTC).
@@ -331,7 +327,7 @@ pub(super) fn write_report(
             s.note.replace('|', "\\|")
         );
     }
-    let jobs = read_jobs(&opts.out.join("jobs"));
+    let jobs = read_jobs(&opts.out.join("jobs"))?;
     if !jobs.is_empty() {
         md.push_str("\n## Cluster jobs (`reproduce --stage`, one record per job in `jobs/`)\n\n| job | host | Slurm job | seconds | runs | done | note |\n| --- | --- | --- | ---: | ---: | --- | --- |\n");
         for (name, s) in &jobs {

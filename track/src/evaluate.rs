@@ -277,17 +277,17 @@ fn merge_shards(
         if !outputs::results_path(&dir, method).is_file() {
             continue;
         }
-        match outputs::read_inputs(&dir, method) {
-            Some(theirs) if theirs.differences(inputs).is_empty() => {}
-            Some(theirs) => {
-                say(&format!(
-                    "{}: made with other inputs ({}): not merged",
-                    outputs::results_path(&dir, method).display(),
-                    theirs.differences(inputs).join(", ")
-                ));
-                continue;
-            }
-            None => continue,
+        let Some(theirs) = outputs::read_inputs(&dir, method) else {
+            continue;
+        };
+        let changed = theirs.differences(inputs);
+        if !changed.is_empty() {
+            say(&format!(
+                "{}: made with other inputs ({}): not merged",
+                outputs::results_path(&dir, method).display(),
+                changed.join(", ")
+            ));
+            continue;
         }
         let (rows, bad) = outputs::read_results(&dir, method)?;
         if !bad.is_empty() {
