@@ -80,15 +80,29 @@ pub fn bench_render(
     sequences: &[String],
     cameras: &[String],
     frames: &[usize],
+    qualities: &[String],
     reference_spp: u32,
     out: &Path,
 ) -> Result<()> {
+    use relockit_gen::config::DenoiseQuality;
     let say = |m: &str| eprintln!("{m}");
+    let qualities = qualities
+        .iter()
+        .map(|q| match q.as_str() {
+            "fast" => Ok(DenoiseQuality::Fast),
+            "balanced" => Ok(DenoiseQuality::Balanced),
+            "high" => Ok(DenoiseQuality::High),
+            other => Err(anyhow::anyhow!(
+                "--quality {other}: not a denoiser quality (fast, balanced, high)"
+            )),
+        })
+        .collect::<Result<Vec<_>>>()?;
     let r = relockit_gen::bench_render::bench_render(
         scene,
         sequences,
         cameras,
         frames,
+        &qualities,
         reference_spp,
         out,
         &say,
@@ -104,27 +118,30 @@ pub fn bench_render(
         r.frames,
         r.cameras.join(", ")
     );
-    println!("| mode | PSNR mean dB | min | max | images/min |");
-    println!("| --- | ---: | ---: | ---: | ---: |");
+    println!("| mode | PSNR mean dB | min | max | SSIM mean | min | images/min | time / plain |");
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let plain_s = r.modes.first().map_or(f64::NAN, |m| m.seconds);
     for m in &r.modes {
-        let p = &m.psnr_db;
-        if p.is_empty() {
-            println!("| {} | | | | {:.1} |", m.mode, m.images_per_min);
-        } else {
+        let stats = |p: &[f64]| {
             let mean = p.iter().sum::<f64>() / p.len() as f64;
             let min = p.iter().copied().fold(f64::INFINITY, f64::min);
             let max = p.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            (mean, min, max)
+        };
+        let ratio = m.seconds / plain_s;
+        if m.psnr_db.is_empty() {
             println!(
-                "| {} | {mean:.2} | {min:.2} | {max:.2} | {:.1} |",
+                "| {} | | | | | | {:.1} | {ratio:.2}x |",
+                m.mode, m.images_per_min
+            );
+        } else {
+            let (mean, min, max) = stats(&m.psnr_db);
+            let (smean, smin, _) = stats(&m.ssim);
+            println!(
+                "| {} | {mean:.2} | {min:.2} | {max:.2} | {smean:.4} | {smin:.4} | {:.1} | {ratio:.2}x |",
                 m.mode, m.images_per_min
             );
         }
-    }
-    if let [plain, denoised, ..] = &r.modes[..] {
-        println!(
-            "denoised / plain render time per image: {:.2}x",
-            plain.images_per_min / denoised.images_per_min
-        );
     }
     println!("images and render-bench.json in {}", out.display());
     Ok(())

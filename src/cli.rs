@@ -356,7 +356,7 @@ pub enum ImportCommand {
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Image quality and render speed with and without denoising: views of a scene at its spp,
-    /// plain and denoised, against a high-spp reference (PSNR of the stored 8-bit images).
+    /// plain and denoised, against a high-spp reference (PSNR and SSIM of the stored 8-bit images).
     Render {
         /// The scene file (e.g. scenes/smoke.toml).
         scene: PathBuf,
@@ -369,6 +369,10 @@ pub enum BenchCommand {
         /// Frames (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "0")]
         frames: Vec<usize>,
+        /// Denoiser qualities to compare (comma-separated among fast, balanced, high; default:
+        /// the scene's `[render] denoise_quality`).
+        #[arg(long, value_delimiter = ',')]
+        quality: Vec<String>,
         #[arg(long, default_value_t = 512)]
         reference_spp: u32,
         /// Where the scene files and the rendered views go.

@@ -188,8 +188,9 @@ fn every_weather_preset_renders() {
     }
 }
 
-/// Denoising brings the scene-spp images closer to a high-spp reference of the same views, and the
-/// bench names a missing camera.
+/// Denoising (at both of the qualities asked for) brings the scene-spp images closer to a high-spp
+/// reference of the same views, in PSNR and SSIM, and the bench names a missing camera and an
+/// unknown quality.
 #[test]
 fn denoising_moves_images_toward_the_reference() {
     let body = common::tiny_scene("weathers = [\"clear_noon\"]", 48, 32, 4, 0.5);
@@ -199,7 +200,7 @@ fn denoising_moves_images_toward_the_reference() {
     let run = common::relockit()
         .args(["bench", "render"])
         .arg(&scene)
-        .args(["--reference-spp", "256", "--out"])
+        .args(["--quality", "fast,high", "--reference-spp", "256", "--out"])
         .arg(&out)
         .output()
         .expect("run relockit");
@@ -208,22 +209,43 @@ fn denoising_moves_images_toward_the_reference() {
         &std::fs::read_to_string(out.join("render-bench.json")).expect("render-bench.json"),
     )
     .expect("json");
-    let mean = |k: usize| {
-        let v: Vec<f64> = report["modes"][k]["psnr_db"]
+    let mean = |k: usize, key: &str| {
+        let v: Vec<f64> = report["modes"][k][key]
             .as_array()
-            .expect("psnr list")
+            .expect("figure list")
             .iter()
             .map(|x| x.as_f64().expect("number"))
             .collect();
         assert_eq!(v.len(), 2, "both cameras of the rig at frame 0");
         v.iter().sum::<f64>() / v.len() as f64
     };
-    let (plain, denoised) = (mean(0), mean(1));
+    assert_eq!(report["modes"].as_array().map(Vec::len), Some(4));
+    let plain = mean(0, "psnr_db");
+    let plain_ssim = mean(0, "ssim");
     assert!(
-        denoised > plain + 3.0,
-        "denoised {denoised:.2} dB is not clearly above plain {plain:.2} dB"
+        plain_ssim > 0.0 && plain_ssim < 1.0,
+        "plain SSIM {plain_ssim}"
     );
-    assert_eq!(report["modes"][1]["denoise"], true);
+    for (k, quality) in [(1, "fast"), (2, "high")] {
+        assert_eq!(report["modes"][k]["denoise"], quality);
+        let denoised = mean(k, "psnr_db");
+        assert!(
+            denoised > plain + 3.0,
+            "denoised ({quality}) {denoised:.2} dB is not clearly above plain {plain:.2} dB"
+        );
+        let ssim = mean(k, "ssim");
+        assert!(
+            ssim > plain_ssim && ssim <= 1.0,
+            "denoised ({quality}) SSIM {ssim:.4} not above plain {plain_ssim:.4}"
+        );
+        assert!(report["modes"][k]["seconds"].as_f64().expect("seconds") > 0.0);
+    }
+    assert!(
+        report["modes"][3]["psnr_db"]
+            .as_array()
+            .expect("list")
+            .is_empty()
+    );
     assert!(out.join("compare.png").is_file());
     let bad = common::relockit()
         .args(["bench", "render"])
@@ -236,6 +258,19 @@ fn denoising_moves_images_toward_the_reference() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(
         err.contains("no camera 'rear'") && err.contains("front"),
+        "{err}"
+    );
+    let bad = common::relockit()
+        .args(["bench", "render"])
+        .arg(&scene)
+        .args(["--quality", "best", "--out"])
+        .arg(&out)
+        .output()
+        .expect("run relockit");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("--quality best") && err.contains("fast"),
         "{err}"
     );
 }

@@ -1,17 +1,17 @@
 //! `relockit bench render SCENE`: what denoising buys. A few views of the scene are rendered at its
-//! spp without and with denoising and at a high spp (the reference), each through the benchmark's
-//! own post-processing to the stored 8-bit image; printed: PSNR against the reference per mode and
-//! images per minute (Mitsuba's time per request: render, depth pass, denoising; for the two
-//! scene-spp modes the first render after each scene load, which compiles the kernels, is not
-//! timed). `compare.png`
-//! shows every view plain | denoised | reference.
+//! spp without and with denoising (at one or more denoiser qualities) and at a high spp (the
+//! reference), each through the benchmark's own post-processing to the stored 8-bit image; printed:
+//! PSNR and SSIM against the reference per mode and images per minute (Mitsuba's time per request:
+//! render, depth pass, denoising). The modes take turns view by view, so the machine's load falls
+//! on all of them alike; the first render of each mode after a scene load, which compiles the
+//! kernels, is not timed. `compare.png` shows every view plain | denoised | reference.
 
 use std::path::Path;
 
 use image::RgbImage;
 use serde::Serialize;
 
-use crate::config::load_scene;
+use crate::config::{DenoiseQuality, load_scene};
 use crate::pipeline::{build_manifest, extra_textures, image_seed, read_f32, write_static};
 use crate::plan::build_plan;
 use crate::render::pyenv;
@@ -25,10 +25,15 @@ use relockit_core::dataset::Layout;
 pub struct ModeFigures {
     pub mode: String,
     pub spp: u32,
-    pub denoise: bool,
+    /// The denoiser's quality, or none (plain).
+    pub denoise: Option<String>,
     /// Per view, dB against the reference (absent for the reference itself).
     pub psnr_db: Vec<f64>,
+    /// Per view, SSIM of the luma against the reference's ([`ssim`]).
+    pub ssim: Vec<f64>,
     pub images_per_min: f64,
+    /// Mitsuba's time over all views (render, depth pass, denoising).
+    pub seconds: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -60,14 +65,29 @@ pub fn psnr(a: &RgbImage, reference: &RgbImage) -> f64 {
     }
 }
 
+/// SSIM of the luma of `a` against `reference` (`image-compare`'s mean SSIM over 8x8 windows,
+/// K1 = 0.01, K2 = 0.03): 1 for equal images.
+pub fn ssim(a: &RgbImage, reference: &RgbImage) -> f64 {
+    image_compare::gray_similarity_structure(
+        &image_compare::Algorithm::MSSIMSimple,
+        &image::imageops::grayscale(a),
+        &image::imageops::grayscale(reference),
+    )
+    .map(|s| s.score)
+    .unwrap_or(f64::NAN)
+}
+
 /// Renders frames `frames` of `cameras` (none: all) of `sequences` (none: the first) of `scene_path`
-/// in the three modes; the static scene files and the images go to `out`
+/// plain, denoised at each of `qualities` (none: the scene's `denoise_quality`) and at
+/// `reference_spp`; the static scene files and the images go to `out`
 /// (`mode-<k>/<sequence>_<camera>_<frame>.png`, and `compare.png`).
+#[allow(clippy::too_many_arguments)]
 pub fn bench_render(
     scene_path: &Path,
     sequences: &[String],
     cameras: &[String],
     frames: &[usize],
+    qualities: &[DenoiseQuality],
     reference_spp: u32,
     out: &Path,
     say: &dyn Fn(&str),
@@ -141,73 +161,97 @@ pub fn bench_render(
     let abs = |p: std::path::PathBuf| {
         std::path::absolute(&p).map_err(|e| relockit_core::Error::io(&p, e))
     };
-    let modes = [
-        (format!("{} spp", r.spp), r.spp, false),
-        (format!("{} spp, denoised", r.spp), r.spp, true),
+    let qualities: Vec<DenoiseQuality> = if qualities.is_empty() {
+        vec![r.denoise_quality]
+    } else {
+        qualities.to_vec()
+    };
+    // (name, spp, denoise); the reference is last.
+    let mut modes = vec![(format!("{} spp", r.spp), r.spp, None)];
+    modes.extend(qualities.iter().map(|&q| {
         (
-            format!("{reference_spp} spp (reference)"),
-            reference_spp,
-            false,
-        ),
-    ];
+            format!("{} spp, denoised ({})", r.spp, q.name()),
+            r.spp,
+            Some(q),
+        )
+    }));
+    modes.push((
+        format!("{reference_spp} spp (reference)"),
+        reference_spp,
+        None,
+    ));
+    let n_modes = modes.len();
     let mut views: Vec<(usize, usize, usize)> = Vec::new();
     for &q in &seqs {
         for &f in frames {
             views.extend(cams.iter().map(|&c| (q, f, c)));
         }
     }
-    let mut images: Vec<Vec<RgbImage>> = Vec::new();
-    let mut rates = Vec::new();
-    for (k, (name, spp, denoise)) in modes.iter().enumerate() {
-        say(&format!("rendering {} views at {name}", views.len()));
+    for k in 0..n_modes {
         let dir = out.join(format!("mode-{k}"));
         std::fs::create_dir_all(&dir).map_err(|e| relockit_core::Error::io(&dir, e))?;
-        let mut seconds = 0.0;
-        let mut imgs = Vec::new();
-        let mut loaded = None;
-        let mut warm_up = false;
-        for &(seq, frame, cam) in &views {
-            let s = &plan.sequences[seq];
-            if loaded != Some(seq) {
-                let dict = scene_dict(
-                    &plan.town,
-                    &abs(layout.meshes_dir())?,
-                    &abs(layout.textures_dir())?,
-                    &s.info.weather,
-                    &s.weather,
-                    r,
-                );
-                worker.load(
-                    &dict,
-                    &format!("loading the scene for weather {}", s.info.weather),
-                )?;
-                loaded = Some(seq);
-                warm_up = k < 2;
-            }
-            let c = &plan.rig.cameras[cam];
-            // The reference gets its own noise; the two scene-spp modes share theirs.
-            let salt = if k == 2 { "reference" } else { "mitsuba" };
-            let req = RenderRequest {
+    }
+    say(&format!(
+        "rendering {} views in {n_modes} modes, interleaved view by view",
+        views.len()
+    ));
+    let mut images: Vec<Vec<RgbImage>> = vec![Vec::new(); n_modes];
+    let mut seconds = vec![0.0f64; n_modes];
+    let mut loaded = None;
+    for (v, &(seq, frame, cam)) in views.iter().enumerate() {
+        let s = &plan.sequences[seq];
+        let c = &plan.rig.cameras[cam];
+        let request = |k: usize| -> Result<RenderRequest> {
+            let dir = out.join(format!("mode-{k}"));
+            // The reference gets its own noise; the scene-spp modes share theirs.
+            let salt = if k + 1 == n_modes {
+                "reference"
+            } else {
+                "mitsuba"
+            };
+            Ok(RenderRequest {
                 to_world: mitsuba_to_world(&(s.poses[frame] * c.vehicle_from_cam)),
-                spp: *spp,
+                spp: modes[k].1,
                 seed: (image_seed(&scene, &plan, seq, cam, frame, salt) & 0x7fff_ffff) as u32,
                 max_depth_m: r.max_depth_m,
-                denoise: *denoise,
+                denoise: modes[k].2,
                 rgb_out: abs(dir.join("rgb.f32"))?,
                 depth_out: abs(dir.join("depth.f32"))?,
-            };
-            let what = format!(
-                "rendering {} {} frame {frame} at {name}",
-                s.info.name, c.name
+            })
+        };
+        let what = |k: usize| {
+            format!(
+                "rendering {} {} frame {frame} at {}",
+                s.info.name, c.name, modes[k].0
+            )
+        };
+        if loaded != Some(seq) {
+            let dict = scene_dict(
+                &plan.town,
+                &abs(layout.meshes_dir())?,
+                &abs(layout.textures_dir())?,
+                &s.info.weather,
+                &s.weather,
+                r,
             );
-            if warm_up {
-                // The first render after a scene load compiles Mitsuba's kernels: not timed.
-                worker.send_render(&req, &what)?;
-                worker.recv_render(&what)?;
-                warm_up = false;
+            worker.load(
+                &dict,
+                &format!("loading the scene for weather {}", s.info.weather),
+            )?;
+            loaded = Some(seq);
+            // The first render of each mode after a scene load compiles its kernels: not timed.
+            for k in 0..n_modes - 1 {
+                worker.send_render(&request(k)?, &what(k))?;
+                worker.recv_render(&what(k))?;
             }
-            worker.send_render(&req, &what)?;
-            seconds += worker.recv_render(&what)?;
+        }
+        // Modes in turn, view by view (the starting mode rotates), so a slower or faster spell
+        // of a busy machine falls on every mode alike.
+        for i in 0..n_modes {
+            let k = (v + i) % n_modes;
+            let req = request(k)?;
+            worker.send_render(&req, &what(k))?;
+            seconds[k] += worker.recv_render(&what(k))?;
             let n = (c.intrinsics.width * c.intrinsics.height) as usize;
             let rgb = read_f32(&req.rgb_out, 3 * n)?;
             let depth = read_f32(&req.depth_out, n)?;
@@ -219,21 +263,28 @@ pub fn bench_render(
                 image_seed(&scene, &plan, seq, cam, frame, "post"),
             );
             relockit_core::image_io::write_rgb_png(
-                &dir.join(format!("{}_{}_{frame:06}.png", s.info.name, c.name)),
+                &out.join(format!("mode-{k}"))
+                    .join(format!("{}_{}_{frame:06}.png", s.info.name, c.name)),
                 &img,
             )?;
-            imgs.push(img);
+            images[k].push(img);
         }
+        say(&format!("view {} of {} done", v + 1, views.len()));
+    }
+    for k in 0..n_modes {
+        let dir = out.join(format!("mode-{k}"));
         let _ = std::fs::remove_file(dir.join("rgb.f32"));
         let _ = std::fs::remove_file(dir.join("depth.f32"));
-        rates.push(60.0 * views.len() as f64 / seconds.max(1e-9));
-        images.push(imgs);
     }
-    let reference = &images[2];
-    // compare.png: a row per view, plain | denoised | reference.
+    let rates: Vec<f64> = seconds
+        .iter()
+        .map(|&t| 60.0 * views.len() as f64 / t.max(1e-9))
+        .collect();
+    let reference = &images[n_modes - 1];
+    // compare.png: a row per view, plain | denoised (each quality) | reference.
     if let Some(first) = reference.first() {
         let (w, h) = first.dimensions();
-        let mut sheet = RgbImage::new(3 * w, h * views.len() as u32);
+        let mut sheet = RgbImage::new(n_modes as u32 * w, h * views.len() as u32);
         for (v, _) in views.iter().enumerate() {
             for (k, imgs) in images.iter().enumerate() {
                 image::imageops::replace(
@@ -249,20 +300,27 @@ pub fn bench_render(
     let figures = modes
         .iter()
         .enumerate()
-        .map(|(k, (name, spp, denoise))| ModeFigures {
-            mode: name.clone(),
-            spp: *spp,
-            denoise: *denoise,
-            psnr_db: if k == 2 {
-                Vec::new()
-            } else {
-                images[k]
-                    .iter()
-                    .zip(reference)
-                    .map(|(a, b)| psnr(a, b))
-                    .collect()
-            },
-            images_per_min: rates[k],
+        .map(|(k, (name, spp, denoise))| {
+            let against = |f: &dyn Fn(&RgbImage, &RgbImage) -> f64| -> Vec<f64> {
+                if k + 1 == n_modes {
+                    Vec::new()
+                } else {
+                    images[k]
+                        .iter()
+                        .zip(reference)
+                        .map(|(a, b)| f(a, b))
+                        .collect()
+                }
+            };
+            ModeFigures {
+                mode: name.clone(),
+                spp: *spp,
+                denoise: denoise.map(|q| q.name().to_string()),
+                psnr_db: against(&psnr),
+                ssim: against(&ssim),
+                images_per_min: rates[k],
+                seconds: seconds[k],
+            }
         })
         .collect();
     let report = RenderBench {

@@ -76,6 +76,27 @@ pub struct TownConfig {
     pub texture_px_per_m: f64,
 }
 
+/// Open Image Denoise's filter quality (its `quality` parameter).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum DenoiseQuality {
+    Fast,
+    Balanced,
+    #[default]
+    High,
+}
+
+impl DenoiseQuality {
+    /// The name the worker hands to Open Image Denoise.
+    pub fn name(self) -> &'static str {
+        match self {
+            DenoiseQuality::Fast => "fast",
+            DenoiseQuality::Balanced => "balanced",
+            DenoiseQuality::High => "high",
+        }
+    }
+}
+
 /// Image and render settings shared by all cameras.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -87,6 +108,9 @@ pub struct RenderConfig {
     /// Denoise every image (Intel Open Image Denoise, RT filter with albedo and normal passes,
     /// before fog, precipitation and tone mapping); depth is never touched.
     pub denoise: bool,
+    /// Open Image Denoise's `quality` (`fast`, `balanced` or `high`); on this project's CPUs
+    /// `balanced` is `high`, and `fast` takes half the filter time (see the README's render bench).
+    pub denoise_quality: DenoiseQuality,
     /// Path-tracer bounce limit.
     pub max_bounces: u32,
     /// Depth beyond this is stored as invalid, metres (at most 255 with the default scale).
@@ -230,6 +254,7 @@ impl Default for RenderConfig {
             hfov_deg: 90.0,
             spp: 16,
             denoise: true,
+            denoise_quality: DenoiseQuality::default(),
             max_bounces: 5,
             max_depth_m: 200.0,
             depth_scale: relockit_core::depth::DEFAULT_DEPTH_SCALE,

@@ -508,7 +508,12 @@ impl Renderer<'_> {
                 spp: self.scene.config.render.spp,
                 seed: (self.seed(job, "mitsuba") & 0x7fff_ffff) as u32,
                 max_depth_m: self.scene.config.render.max_depth_m,
-                denoise: self.scene.config.render.denoise,
+                denoise: self
+                    .scene
+                    .config
+                    .render
+                    .denoise
+                    .then_some(self.scene.config.render.denoise_quality),
                 rgb_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.rgb.f32")))
                     .unwrap_or_default(),
                 depth_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.depth.f32")))

@@ -7,12 +7,14 @@
 #                                              16 numbers (row-major 4x4) becomes a ScalarTransform4f.
 #                                              The dict holds exactly one sensor, keyed "sensor".
 #   {"cmd": "render", "to_world": [16], "spp": n, "seed": s, "max_depth_m": d,
-#    "denoise": bool, "rgb_out": path,        moves the sensor (no reload), renders linear RGB
+#    "denoise": null | quality,                moves the sensor (no reload), renders linear RGB
+#    "rgb_out": path,
 #    "depth_out": path}                        (float32, H x W x 3) and z-depth (float32, H x W,
 #                                              0 = no hit) into raw little-endian files. With
 #                                              "denoise", Intel Open Image Denoise's RT filter (CPU,
 #                                              HDR) cleans the linear RGB with albedo and shading
-#                                              normals from a second, AOV-only pass at the same spp.
+#                                              normals from a second, AOV-only pass at the same spp,
+#                                              at quality "fast", "balanced" or "high".
 #   {"cmd": "stats"}                          peak resident memory of the worker (KiB)
 #   {"cmd": "quit"}
 #
@@ -66,7 +68,7 @@ def main():
     params = None
     denoiser = {}
 
-    def denoise(color, aux):
+    def denoise(color, aux, quality):
         if "oidn" not in denoiser:
             try:
                 import pyoidn
@@ -92,6 +94,8 @@ def main():
         f.set_image(pyoidn.OIDN_IMAGE_NORMAL, normal, pyoidn.OIDN_FORMAT_FLOAT3)
         f.set_image(pyoidn.OIDN_IMAGE_OUTPUT, out, pyoidn.OIDN_FORMAT_FLOAT3)
         f.set_bool("hdr", True)
+        f.set_int("quality", {"fast": pyoidn.OIDN_QUALITY_FAST, "balanced": pyoidn.OIDN_QUALITY_BALANCED,
+                              "high": pyoidn.OIDN_QUALITY_HIGH}[quality])
         f.commit()
         f.execute()
         err = denoiser["device"].get_error()
@@ -165,7 +169,7 @@ def main():
                     if "aux" not in denoiser:
                         denoiser["aux"] = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal"})
                     aux = mi.render(scene, integrator=denoiser["aux"], seed=(seed ^ 0x5BD1E995) & 0x7FFFFFFF, spp=spp)
-                    rgb = denoise(rgb, np.array(aux, dtype=np.float32))
+                    rgb = denoise(rgb, np.array(aux, dtype=np.float32), req["denoise"])
                 depth = depth_pass(float(req["max_depth_m"]))
                 # Plain file writes (not numpy's tofile, whose short-write error hides the cause):
                 # a full disk is reported as "No space left on device" with the file.

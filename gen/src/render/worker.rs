@@ -98,8 +98,9 @@ pub struct RenderRequest {
     pub spp: u32,
     pub seed: u32,
     pub max_depth_m: f64,
-    /// Denoise the linear RGB (Open Image Denoise with albedo and normals, `[render] denoise`).
-    pub denoise: bool,
+    /// Denoise the linear RGB at this quality (Open Image Denoise with albedo and normals,
+    /// `[render] denoise` and `denoise_quality`); `None`: the raw path-traced image.
+    pub denoise: Option<crate::config::DenoiseQuality>,
     pub rgb_out: PathBuf,
     pub depth_out: PathBuf,
 }
@@ -285,7 +286,7 @@ impl Worker {
             "spp": req.spp,
             "seed": req.seed,
             "max_depth_m": req.max_depth_m,
-            "denoise": req.denoise,
+            "denoise": req.denoise.map(|q| q.name()),
             "rgb_out": req.rgb_out,
             "depth_out": req.depth_out,
         });
