@@ -118,9 +118,12 @@ pub fn bench_render(
         r.frames,
         r.cameras.join(", ")
     );
-    println!("| mode | PSNR mean dB | min | max | SSIM mean | min | images/min | time / plain |");
-    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    println!(
+        "| mode | PSNR mean dB | min | max | SSIM mean | min | images/min | Mitsuba time / plain | whole image / plain |"
+    );
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     let plain_s = r.modes.first().map_or(f64::NAN, |m| m.seconds);
+    let plain_whole = r.modes.first().map_or(f64::NAN, |m| m.whole_image_seconds);
     for m in &r.modes {
         let stats = |p: &[f64]| {
             let mean = p.iter().sum::<f64>() / p.len() as f64;
@@ -129,16 +132,17 @@ pub fn bench_render(
             (mean, min, max)
         };
         let ratio = m.seconds / plain_s;
+        let whole = m.whole_image_seconds / plain_whole;
         if m.psnr_db.is_empty() {
             println!(
-                "| {} | | | | | | {:.1} | {ratio:.2}x |",
+                "| {} | | | | | | {:.1} | {ratio:.2}x | {whole:.2}x |",
                 m.mode, m.images_per_min
             );
         } else {
             let (mean, min, max) = stats(&m.psnr_db);
             let (smean, smin, _) = stats(&m.ssim);
             println!(
-                "| {} | {mean:.2} | {min:.2} | {max:.2} | {smean:.4} | {smin:.4} | {:.1} | {ratio:.2}x |",
+                "| {} | {mean:.2} | {min:.2} | {max:.2} | {smean:.4} | {smin:.4} | {:.1} | {ratio:.2}x | {whole:.2}x |",
                 m.mode, m.images_per_min
             );
         }

@@ -2,7 +2,8 @@
 //! spp without and with denoising (at one or more denoiser qualities) and at a high spp (the
 //! reference), each through the benchmark's own post-processing to the stored 8-bit image; printed:
 //! PSNR and SSIM against the reference per mode and images per minute (Mitsuba's time per request:
-//! render, depth pass, denoising). The modes take turns view by view, so the machine's load falls
+//! render, depth pass, denoising; and the whole stored image: that, the post-processing and the
+//! PNG). The modes take turns view by view, so the machine's load falls
 //! on all of them alike; the first render of each mode after a scene load, which compiles the
 //! kernels, is not timed. `compare.png` shows every view plain | denoised | reference.
 
@@ -20,6 +21,15 @@ use crate::render::worker::{RenderRequest, Timeouts, Worker};
 use crate::{GenError, Result};
 use relockit_core::dataset::Layout;
 
+/// One way of rendering a view.
+struct Mode {
+    name: String,
+    spp: u32,
+    denoise: Option<DenoiseQuality>,
+    /// Another path tracer than the scene's: (`max_depth`, `rr_depth`).
+    path: Option<(u32, u32)>,
+}
+
 /// One way of rendering, over all the views.
 #[derive(Clone, Debug, Serialize)]
 pub struct ModeFigures {
@@ -34,6 +44,9 @@ pub struct ModeFigures {
     pub images_per_min: f64,
     /// Mitsuba's time over all views (render, depth pass, denoising).
     pub seconds: f64,
+    /// The whole stored image over all views: Mitsuba's time, reading its output, relockit's
+    /// post-processing and the PNG write.
+    pub whole_image_seconds: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -166,20 +179,43 @@ pub fn bench_render(
     } else {
         qualities.to_vec()
     };
-    // (name, spp, denoise); the reference is last.
-    let mut modes = vec![(format!("{} spp", r.spp), r.spp, None)];
-    modes.extend(qualities.iter().map(|&q| {
-        (
-            format!("{} spp, denoised ({})", r.spp, q.name()),
+    let max_depth = r.max_bounces + 1;
+    // The reference is last. The first is the base of the
+    // time ratios: relockit's setting before denoising (Russian roulette from depth 5), shown on
+    // its own only when the scene starts the roulette elsewhere.
+    let mut modes: Vec<Mode> = Vec::new();
+    if r.rr_depth != 5 {
+        modes.push(Mode {
+            name: format!("{} spp, rr_depth 5 (before)", r.spp),
+            spp: r.spp,
+            denoise: None,
+            path: Some((max_depth, 5)),
+        });
+    }
+    modes.push(Mode {
+        name: format!("{} spp, rr_depth {}", r.spp, r.rr_depth),
+        spp: r.spp,
+        denoise: None,
+        path: None,
+    });
+    modes.extend(qualities.iter().map(|&q| Mode {
+        name: format!(
+            "{} spp, rr_depth {}, denoised ({})",
             r.spp,
-            Some(q),
-        )
+            r.rr_depth,
+            q.name()
+        ),
+        spp: r.spp,
+        denoise: Some(q),
+        path: None,
     }));
-    modes.push((
-        format!("{reference_spp} spp (reference)"),
-        reference_spp,
-        None,
-    ));
+    // The reference without Russian roulette: the converged image without the roulette's noise.
+    modes.push(Mode {
+        name: format!("{reference_spp} spp (reference, no roulette)"),
+        spp: reference_spp,
+        denoise: None,
+        path: Some((max_depth, max_depth)),
+    });
     let n_modes = modes.len();
     let mut views: Vec<(usize, usize, usize)> = Vec::new();
     for &q in &seqs {
@@ -197,6 +233,7 @@ pub fn bench_render(
     ));
     let mut images: Vec<Vec<RgbImage>> = vec![Vec::new(); n_modes];
     let mut seconds = vec![0.0f64; n_modes];
+    let mut whole = vec![0.0f64; n_modes];
     let mut loaded = None;
     for (v, &(seq, frame, cam)) in views.iter().enumerate() {
         let s = &plan.sequences[seq];
@@ -211,10 +248,11 @@ pub fn bench_render(
             };
             Ok(RenderRequest {
                 to_world: mitsuba_to_world(&(s.poses[frame] * c.vehicle_from_cam)),
-                spp: modes[k].1,
+                spp: modes[k].spp,
                 seed: (image_seed(&scene, &plan, seq, cam, frame, salt) & 0x7fff_ffff) as u32,
                 max_depth_m: r.max_depth_m,
-                denoise: modes[k].2,
+                denoise: modes[k].denoise,
+                path: modes[k].path,
                 rgb_out: abs(dir.join("rgb.f32"))?,
                 depth_out: abs(dir.join("depth.f32"))?,
             })
@@ -222,7 +260,7 @@ pub fn bench_render(
         let what = |k: usize| {
             format!(
                 "rendering {} {} frame {frame} at {}",
-                s.info.name, c.name, modes[k].0
+                s.info.name, c.name, modes[k].name
             )
         };
         if loaded != Some(seq) {
@@ -250,6 +288,7 @@ pub fn bench_render(
         for i in 0..n_modes {
             let k = (v + i) % n_modes;
             let req = request(k)?;
+            let t_image = std::time::Instant::now();
             worker.send_render(&req, &what(k))?;
             seconds[k] += worker.recv_render(&what(k))?;
             let n = (c.intrinsics.width * c.intrinsics.height) as usize;
@@ -267,6 +306,7 @@ pub fn bench_render(
                     .join(format!("{}_{}_{frame:06}.png", s.info.name, c.name)),
                 &img,
             )?;
+            whole[k] += t_image.elapsed().as_secs_f64();
             images[k].push(img);
         }
         say(&format!("view {} of {} done", v + 1, views.len()));
@@ -300,7 +340,7 @@ pub fn bench_render(
     let figures = modes
         .iter()
         .enumerate()
-        .map(|(k, (name, spp, denoise))| {
+        .map(|(k, m)| {
             let against = |f: &dyn Fn(&RgbImage, &RgbImage) -> f64| -> Vec<f64> {
                 if k + 1 == n_modes {
                     Vec::new()
@@ -313,13 +353,14 @@ pub fn bench_render(
                 }
             };
             ModeFigures {
-                mode: name.clone(),
-                spp: *spp,
-                denoise: denoise.map(|q| q.name().to_string()),
+                mode: m.name.clone(),
+                spp: m.spp,
+                denoise: m.denoise.map(|q| q.name().to_string()),
                 psnr_db: against(&psnr),
                 ssim: against(&ssim),
                 images_per_min: rates[k],
                 seconds: seconds[k],
+                whole_image_seconds: whole[k],
             }
         })
         .collect();

@@ -113,6 +113,9 @@ pub struct RenderConfig {
     pub denoise_quality: DenoiseQuality,
     /// Path-tracer bounce limit.
     pub max_bounces: u32,
+    /// Russian roulette from this path depth on (Mitsuba's `rr_depth`; 1 = the camera ray's
+    /// hit). Unbiased: it changes the noise and the time, not the converged image.
+    pub rr_depth: u32,
     /// Depth beyond this is stored as invalid, metres (at most 255 with the default scale).
     pub max_depth_m: f64,
     pub depth_scale: f64,
@@ -256,6 +259,7 @@ impl Default for RenderConfig {
             denoise: true,
             denoise_quality: DenoiseQuality::default(),
             max_bounces: 5,
+            rr_depth: 5,
             max_depth_m: 200.0,
             depth_scale: relockit_core::depth::DEFAULT_DEPTH_SCALE,
         }

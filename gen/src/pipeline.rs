@@ -514,6 +514,7 @@ impl Renderer<'_> {
                     .render
                     .denoise
                     .then_some(self.scene.config.render.denoise_quality),
+                path: None,
                 rgb_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.rgb.f32")))
                     .unwrap_or_default(),
                 depth_out: std::path::absolute(self.tmp_dir.join(format!("job-{k}.depth.f32")))

@@ -69,6 +69,11 @@ fn bsdf(m: &Material, weather_name: &str, weather: &Weather, textures_dir: &Path
     }
 }
 
+/// Mitsuba's path tracer with at most `max_depth` path vertices, Russian roulette from `rr_depth`.
+pub fn path_integrator(max_depth: u32, rr_depth: u32) -> Value {
+    json!({"type": "path", "max_depth": max_depth, "rr_depth": rr_depth})
+}
+
 /// The scene dict: the town's meshes (PLY files in `meshes_dir`), the weather's lights, one sensor.
 pub fn scene_dict(
     town: &Town,
@@ -82,7 +87,7 @@ pub fn scene_dict(
     scene.insert("type".into(), json!("scene"));
     scene.insert(
         "integrator".into(),
-        json!({"type": "path", "max_depth": render.max_bounces + 1}),
+        path_integrator(render.max_bounces + 1, render.rr_depth),
     );
     let identity: Vec<f64> = mitsuba_to_world(&Pose::identity()).to_vec();
     scene.insert(

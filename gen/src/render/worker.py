@@ -7,14 +7,15 @@
 #                                              16 numbers (row-major 4x4) becomes a ScalarTransform4f.
 #                                              The dict holds exactly one sensor, keyed "sensor".
 #   {"cmd": "render", "to_world": [16], "spp": n, "seed": s, "max_depth_m": d,
-#    "denoise": null | quality,                moves the sensor (no reload), renders linear RGB
-#    "rgb_out": path,
-#    "depth_out": path}                        (float32, H x W x 3) and z-depth (float32, H x W,
+#    "denoise": null | quality, "path": null | {...}, "rgb_out": path, "depth_out": path}
+#                                              moves the sensor (no reload), renders linear RGB
+#                                              (float32, H x W x 3) and z-depth (float32, H x W,
 #                                              0 = no hit) into raw little-endian files. With
 #                                              "denoise", Intel Open Image Denoise's RT filter (CPU,
 #                                              HDR) cleans the linear RGB with albedo and shading
 #                                              normals from a second, AOV-only pass at the same spp,
-#                                              at quality "fast", "balanced" or "high".
+#                                              at quality "fast", "balanced" or "high". "path": a
+#                                              path-integrator dict used instead of the scene's.
 #   {"cmd": "stats"}                          peak resident memory of the worker (KiB)
 #   {"cmd": "quit"}
 #
@@ -67,6 +68,7 @@ def main():
     scene = None
     params = None
     denoiser = {}
+    integrators = {}
 
     def denoise(color, aux, quality):
         if "oidn" not in denoiser:
@@ -162,7 +164,15 @@ def main():
                 params.update()
                 spp = int(req["spp"])
                 seed = int(req["seed"])
-                img = mi.render(scene, seed=seed & 0x7FFFFFFF, spp=spp)
+                path = req.get("path")
+                if path:
+                    # Another path tracer than the scene's (relockit bench render's reference).
+                    key = json.dumps(path, sort_keys=True)
+                    if key not in integrators:
+                        integrators[key] = mi.load_dict(path)
+                    img = mi.render(scene, integrator=integrators[key], seed=seed & 0x7FFFFFFF, spp=spp)
+                else:
+                    img = mi.render(scene, seed=seed & 0x7FFFFFFF, spp=spp)
                 rgb = np.ascontiguousarray(np.array(img, dtype=np.float32)[:, :, :3])
                 if req.get("denoise"):
                     # Albedo and normals only (no path tracing): cheap, and its own seed stream.

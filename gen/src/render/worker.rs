@@ -101,6 +101,8 @@ pub struct RenderRequest {
     /// Denoise the linear RGB at this quality (Open Image Denoise with albedo and normals,
     /// `[render] denoise` and `denoise_quality`); `None`: the raw path-traced image.
     pub denoise: Option<crate::config::DenoiseQuality>,
+    /// Another path tracer than the scene's, for this image: (`max_depth`, `rr_depth`).
+    pub path: Option<(u32, u32)>,
     pub rgb_out: PathBuf,
     pub depth_out: PathBuf,
 }
@@ -287,6 +289,7 @@ impl Worker {
             "seed": req.seed,
             "max_depth_m": req.max_depth_m,
             "denoise": req.denoise.map(|q| q.name()),
+            "path": req.path.map(|(max_depth, rr_depth)| crate::render::scene::path_integrator(max_depth, rr_depth)),
             "rgb_out": req.rgb_out,
             "depth_out": req.depth_out,
         });
