@@ -10,9 +10,10 @@ use relockit_core::outputs::alignment;
 
 fn scene() -> String {
     let body = common::tiny_scene("weathers = [\"clear_noon\", \"wet_noon\"]", 48, 40, 2, 24.0);
-    // A second route elsewhere in the town, for the no-shared-route error.
+    // A second route elsewhere in the town, for the no-shared-route error; it runs along the
+    // town's edge (buildings on one side only), and `--all` aligns it too.
     format!(
-        "{body}\n[[routes]]\nname = \"other\"\nsplit = \"train\"\nwaypoints = [[0, 0], [0, 1]]\nstart_m = 10.0\nlength_m = 3.0\n"
+        "{body}\n[[routes]]\nname = \"other\"\nsplit = \"train\"\nwaypoints = [[0, 0], [0, 1]]\nstart_m = 10.0\nlength_m = 12.0\n"
     )
 }
 
@@ -165,6 +166,17 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
             "other__clear_noon__other__wet_noon",
             "r__clear_noon__r__wet_noon"
         ]
+    );
+    // The street along the town's edge (buildings on one side, a 12 m drive, far shorter than
+    // the 60 m window) aligns as well as the inner one.
+    let edge = alignment::read_errors(&sout.join("other__clear_noon__other__wet_noon"))
+        .expect("errors.json of the edge street");
+    assert!(
+        edge.aligned == edge.pairs
+            && edge.translation_m.median < 0.01
+            && edge.translation_m.max < 0.03
+            && edge.rotation_deg.max < 0.2,
+        "edge street: {edge:?}"
     );
     // The same pairs, paths and iterations; the poses agree to rounding (parallel sums in the
     // registration are not bit-reproducible between runs: measured here 56 of 68 rows differ,

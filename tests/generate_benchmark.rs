@@ -219,14 +219,16 @@ fn denoising_moves_images_toward_the_reference() {
         assert_eq!(v.len(), 2, "both cameras of the rig at frame 0");
         v.iter().sum::<f64>() / v.len() as f64
     };
-    assert_eq!(report["modes"].as_array().map(Vec::len), Some(4));
-    let plain = mean(0, "psnr_db");
-    let plain_ssim = mean(0, "ssim");
+    // Relockit's setting before denoising (Russian roulette from depth 5), the scene's plain,
+    // fast, high, the reference.
+    assert_eq!(report["modes"].as_array().map(Vec::len), Some(5));
+    let plain = mean(1, "psnr_db");
+    let plain_ssim = mean(1, "ssim");
     assert!(
         plain_ssim > 0.0 && plain_ssim < 1.0,
         "plain SSIM {plain_ssim}"
     );
-    for (k, quality) in [(1, "fast"), (2, "high")] {
+    for (k, quality) in [(2, "fast"), (3, "high")] {
         assert_eq!(report["modes"][k]["denoise"], quality);
         let denoised = mean(k, "psnr_db");
         assert!(
@@ -241,7 +243,7 @@ fn denoising_moves_images_toward_the_reference() {
         assert!(report["modes"][k]["seconds"].as_f64().expect("seconds") > 0.0);
     }
     assert!(
-        report["modes"][3]["psnr_db"]
+        report["modes"][4]["psnr_db"]
             .as_array()
             .expect("list")
             .is_empty()

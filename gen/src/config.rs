@@ -80,9 +80,9 @@ pub struct TownConfig {
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum DenoiseQuality {
+    #[default]
     Fast,
     Balanced,
-    #[default]
     High,
 }
 
@@ -108,13 +108,14 @@ pub struct RenderConfig {
     /// Denoise every image (Intel Open Image Denoise, RT filter with albedo and normal passes,
     /// before fog, precipitation and tone mapping); depth is never touched.
     pub denoise: bool,
-    /// Open Image Denoise's `quality` (`fast`, `balanced` or `high`); on this project's CPUs
-    /// `balanced` is `high`, and `fast` takes half the filter time (see the README's render bench).
+    /// Open Image Denoise's `quality` (`fast`, `balanced` or `high`); `fast` takes half the
+    /// filter time of `high` for 0.4 dB less (smoke, `relockit bench render`; see the README).
     pub denoise_quality: DenoiseQuality,
     /// Path-tracer bounce limit.
     pub max_bounces: u32,
     /// Russian roulette from this path depth on (Mitsuba's `rr_depth`; 1 = the camera ray's
-    /// hit). Unbiased: it changes the noise and the time, not the converged image.
+    /// hit). Unbiased: it changes the noise and the time, not the converged image. 3 (with
+    /// denoising) renders in 0.74x the time of Mitsuba's default 5 (smoke, `relockit bench render`).
     pub rr_depth: u32,
     /// Depth beyond this is stored as invalid, metres (at most 255 with the default scale).
     pub max_depth_m: f64,
@@ -259,7 +260,7 @@ impl Default for RenderConfig {
             denoise: true,
             denoise_quality: DenoiseQuality::default(),
             max_bounces: 5,
-            rr_depth: 5,
+            rr_depth: 3,
             max_depth_m: 200.0,
             depth_scale: relockit_core::depth::DEFAULT_DEPTH_SCALE,
         }
