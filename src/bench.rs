@@ -77,11 +77,8 @@ pub fn bench_align(out: &Path, trials: usize) -> Result<()> {
 
 pub fn bench_render(
     scene: &Path,
-    sequences: &[String],
-    cameras: &[String],
-    frames: &[usize],
+    opts: relockit_gen::bench_render::RenderBenchOptions,
     qualities: &[String],
-    reference_spp: u32,
     out: &Path,
 ) -> Result<()> {
     use relockit_gen::config::DenoiseQuality;
@@ -97,16 +94,8 @@ pub fn bench_render(
             )),
         })
         .collect::<Result<Vec<_>>>()?;
-    let r = relockit_gen::bench_render::bench_render(
-        scene,
-        sequences,
-        cameras,
-        frames,
-        &qualities,
-        reference_spp,
-        out,
-        &say,
-    )
+    let opts = relockit_gen::bench_render::RenderBenchOptions { qualities, ..opts };
+    let r = relockit_gen::bench_render::bench_render(scene, &opts, out, &say)
     .with_context(|| format!("bench render {}", scene.display()))?;
     println!(
         "{} views of {} ({}x{}; sequences {}; frames {:?}; cameras {}), PSNR of the stored 8-bit images against the reference:",

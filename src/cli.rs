@@ -375,6 +375,10 @@ pub enum BenchCommand {
         quality: Vec<String>,
         #[arg(long, default_value_t = 512)]
         reference_spp: u32,
+        /// The spp of the time base (relockit's setting before denoising: Russian roulette from
+        /// depth 5, plain); default: the scene's.
+        #[arg(long)]
+        before_spp: Option<u32>,
         /// Where the scene files and the rendered views go.
         #[arg(long, default_value = "bench-out/render")]
         out: PathBuf,

@@ -90,21 +90,38 @@ pub fn ssim(a: &RgbImage, reference: &RgbImage) -> f64 {
     .unwrap_or(f64::NAN)
 }
 
-/// Renders frames `frames` of `cameras` (none: all) of `sequences` (none: the first) of `scene_path`
-/// plain, denoised at each of `qualities` (none: the scene's `denoise_quality`) and at
-/// `reference_spp`; the static scene files and the images go to `out`
-/// (`mode-<k>/<sequence>_<camera>_<frame>.png`, and `compare.png`).
-#[allow(clippy::too_many_arguments)]
+/// What `relockit bench render` renders.
+#[derive(Clone, Debug, Default)]
+pub struct RenderBenchOptions {
+    /// Sequences to take the views from (none: the scene's first).
+    pub sequences: Vec<String>,
+    /// Cameras (none: all).
+    pub cameras: Vec<String>,
+    pub frames: Vec<usize>,
+    /// Denoiser qualities (none: the scene's `denoise_quality`).
+    pub qualities: Vec<DenoiseQuality>,
+    pub reference_spp: u32,
+    /// The spp of the time base, relockit's setting before denoising (none: the scene's).
+    pub before_spp: Option<u32>,
+}
+
+/// Renders the views `o` names of `scene_path`: relockit's setting before denoising (the time
+/// base: `before_spp`, Russian roulette from depth 5, plain), the scene's setting plain and
+/// denoised at each quality, and the reference; the static scene files and the images go to
+/// `out` (`mode-<k>/<sequence>_<camera>_<frame>.png`, and `compare.png`).
 pub fn bench_render(
     scene_path: &Path,
-    sequences: &[String],
-    cameras: &[String],
-    frames: &[usize],
-    qualities: &[DenoiseQuality],
-    reference_spp: u32,
+    o: &RenderBenchOptions,
     out: &Path,
     say: &dyn Fn(&str),
 ) -> Result<RenderBench> {
+    let (sequences, cameras, frames, qualities, reference_spp) = (
+        &o.sequences[..],
+        &o.cameras[..],
+        &o.frames[..],
+        &o.qualities[..],
+        o.reference_spp,
+    );
     let scene = load_scene(scene_path)?;
     let plan = build_plan(&scene, &extra_textures(&scene)?)?;
     let known = |what: &str, names: Vec<&str>| {
@@ -168,7 +185,11 @@ pub fn bench_render(
     let setup = pyenv::setup(say)?;
     let mut worker = Worker::start(&setup, &out.join("worker.log"), Timeouts::from_env())?;
     let r = &scene.config.render;
-    worker.set_image_size(r.width, r.height, reference_spp.max(r.spp));
+    worker.set_image_size(
+        r.width,
+        r.height,
+        reference_spp.max(r.spp).max(o.before_spp.unwrap_or(0)),
+    );
     let manifest = build_manifest(&scene, &plan, &worker.info, Default::default());
     write_static(&layout, &scene, &plan, &manifest)?;
     let abs = |p: std::path::PathBuf| {
@@ -180,14 +201,14 @@ pub fn bench_render(
         qualities.to_vec()
     };
     let max_depth = r.max_bounces + 1;
-    // The reference is last. The first is the base of the
-    // time ratios: relockit's setting before denoising (Russian roulette from depth 5), shown on
-    // its own only when the scene starts the roulette elsewhere.
+    // The reference is last. The first is the base of the time ratios: relockit's setting before
+    // denoising (Russian roulette from depth 5), shown on its own only when the scene differs.
+    let before_spp = o.before_spp.unwrap_or(r.spp);
     let mut modes: Vec<Mode> = Vec::new();
-    if r.rr_depth != 5 {
+    if r.rr_depth != 5 || before_spp != r.spp {
         modes.push(Mode {
-            name: format!("{} spp, rr_depth 5 (before)", r.spp),
-            spp: r.spp,
+            name: format!("{before_spp} spp, rr_depth 5 (before)"),
+            spp: before_spp,
             denoise: None,
             path: Some((max_depth, 5)),
         });

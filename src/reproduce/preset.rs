@@ -52,8 +52,15 @@ pub fn resolve(target: &str) -> Result<(Preset, PathBuf)> {
         if !path.is_file() {
             bail!("scene file {target} not found");
         }
-        let scene = relockit_gen::config::load_scene(path)
-            .map_err(|e| anyhow!("scene file {target}: {e}"))?;
+        // The loader's errors name the file already (most of them); the rest get its name here.
+        let scene = relockit_gen::config::load_scene(path).map_err(|e| {
+            let msg = e.to_string();
+            if msg.contains(target) {
+                anyhow!(msg)
+            } else {
+                anyhow!("scene file {target}: {msg}")
+            }
+        })?;
         let width = f64::from(scene.config.render.width.max(1));
         let nearest = [("smoke", 128.0), ("medium", 256.0), ("paper", 512.0)]
             .into_iter()
