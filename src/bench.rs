@@ -96,7 +96,7 @@ pub fn bench_render(
         .collect::<Result<Vec<_>>>()?;
     let opts = relockit_gen::bench_render::RenderBenchOptions { qualities, ..opts };
     let r = relockit_gen::bench_render::bench_render(scene, &opts, out, &say)
-    .with_context(|| format!("bench render {}", scene.display()))?;
+        .with_context(|| format!("bench render {}", scene.display()))?;
     println!(
         "{} views of {} ({}x{}; sequences {}; frames {:?}; cameras {}), PSNR of the stored 8-bit images against the reference:",
         r.sequences.len() * r.cameras.len() * r.frames.len(),

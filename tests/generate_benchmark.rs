@@ -249,30 +249,21 @@ fn denoising_moves_images_toward_the_reference() {
             .is_empty()
     );
     assert!(out.join("compare.png").is_file());
-    let bad = common::relockit()
-        .args(["bench", "render"])
-        .arg(&scene)
-        .args(["--cameras", "rear", "--out"])
-        .arg(&out)
-        .output()
-        .expect("run relockit");
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(
-        err.contains("no camera 'rear'") && err.contains("front"),
-        "{err}"
-    );
-    let bad = common::relockit()
-        .args(["bench", "render"])
-        .arg(&scene)
-        .args(["--quality", "best", "--out"])
-        .arg(&out)
-        .output()
-        .expect("run relockit");
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(
-        err.contains("--quality best") && err.contains("fast"),
-        "{err}"
-    );
+    // Refused with the name and what there is: a camera the rig lacks, an unknown quality.
+    for (args, named) in [
+        (["--cameras", "rear"], ["no camera 'rear'", "front"]),
+        (["--quality", "best"], ["--quality best", "fast"]),
+    ] {
+        let bad = common::relockit()
+            .args(["bench", "render"])
+            .arg(&scene)
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .expect("run relockit");
+        assert!(!bad.status.success());
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert!(named.iter().all(|n| err.contains(n)), "{err}");
+    }
 }
