@@ -18,6 +18,7 @@ use crate::accumulate::SequenceScans;
 use crate::grid::voxel_downsample;
 use crate::icp::{IcpConfig, IcpResult, IcpStage, icp};
 use crate::register::{FrameResult, Limits, judge};
+use relockit_core::outputs::alignment::AlignPath;
 
 /// How the window's solution is refined.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -40,9 +41,18 @@ pub struct RefineConfig {
     pub min_fitness: f64,
     pub max_rmse_m: f64,
     pub min_translation_constraint: f64,
-    /// How far the refinement may move the window's solution.
+    /// How far the refinement may move the window's solution (the window's own error, from the
+    /// odometry's drift over its 60 m, reaches about half a metre).
     pub max_move_m: f64,
     pub max_move_deg: f64,
+    /// How far it may move the solution of a window whose translation was unconstrained (a
+    /// corridor): such a window's position along the street is not known to half a metre.
+    pub max_move_unconstrained_m: f64,
+    /// Keep the window's solution of a pair the refinement cannot confirm (its local maps fail a
+    /// check, or they move it beyond the limit). Off by default: such solutions were measured
+    /// 0.08-0.62 m off (median per kind, two new towns), against 0.003 m for refined ones; a
+    /// pair is then "could not align". On, a rig's labels keep more pairs at decimetre error.
+    pub keep_window: bool,
 }
 
 fn stage(voxel_m: f64, max_correspondence_m: f64, iterations: usize) -> IcpStage {
@@ -81,8 +91,10 @@ impl Default for RefineConfig {
             min_fitness: 0.1,
             max_rmse_m: 0.1,
             min_translation_constraint: 0.01,
-            max_move_m: 0.5,
+            max_move_m: 1.0,
             max_move_deg: 2.0,
+            max_move_unconstrained_m: 2.0,
+            keep_window: false,
         }
     }
 }
@@ -110,6 +122,12 @@ impl RefineConfig {
             ),
             ("refine.max_move_m", self.max_move_m, 0.0, 100.0),
             ("refine.max_move_deg", self.max_move_deg, 0.0, 180.0),
+            (
+                "refine.max_move_unconstrained_m",
+                self.max_move_unconstrained_m,
+                0.0,
+                100.0,
+            ),
         ] {
             relockit_core::config_file::check_range(k, v, lo, hi)?;
         }
@@ -179,20 +197,27 @@ impl<'a> LocalMaps<'a> {
     }
 }
 
-/// The refined `refvehicle_from_queryvehicle`, or why the window's solution is kept.
+/// The refined `refvehicle_from_queryvehicle`, or why the window's solution is kept; the move
+/// from a window whose translation was `unconstrained` may be larger.
 pub fn refine(
     reference: &[Vector3<f64>],
     query: &[Vector3<f64>],
     window: &Isometry3<f64>,
+    unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, String> {
     let r = icp(query, reference, window, &cfg.icp);
+    let max_move_m = if unconstrained {
+        cfg.max_move_unconstrained_m
+    } else {
+        cfg.max_move_m
+    };
     judge(
         &r,
         &cfg.limits(),
         Some((
             window,
-            cfg.max_move_m,
+            max_move_m,
             cfg.max_move_deg,
             "the window's solution",
         )),
@@ -201,7 +226,8 @@ pub fn refine(
 }
 
 /// Refines a frame pair's solution in place from the two local maps: an accepted window solution
-/// is replaced by the refined pose; a pair that failed only because its window left the
+/// is replaced by the refined pose, or, when the local maps cannot confirm it, the pair fails
+/// (unless `keep_window`); a pair that failed only because its window left the
 /// translation unconstrained (a corridor) is aligned when the local maps pin it, and stays
 /// failed, with both reasons, when they do not.
 pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg: &RefineConfig) {
@@ -211,7 +237,7 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
         (None, None) => return,
     };
     let (rm, qm) = (reference.around(r.ref_frame), query.around(r.query_frame));
-    match (refine(&rm, &qm, &start, cfg), corridor) {
+    match (refine(&rm, &qm, &start, corridor.is_some(), cfg), corridor) {
         (Ok(res), None) => {
             r.solution.pose = Some(res.target_from_source);
             r.covariance = res.covariance;
@@ -229,8 +255,16 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
                 res.fitness, res.inlier_rmse
             );
         }
-        (Err(why), None) => {
+        (Err(why), None) if cfg.keep_window => {
             r.solution.reason = format!("window solution kept: the 3D lidar refinement {why}");
+        }
+        (Err(why), None) => {
+            r.solution.path = AlignPath::Failed;
+            r.solution.pose = None;
+            r.covariance = None;
+            r.solution.reason = format!(
+                "window solution not confirmed: the 3D lidar refinement {why}: could not align"
+            );
         }
         (Err(why), Some(_)) => {
             r.solution.reason = format!(
@@ -238,5 +272,33 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
                 r.solution.reason
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::street_cloud;
+
+    /// A window 0.7 m off along the street: beyond a 0.5 m limit for a window that was accepted,
+    /// within reach for one whose translation was unconstrained, and the refined pose is the truth.
+    #[test]
+    fn a_corridor_window_may_move_farther() {
+        let reference = street_cloud(30.0, 0.2, 4, 1);
+        let truth = Isometry3::translation(0.7, 0.1, 0.0);
+        let query: Vec<Vector3<f64>> = street_cloud(30.0, 0.2, 4, 2)
+            .iter()
+            .map(|p| (truth.inverse() * Point3::from(*p)).coords)
+            .collect();
+        let cfg = RefineConfig {
+            max_move_m: 0.5,
+            ..RefineConfig::default()
+        };
+        let start = Isometry3::identity();
+        let why = refine(&reference, &query, &start, false, &cfg).expect_err("a 0.7 m move");
+        assert!(why.contains("moved"), "{why}");
+        let r = refine(&reference, &query, &start, true, &cfg).expect("pinned");
+        let off = (r.target_from_source.translation.vector - truth.translation.vector).norm();
+        assert!(off < 0.03, "{off} m from the truth");
     }
 }
