@@ -459,6 +459,13 @@ impl SceneConfig {
                 r.max_bounces
             ));
         }
+        if r.rr_depth == 0 || r.rr_depth > MAX_BOUNCES + 1 {
+            return bad(format!(
+                "render.rr_depth = {} must be within 1..={} (1: roulette from the camera ray's hit)",
+                r.rr_depth,
+                MAX_BOUNCES + 1
+            ));
+        }
         if !(r.depth_scale > 0.0 && r.max_depth_m > 0.0 && r.max_depth_m * r.depth_scale <= 65535.0)
         {
             return bad(format!(

@@ -96,6 +96,12 @@ fn corrupt_texture_is_rejected() {
 fn invalid_values_are_explained() {
     let cases = [
         ("spp = 0", "[render]\nspp = 0", "render.spp"),
+        ("rr_depth = 0", "[render]\nrr_depth = 0", "render.rr_depth"),
+        (
+            "unknown quality",
+            "[render]\ndenoise_quality = \"best\"",
+            "denoise_quality",
+        ),
         ("negative width", "[render]\nwidth = -3", "width"),
         ("bad split", "", "split"),
         ("bad weather value", "", "wetness"),
