@@ -85,13 +85,14 @@ pub fn bench_render(
     let say = |m: &str| eprintln!("{m}");
     let qualities = qualities
         .iter()
-        .map(|q| match q.as_str() {
-            "fast" => Ok(DenoiseQuality::Fast),
-            "balanced" => Ok(DenoiseQuality::Balanced),
-            "high" => Ok(DenoiseQuality::High),
-            other => Err(anyhow::anyhow!(
-                "--quality {other}: not a denoiser quality (fast, balanced, high)"
-            )),
+        .map(|q| {
+            DenoiseQuality::from_name(q).ok_or_else(|| {
+                let names: Vec<&str> = DenoiseQuality::ALL.iter().map(|q| q.name()).collect();
+                anyhow::anyhow!(
+                    "--quality {q}: not a denoiser quality ({})",
+                    names.join(", ")
+                )
+            })
         })
         .collect::<Result<Vec<_>>>()?;
     let opts = relockit_gen::bench_render::RenderBenchOptions { qualities, ..opts };

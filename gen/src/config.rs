@@ -87,13 +87,24 @@ pub enum DenoiseQuality {
 }
 
 impl DenoiseQuality {
-    /// The name the worker hands to Open Image Denoise.
+    pub const ALL: [DenoiseQuality; 3] = [
+        DenoiseQuality::Fast,
+        DenoiseQuality::Balanced,
+        DenoiseQuality::High,
+    ];
+
+    /// The name the worker hands to Open Image Denoise (and the scene file's spelling).
     pub fn name(self) -> &'static str {
         match self {
             DenoiseQuality::Fast => "fast",
             DenoiseQuality::Balanced => "balanced",
             DenoiseQuality::High => "high",
         }
+    }
+
+    /// The quality of that name.
+    pub fn from_name(name: &str) -> Option<DenoiseQuality> {
+        Self::ALL.into_iter().find(|q| q.name() == name)
     }
 }
 
