@@ -197,7 +197,8 @@ impl<'a> LocalMaps<'a> {
     }
 }
 
-/// The refined `refvehicle_from_queryvehicle`, or why the window's solution is kept; the move
+/// The refined `refvehicle_from_queryvehicle`, or why the local maps cannot confirm the window's
+/// solution; the move
 /// from a window whose translation was `unconstrained` may be larger.
 pub fn refine(
     reference: &[Vector3<f64>],
