@@ -198,8 +198,7 @@ impl<'a> LocalMaps<'a> {
 }
 
 /// The refined `refvehicle_from_queryvehicle`, or why the local maps cannot confirm the window's
-/// solution; the move
-/// from a window whose translation was `unconstrained` may be larger.
+/// solution; the move from a window whose translation was `unconstrained` may be larger.
 pub fn refine(
     reference: &[Vector3<f64>],
     query: &[Vector3<f64>],
