@@ -13,6 +13,7 @@ use crate::grid::voxel_downsample;
 use crate::{AlignError, Result};
 
 /// All scans of one lidar of a sequence, placed with odometry.
+#[derive(Default)]
 pub struct SequenceScans {
     pub sequence: String,
     /// `odom_from_vehicle` per frame.

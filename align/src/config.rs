@@ -66,6 +66,8 @@ pub struct AlignConfig {
     pub lidar_odometry: OdometryConfig,
     /// Drift-aware refinement of each window's solution with the rig's 3D lidar (`refine`).
     pub refine: RefineConfig,
+    /// The sequence-level solution over all frame pairs (`graph`).
+    pub graph: crate::graph::GraphConfig,
 }
 
 impl relockit_core::config_file::Validate for AlignConfig {
@@ -78,7 +80,8 @@ impl relockit_core::config_file::Validate for AlignConfig {
         ] {
             relockit_core::config_file::check_range(k, v, lo, hi)?;
         }
-        self.refine.validate()
+        self.refine.validate()?;
+        self.graph.validate()
     }
 }
 
@@ -103,6 +106,7 @@ impl Default for AlignConfig {
             odometry_lidar: "spinning".into(),
             lidar_odometry: OdometryConfig::default(),
             refine: RefineConfig::default(),
+            graph: crate::graph::GraphConfig::default(),
         }
     }
 }

@@ -6,7 +6,7 @@
 //! Pieces: `grid` (voxel hash index), `normals`, `icp`, `fpfh`, `ransac` (global registration),
 //! `accumulate` (scans along odometry), `correspondences`, `config` (the typed configuration),
 //! `register` (the per-pair decision), `refine` (the drift-aware refinement with the rig's 3D
-//! lidar), `output` (what is written), `pipeline` (the two drivers), `recording`, `synthetic` (a
+//! lidar), `graph` (the sequence-level pose graph over all frame pairs), `output` (what is written), `pipeline` (the two drivers), `recording`, `synthetic` (a
 //! street cloud for tests and benchmarks).
 
 pub mod accumulate;
@@ -14,6 +14,7 @@ pub mod bench;
 pub mod config;
 pub mod correspondences;
 pub mod fpfh;
+pub mod graph;
 pub mod grid;
 pub mod icp;
 pub mod normals;

@@ -49,6 +49,7 @@ fn solve_frame_pair(
         solution,
         unconstrained,
         covariance,
+        candidate: None,
     };
     if let Some((rl, ql)) = local {
         crate::refine::apply(&mut r, rl, ql, &cfg.refine);
@@ -195,6 +196,15 @@ pub fn align_sequences(
             last_good = Some((rf, qf, p));
         }
         results.push(r);
+    }
+    if local.is_some() {
+        let g = crate::graph::apply(&mut results, &rs, &qs, &cfg.graph);
+        if g.bridged + g.still_failed > 0 {
+            say(&format!(
+                "sequence solution: {} pairs bridged from their neighbours ({} with their own partial registration), {} still could not be aligned",
+                g.bridged, g.candidates_used, g.still_failed
+            ));
+        }
     }
     crate::output::write_benchmark_pair(ds, reference, query, cfg, out, &pairs, &results, recorder)
 }

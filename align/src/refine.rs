@@ -206,22 +206,43 @@ pub fn refine(
     unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, String> {
+    refine_with_candidate(reference, query, window, unconstrained, cfg).map_err(|(why, _)| why)
+}
+
+/// `refine`, and for a refinement that failed only its fitness or translation-constraint check,
+/// the result as a candidate for the sequence-level solution (`graph::Candidate`).
+fn refine_with_candidate(
+    reference: &[Vector3<f64>],
+    query: &[Vector3<f64>],
+    window: &Isometry3<f64>,
+    unconstrained: bool,
+    cfg: &RefineConfig,
+) -> Result<IcpResult, (String, Option<Box<crate::graph::Candidate>>)> {
     let r = icp(query, reference, window, &cfg.icp);
     let max_move_m = if unconstrained {
         cfg.max_move_unconstrained_m
     } else {
         cfg.max_move_m
     };
-    judge(
-        &r,
-        &cfg.limits(),
-        Some((
-            window,
-            max_move_m,
-            cfg.max_move_deg,
-            "the window's solution",
-        )),
-    )?;
+    let prior = Some((
+        window,
+        max_move_m,
+        cfg.max_move_deg,
+        "the window's solution",
+    ));
+    judge(&r, &cfg.limits(), prior).map_err(|why| {
+        let loose = Limits {
+            min_fitness: 0.0,
+            min_translation_constraint: 0.0,
+            ..cfg.limits()
+        };
+        let candidate = judge(&r, &loose, prior)
+            .is_ok()
+            .then(|| crate::graph::Candidate::from_icp(&r, cfg.min_translation_constraint))
+            .flatten()
+            .map(Box::new);
+        (why, candidate)
+    })?;
     Ok(r)
 }
 
@@ -237,7 +258,12 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
         (None, None) => return,
     };
     let (rm, qm) = (reference.around(r.ref_frame), query.around(r.query_frame));
-    match (refine(&rm, &qm, &start, corridor.is_some(), cfg), corridor) {
+    let refined = refine_with_candidate(&rm, &qm, &start, corridor.is_some(), cfg);
+    let refined = refined.map_err(|(why, candidate)| {
+        r.candidate = candidate.map(|c| *c);
+        why
+    });
+    match (refined, corridor) {
         (Ok(res), None) => {
             r.solution.pose = Some(res.target_from_source);
             r.covariance = res.covariance;

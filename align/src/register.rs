@@ -20,6 +20,9 @@ pub struct FrameResult {
     pub unconstrained: Option<(AlignPath, Pose)>,
     /// The accepted pose's covariance (`IcpResult::covariance`, reference vehicle frame).
     pub covariance: Option<Matrix6<f64>>,
+    /// A refinement that failed only its fitness or translation-constraint check: a measurement
+    /// the sequence-level solution may use where it agrees with its neighbours (`graph`).
+    pub candidate: Option<crate::graph::Candidate>,
 }
 
 /// What registering one window pair gave: the solution, and for a pair that failed only the

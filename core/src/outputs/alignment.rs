@@ -39,6 +39,9 @@ pub enum AlignPath {
     Chained,
     /// Global registration, then ICP.
     Global,
+    /// No registration of its own passed; the sequence-level solution pins it from its
+    /// neighbours through both odometries.
+    Bridged,
     /// No solution passed the checks: "could not align".
     Failed,
 }
@@ -49,6 +52,7 @@ impl AlignPath {
             AlignPath::Init => "init",
             AlignPath::Chained => "chained",
             AlignPath::Global => "global",
+            AlignPath::Bridged => "bridged",
             AlignPath::Failed => "failed",
         }
     }

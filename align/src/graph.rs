@@ -1,0 +1,612 @@
+//! The sequence-level solution: every frame pair's registration and the two odometries between
+//! consecutive pairs, solved together as a pose graph along the chain of pairs, so that a pair
+//! whose own registration cannot pin it (a corridor the local maps do not constrain along the
+//! street, local maps too sparse to confirm) takes its pose from its neighbours through the
+//! odometry — with the covariance that says how well they pin it, and only when that is good.
+//!
+//! Unknowns: `T_k = refvehicle_from_queryvehicle` of pair `k` (pairs in the order they were
+//! solved). Factors: a pair's own registration `Z_k` with its information (the ICP's inverse
+//! covariance; for a registration whose translation was unconstrained, without its weak
+//! directions), and between consecutive pairs `T_k = A_k T_{k-1} B_k` (`A_k` the reference
+//! odometry from frame `r_{k-1}` to `r_k`, `B_k` the query odometry from `q_k` to `q_{k-1}`) with
+//! a noise proportional to the travel of both. A chain: the normal equations are block
+//! tridiagonal and are solved, with the marginal covariances, by a block Cholesky in O(n).
+//!
+//! Which registrations enter: every accepted one; a refinement that failed only its fitness or
+//! translation-constraint check is a candidate and enters when it agrees with the solution of
+//! the accepted ones (within `gate_m` / `gate_deg`, where that solution's own sigma is within
+//! `gate_m`), grown outward from them over a few rounds. A pair without an accepted registration
+//! of its own takes the solution's pose when its sigma is within `max_sigma_m` / `max_sigma_deg`
+//! ("bridged"); otherwise it stays "could not align", with its sigma in the reason.
+
+use nalgebra::{Isometry3, Matrix3, Matrix6, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use crate::accumulate::SequenceScans;
+use crate::icp::IcpResult;
+use crate::register::FrameResult;
+use relockit_core::outputs::alignment::AlignPath;
+use relockit_core::pose::{Pose, rotation_error_deg};
+use relockit_core::solver::apply_left;
+
+/// The sequence-level solution's settings (`[graph]` of the alignment config).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct GraphConfig {
+    /// Solve the pose graph (off: every pair stands on its own registration).
+    pub enabled: bool,
+    /// Odometry error between consecutive pairs: translation std per axis per metre of travel
+    /// (the two sequences' travel added), and its floor.
+    pub odometry_translation_per_m: f64,
+    pub odometry_translation_floor_m: f64,
+    /// Rotation std per axis, degrees per metre of travel, and its floor.
+    pub odometry_rotation_deg_per_m: f64,
+    pub odometry_rotation_floor_deg: f64,
+    /// A candidate registration enters when it is this close to the solution without it.
+    pub gate_m: f64,
+    pub gate_deg: f64,
+    /// A pair without an accepted registration takes the solution's pose when it lies between
+    /// two registered pairs (no extrapolation past the last one: the odometry's scale error is
+    /// not white) and its standard deviation (RMS norm of the translation / rotation parts) is
+    /// within these.
+    pub max_sigma_m: f64,
+    pub max_sigma_deg: f64,
+}
+
+impl Default for GraphConfig {
+    fn default() -> Self {
+        GraphConfig {
+            enabled: true,
+            // The simulated odometry: 1 % white noise per axis per step and a ~1 % scale error
+            // that is nearly constant over a gap (which the bridge interpolates away).
+            odometry_translation_per_m: 0.01,
+            odometry_translation_floor_m: 0.001,
+            odometry_rotation_deg_per_m: 0.02,
+            odometry_rotation_floor_deg: 0.002,
+            gate_m: 0.05,
+            gate_deg: 0.3,
+            max_sigma_m: 0.05,
+            max_sigma_deg: 0.15,
+        }
+    }
+}
+
+impl GraphConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, v, lo, hi) in [
+            (
+                "graph.odometry_translation_per_m",
+                self.odometry_translation_per_m,
+                0.0,
+                1.0,
+            ),
+            (
+                "graph.odometry_translation_floor_m",
+                self.odometry_translation_floor_m,
+                1e-6,
+                1.0,
+            ),
+            (
+                "graph.odometry_rotation_deg_per_m",
+                self.odometry_rotation_deg_per_m,
+                0.0,
+                10.0,
+            ),
+            (
+                "graph.odometry_rotation_floor_deg",
+                self.odometry_rotation_floor_deg,
+                1e-6,
+                10.0,
+            ),
+            ("graph.gate_m", self.gate_m, 0.0, 10.0),
+            ("graph.gate_deg", self.gate_deg, 0.0, 180.0),
+            ("graph.max_sigma_m", self.max_sigma_m, 0.0, 10.0),
+            ("graph.max_sigma_deg", self.max_sigma_deg, 0.0, 180.0),
+        ] {
+            relockit_core::config_file::check_range(k, v, lo, hi)?;
+        }
+        Ok(())
+    }
+}
+
+/// A refinement that failed only its fitness or translation-constraint check: its pose and
+/// information, the graph's candidate measurement (`FrameResult::candidate`).
+#[derive(Clone, Debug)]
+pub struct Candidate {
+    pub pose: Pose,
+    /// Information of the left perturbation, weak translation directions removed.
+    pub information: Matrix6<f64>,
+    /// The removed translation directions (unit vectors, reference vehicle frame).
+    pub weak: Vec<Vector3<f64>>,
+}
+
+impl Candidate {
+    /// From a refinement's ICP result; translation directions constrained less than
+    /// `min_constraint` (the normalised eigenvalue `IcpResult::translation_constraint` uses)
+    /// carry no information. `None` without a covariance.
+    pub fn from_icp(res: &IcpResult, min_constraint: f64) -> Option<Candidate> {
+        let info = res.covariance?.try_inverse()?;
+        let t: Matrix3<f64> = info.fixed_view::<3, 3>(0, 0).into_owned();
+        let eig = nalgebra::SymmetricEigen::new(t);
+        let smallest = eig.eigenvalues.min();
+        // Eigenvalues of the information scale with the normalised ones by one factor.
+        let scale = if smallest > 0.0 && res.translation_constraint > 0.0 {
+            res.translation_constraint / smallest
+        } else {
+            0.0
+        };
+        let mut p = Matrix6::identity();
+        let mut weak = Vec::new();
+        for i in 0..3 {
+            if eig.eigenvalues[i] * scale < min_constraint {
+                let u = eig.eigenvectors.column(i).into_owned();
+                weak.push(u);
+                let mut u6 = Vector6::zeros();
+                u6.fixed_rows_mut::<3>(0).copy_from(&u);
+                p -= u6 * u6.transpose();
+            }
+        }
+        let information = p * info * p;
+        Some(Candidate {
+            pose: res.target_from_source,
+            information: (information + information.transpose()) * 0.5,
+            weak,
+        })
+    }
+}
+
+impl Candidate {
+    /// How far the candidate is from `pose` in translation, along the directions it constrains.
+    fn gap(&self, pose: &Pose) -> f64 {
+        let mut d = self.pose.translation.vector - pose.translation.vector;
+        for u in &self.weak {
+            d -= u * u.dot(&d);
+        }
+        d.norm()
+    }
+}
+
+/// The 6-vector `[translation; rotation scaled axis]` of a near-identity pose.
+fn vee(e: &Isometry3<f64>) -> Vector6<f64> {
+    let mut v = Vector6::zeros();
+    v.fixed_rows_mut::<3>(0).copy_from(&e.translation.vector);
+    v.fixed_rows_mut::<3>(3).copy_from(&e.rotation.scaled_axis());
+    v
+}
+
+/// The adjoint of `a` for the left perturbation `[v; w]`: `a exp(d) = exp(Ad d) a`.
+fn adjoint(a: &Isometry3<f64>) -> Matrix6<f64> {
+    let r = a.rotation.to_rotation_matrix().into_inner();
+    let mut m = Matrix6::zeros();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    m.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    m.fixed_view_mut::<3, 3>(0, 3)
+        .copy_from(&(a.translation.vector.cross_matrix() * r));
+    m
+}
+
+/// The solution of a chain and the diagonal blocks of its inverse.
+pub type ChainSolution = (Vec<Vector6<f64>>, Vec<Matrix6<f64>>);
+
+/// Solves the symmetric positive definite block-tridiagonal system `H x = b` (`diag[k] = H_kk`,
+/// `sub[k] = H_{k+1,k}`) by block Cholesky; returns `x` and the diagonal blocks of `H^-1`.
+pub fn solve_chain(
+    diag: &[Matrix6<f64>],
+    sub: &[Matrix6<f64>],
+    b: &[Vector6<f64>],
+) -> Option<ChainSolution> {
+    let n = diag.len();
+    // H = L L^T, L block lower bidiagonal: D_k on the diagonal, E_k = L_{k+1,k} below it.
+    let mut dinv: Vec<Matrix6<f64>> = Vec::with_capacity(n);
+    let mut e: Vec<Matrix6<f64>> = Vec::with_capacity(n.saturating_sub(1));
+    for k in 0..n {
+        let mut a = diag[k];
+        if k > 0 {
+            a -= e[k - 1] * e[k - 1].transpose();
+        }
+        let d = a.cholesky()?.l();
+        let di = d.try_inverse()?;
+        if k + 1 < n {
+            e.push(sub[k] * di.transpose());
+        }
+        dinv.push(di);
+    }
+    // L y = b, then L^T x = y.
+    let mut y: Vec<Vector6<f64>> = Vec::with_capacity(n);
+    for k in 0..n {
+        let mut r = b[k];
+        if k > 0 {
+            r -= e[k - 1] * y[k - 1];
+        }
+        y.push(dinv[k] * r);
+    }
+    let mut x = vec![Vector6::zeros(); n];
+    let mut s = vec![Matrix6::zeros(); n];
+    for k in (0..n).rev() {
+        let mut r = y[k];
+        let mut inner = Matrix6::identity();
+        if k + 1 < n {
+            r -= e[k].transpose() * x[k + 1];
+            inner += e[k].transpose() * s[k + 1] * e[k];
+        }
+        x[k] = dinv[k].transpose() * r;
+        // Sigma_kk = D^-T (I + E^T Sigma_{k+1,k+1} E) D^-1.
+        s[k] = dinv[k].transpose() * inner * dinv[k];
+    }
+    Some((x, s))
+}
+
+/// One pair of the chain: its frames and what it measured of itself.
+struct Node {
+    ref_frame: usize,
+    query_frame: usize,
+    measurement: Option<(Pose, Matrix6<f64>)>,
+}
+
+/// The pose graph's solution at every pair: pose and covariance.
+type Solved = Vec<(Pose, Matrix6<f64>)>;
+
+/// Solves the chain with the measurements of `nodes` (Gauss-Newton, a few relinearisations);
+/// `None` when no pair has a measurement.
+fn solve(
+    nodes: &[Node],
+    rs: &SequenceScans,
+    qs: &SequenceScans,
+    cfg: &GraphConfig,
+) -> Option<Solved> {
+    let n = nodes.len();
+    let first = nodes.iter().position(|x| x.measurement.is_some())?;
+    // Between pairs k-1 and k: (A_k, B_k, noise information).
+    let odom: Vec<(Pose, Pose, Matrix6<f64>)> = (1..n)
+        .map(|k| {
+            let (p, c) = (&nodes[k - 1], &nodes[k]);
+            let a = rs.frame_odom[c.ref_frame].inverse() * rs.frame_odom[p.ref_frame];
+            let b = qs.frame_odom[p.query_frame].inverse() * qs.frame_odom[c.query_frame];
+            let travel = (rs.frame_distance[c.ref_frame] - rs.frame_distance[p.ref_frame]).abs()
+                + (qs.frame_distance[c.query_frame] - qs.frame_distance[p.query_frame]).abs();
+            let st = cfg.odometry_translation_per_m * travel + cfg.odometry_translation_floor_m;
+            let sr = (cfg.odometry_rotation_deg_per_m * travel + cfg.odometry_rotation_floor_deg)
+                .to_radians();
+            let mut w = Matrix6::zeros();
+            for i in 0..3 {
+                w[(i, i)] = 1.0 / (st * st);
+                w[(i + 3, i + 3)] = 1.0 / (sr * sr);
+            }
+            (a, b, w)
+        })
+        .collect();
+    // The linearisation point: each measured pair at its measurement, the others propagated by
+    // odometry from the one before (before the first measured pair: back from it).
+    let mut t: Vec<Pose> = vec![Pose::identity(); n];
+    t[first] = nodes[first].measurement.as_ref()?.0;
+    for k in (0..first).rev() {
+        let (a, b, _) = &odom[k];
+        t[k] = a.inverse() * t[k + 1] * b.inverse();
+    }
+    for k in first + 1..n {
+        let (a, b, _) = &odom[k - 1];
+        t[k] = match &nodes[k].measurement {
+            Some((z, _)) => *z,
+            None => a * t[k - 1] * b,
+        };
+    }
+    let mut cov = Vec::new();
+    for _ in 0..4 {
+        // A faint prior keeps a direction no factor constrains solvable; its sigma shows it.
+        let mut diag = vec![Matrix6::identity() * 1e-8; n];
+        let mut sub = vec![Matrix6::zeros(); n.saturating_sub(1)];
+        let mut b = vec![Vector6::zeros(); n];
+        for (k, node) in nodes.iter().enumerate() {
+            if let Some((z, info)) = &node.measurement {
+                // r = vee(Z T^-1) - d_k
+                let r0 = vee(&(z * t[k].inverse()));
+                diag[k] += info;
+                b[k] += info * r0;
+            }
+        }
+        for k in 1..n {
+            // r = vee(T_k (A T_{k-1} B)^-1) + d_k - Ad_A d_{k-1}
+            let (a, bb, w) = &odom[k - 1];
+            let r0 = vee(&(t[k] * (a * t[k - 1] * bb).inverse()));
+            let f = adjoint(a);
+            diag[k] += w;
+            diag[k - 1] += f.transpose() * w * f;
+            sub[k - 1] -= w * f;
+            b[k] -= w * r0;
+            b[k - 1] += f.transpose() * w * r0;
+        }
+        let (dx, s) = solve_chain(&diag, &sub, &b)?;
+        let step = dx.iter().map(|d| d.norm()).fold(0.0, f64::max);
+        for k in 0..n {
+            t[k] = apply_left(&dx[k], &t[k]);
+        }
+        cov = s;
+        if step < 1e-9 {
+            break;
+        }
+    }
+    Some(t.into_iter().zip(cov).collect())
+}
+
+/// The RMS norms of a covariance's translation and rotation parts (metres, degrees).
+fn sigma(c: &Matrix6<f64>) -> (f64, f64) {
+    let t = c.fixed_view::<3, 3>(0, 0).trace().max(0.0).sqrt();
+    let r = c.fixed_view::<3, 3>(3, 3).trace().max(0.0).sqrt().to_degrees();
+    (t, r)
+}
+
+/// What the sequence-level solution did, for the summary.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct GraphReport {
+    /// Candidate registrations that entered the solution.
+    pub candidates_used: usize,
+    /// Pairs without an accepted registration that took the solution's pose.
+    pub bridged: usize,
+    /// Pairs that stay "could not align".
+    pub still_failed: usize,
+}
+
+/// The information of an accepted pair's covariance (a default when it has none).
+fn accepted_information(r: &FrameResult) -> Matrix6<f64> {
+    r.covariance
+        .and_then(|c| c.try_inverse())
+        .unwrap_or_else(|| {
+            let mut m = Matrix6::zeros();
+            for i in 0..3 {
+                m[(i, i)] = 1.0 / 0.01f64.powi(2);
+                m[(i + 3, i + 3)] = 1.0 / 0.05f64.to_radians().powi(2);
+            }
+            m
+        })
+}
+
+/// Solves the pose graph over `results` (in chain order) and gives every pair without an
+/// accepted registration the solution's pose where it is well constrained (`AlignPath::Bridged`);
+/// accepted pairs keep their own registration.
+pub fn apply(
+    results: &mut [FrameResult],
+    rs: &SequenceScans,
+    qs: &SequenceScans,
+    cfg: &GraphConfig,
+) -> GraphReport {
+    let mut report = GraphReport::default();
+    if !cfg.enabled || results.is_empty() {
+        return report;
+    }
+    let mut nodes: Vec<Node> = results
+        .iter()
+        .map(|r| Node {
+            ref_frame: r.ref_frame,
+            query_frame: r.query_frame,
+            measurement: r.solution.pose.map(|p| (p, accepted_information(r))),
+        })
+        .collect();
+    let Some(mut solved) = solve(&nodes, rs, qs, cfg) else {
+        report.still_failed = results.len();
+        return report;
+    };
+    // Candidates enter where the solution without them agrees, grown outward over a few rounds.
+    for _ in 0..8 {
+        let mut added = 0;
+        for (k, r) in results.iter().enumerate() {
+            let (Some(c), None) = (&r.candidate, &nodes[k].measurement) else {
+                continue;
+            };
+            let (pose, cov) = &solved[k];
+            if sigma(cov).0 > cfg.gate_m {
+                continue;
+            }
+            if c.gap(pose) <= cfg.gate_m && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg {
+                nodes[k].measurement = Some((c.pose, c.information));
+                added += 1;
+            }
+        }
+        if added == 0 {
+            break;
+        }
+        report.candidates_used += added;
+        match solve(&nodes, rs, qs, cfg) {
+            Some(s) => solved = s,
+            None => break,
+        }
+    }
+    let measured: Vec<usize> = (0..nodes.len())
+        .filter(|&k| nodes[k].measurement.is_some())
+        .collect();
+    let (first, last) = (measured[0], measured[measured.len() - 1]);
+    for (k, (r, (pose, cov))) in results.iter_mut().zip(solved).enumerate() {
+        if r.solution.pose.is_some() {
+            continue;
+        }
+        let (st, sr) = sigma(&cov);
+        if k < first || k > last {
+            r.solution.reason = format!(
+                "{}; no registered pair {} it along the sequence to bridge from",
+                r.solution.reason,
+                if k < first { "before" } else { "after" }
+            );
+            report.still_failed += 1;
+        } else if st <= cfg.max_sigma_m && sr <= cfg.max_sigma_deg {
+            r.solution.path = AlignPath::Bridged;
+            r.solution.pose = Some(pose);
+            r.covariance = Some(cov);
+            r.solution.reason = format!(
+                "bridged by the sequence solution (sigma {st:.3} m, {sr:.3} deg{}); on its own: {}",
+                if r.candidate.is_some() {
+                    ", with its own registration"
+                } else {
+                    ""
+                },
+                r.solution.reason
+            );
+            report.bridged += 1;
+        } else {
+            r.solution.reason = format!(
+                "{}; the sequence solution does not pin it either (sigma {st:.3} m, {sr:.3} deg)",
+                r.solution.reason
+            );
+            report.still_failed += 1;
+        }
+    }
+    report
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector, Translation3, UnitQuaternion};
+    use relockit_core::pose::translation_error;
+
+    fn random_block(seed: u64) -> Matrix6<f64> {
+        Matrix6::from_fn(|i, j| (((seed * 31 + (i * 6 + j) as u64 * 17) % 97) as f64) / 97.0 - 0.5)
+    }
+
+    #[test]
+    fn the_chain_solve_equals_the_dense_one() {
+        let n = 5;
+        let sub: Vec<Matrix6<f64>> = (0..n - 1).map(|k| random_block(k as u64 + 1)).collect();
+        let diag: Vec<Matrix6<f64>> = (0..n)
+            .map(|k| {
+                let g = random_block(k as u64 + 11);
+                g * g.transpose() + Matrix6::identity() * 4.0
+            })
+            .collect();
+        let b: Vec<Vector6<f64>> = (0..n)
+            .map(|k| Vector6::from_fn(|i, _| (k * 6 + i) as f64 * 0.1 - 1.0))
+            .collect();
+        let mut h = DMatrix::<f64>::zeros(6 * n, 6 * n);
+        let mut rhs = DVector::<f64>::zeros(6 * n);
+        for k in 0..n {
+            h.view_mut((6 * k, 6 * k), (6, 6)).copy_from(&diag[k]);
+            rhs.rows_mut(6 * k, 6).copy_from(&b[k]);
+            if k + 1 < n {
+                h.view_mut((6 * k + 6, 6 * k), (6, 6)).copy_from(&sub[k]);
+                h.view_mut((6 * k, 6 * k + 6), (6, 6))
+                    .copy_from(&sub[k].transpose());
+            }
+        }
+        let inv = h.clone().try_inverse().expect("invertible");
+        let dense = &inv * &rhs;
+        let (x, s) = solve_chain(&diag, &sub, &b).expect("positive definite");
+        for k in 0..n {
+            let dx = (x[k] - dense.rows(6 * k, 6)).norm();
+            let ds = (s[k] - inv.view((6 * k, 6 * k), (6, 6))).norm();
+            assert!(dx < 1e-9 && ds < 1e-9, "block {k}: {dx} {ds}");
+        }
+    }
+
+    /// Scans of a straight drive along x with odometry `odom_from_vehicle`: frames `step` m apart.
+    fn drive(n: usize, step: f64) -> SequenceScans {
+        let frame_odom: Vec<Pose> = (0..n)
+            .map(|i| {
+                Isometry3::from_parts(
+                    Translation3::new(i as f64 * step, 0.0, 0.0),
+                    UnitQuaternion::identity(),
+                )
+            })
+            .collect();
+        SequenceScans {
+            frame_distance: (0..n).map(|i| i as f64 * step).collect(),
+            frame_odom,
+            ..SequenceScans::default()
+        }
+    }
+
+    fn result(k: usize, pose: Option<Pose>) -> FrameResult {
+        FrameResult {
+            ref_frame: k,
+            query_frame: k,
+            solution: relockit_core::outputs::alignment::Solution {
+                path: if pose.is_some() {
+                    AlignPath::Chained
+                } else {
+                    AlignPath::Failed
+                },
+                fitness: 0.5,
+                inlier_rmse_m: 0.02,
+                iterations: 10,
+                pose,
+                sigma: None,
+                reason: if pose.is_some() {
+                    String::new()
+                } else {
+                    "translation unconstrained: could not align".into()
+                },
+            },
+            unconstrained: None,
+            covariance: pose.map(|_| Matrix6::identity() * 1e-6),
+            candidate: None,
+        }
+    }
+
+    /// The query drive is 0.5 m to the side, its odometry 1 % long, frames 0.5 m apart: a gap
+    /// of six pairs in the middle is bridged to within millimetres of the truth (the scale error
+    /// is a ramp between the two ends), and pairs beyond the last registration are not given a
+    /// pose, nor is a gap too long for the odometry to carry.
+    #[test]
+    fn a_gap_is_bridged_and_an_open_end_is_not() {
+        let n = 70;
+        let rs = drive(n, 0.5);
+        let qs = drive(n, 0.505);
+        let truth = Isometry3::translation(0.0, 0.5, 0.0);
+        let gap = |k: usize| (10..16).contains(&k);
+        let long_gap = |k: usize| (20..50).contains(&k);
+        let mut results: Vec<FrameResult> = (0..n)
+            .map(|k| {
+                let measured = !gap(k) && !long_gap(k) && k < 64;
+                result(k, measured.then_some(truth))
+            })
+            .collect();
+        let report = apply(&mut results, &rs, &qs, &GraphConfig::default());
+        for (k, r) in results.iter().enumerate() {
+            let why = &r.solution.reason;
+            let middle = (32..38).contains(&k);
+            match r.solution.pose {
+                Some(p) if gap(k) || long_gap(k) => {
+                    assert!(!middle, "pair {k} in the middle of 15 m without a registration");
+                    assert_eq!(r.solution.path, AlignPath::Bridged);
+                    let off = translation_error(&p, &truth);
+                    assert!(off < 0.002, "pair {k}: {off} m");
+                }
+                Some(_) => assert!(k < 64, "pair {k} is after the last registration"),
+                None if k >= 64 => assert!(why.contains("no registered pair after"), "{why}"),
+                None => {
+                    assert!(long_gap(k), "pair {k}: {why}");
+                    assert!(why.contains("does not pin it"), "pair {k}: {why}");
+                }
+            }
+        }
+        assert!(report.bridged >= 6 && report.bridged < 6 + 30, "{report:?}");
+    }
+
+    /// A corridor candidate (no information along the street) joins where it agrees with its
+    /// neighbours, and one that is 0.3 m off along the side does not.
+    #[test]
+    fn candidates_enter_only_where_they_agree() {
+        let n = 12;
+        let rs = drive(n, 0.5);
+        let qs = drive(n, 0.5);
+        let truth = Isometry3::translation(0.0, 0.5, 0.0);
+        let mut results: Vec<FrameResult> = (0..n)
+            .map(|k| result(k, (!(3..=8).contains(&k)).then_some(truth)))
+            .collect();
+        let mut along = Matrix6::identity() * 1e6;
+        along[(0, 0)] = 0.0;
+        results[4].candidate = Some(Candidate {
+            pose: Isometry3::translation(0.8, 0.5, 0.0),
+            information: along,
+            weak: vec![Vector3::x()],
+        });
+        results[6].candidate = Some(Candidate {
+            pose: Isometry3::translation(0.0, 0.8, 0.0),
+            information: along,
+            weak: vec![Vector3::x()],
+        });
+        let report = apply(&mut results, &rs, &qs, &GraphConfig::default());
+        assert_eq!(report.candidates_used, 1, "{report:?}");
+        let p4 = results[4].solution.pose.expect("bridged");
+        assert!(translation_error(&p4, &truth) < 0.005, "{p4:?}");
+        let p6 = results[6].solution.pose.expect("bridged");
+        assert!(translation_error(&p6, &truth) < 0.005, "{p6:?}");
+    }
+}
