@@ -108,6 +108,12 @@ pub fn align(
                 e.rotation_deg.p95,
                 e.rotation_deg.max
             );
+            if let Some(b) = &e.bridged_translation_m {
+                println!(
+                    "  of them {} bridged by the sequence solution: translation median {:.3} m, p95 {:.3} m, max {:.3} m",
+                    e.bridged, b.median, b.p95, b.max
+                );
+            }
             if let (Some(t), Some(r)) = (e.translation_within_2_sigma, e.rotation_within_2_sigma) {
                 println!(
                     "  per-pair sigma (poses.csv): error within 2 sigma for {:.0} % (translation), {:.0} % (rotation) of the aligned pairs",

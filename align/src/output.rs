@@ -128,6 +128,7 @@ pub fn write_benchmark_pair(
     let mut rows = Vec::new();
     let mut errors = Vec::new();
     let mut sigmas = Vec::new();
+    let mut bridged = Vec::new();
     let mut index = Vec::new();
     for p in pairs {
         let r = by_frames[&(p.ref_frame, p.query_frame)];
@@ -150,6 +151,9 @@ pub fn write_benchmark_pair(
             _ => None,
         };
         errors.extend(error);
+        if r.solution.path == AlignPath::Bridged {
+            bridged.extend(error.map(|e| e.0));
+        }
         let sigma = r
             .covariance
             .zip(est)
@@ -217,7 +221,7 @@ pub fn write_benchmark_pair(
         cfg,
     )?;
     let report = (!errors.is_empty() || gt_ref.is_some())
-        .then(|| ErrorReport::of(pairs.len(), &errors, &sigmas));
+        .then(|| ErrorReport::of(pairs.len(), &errors, &sigmas).with_bridged(bridged));
     if let Some(e) = &report {
         write_errors(out, e)?;
     }

@@ -165,6 +165,7 @@ pub fn align_sequences(
         images: true,
     };
     let mut recorder = AlignRecorder::new(out, reference, query, contents)?;
+    let mut exported = Vec::new();
     for (k, &(qf, rf)) in frames.iter().enumerate() {
         let rc = rs.accumulate(rf, cfg.window_m, cfg.accumulate_voxel_m);
         let qc = qs.accumulate(qf, cfg.window_m, cfg.accumulate_voxel_m);
@@ -189,8 +190,12 @@ pub fn align_sequences(
             say,
         )?;
         if let (Some(dir), Some(truth)) = (export, &truth) {
-            let seconds = t0.elapsed().as_secs_f64();
-            crate::windows::export(dir, k, &rc, &qc, truth.at(rf, qf), &r, seconds)?;
+            exported.push(crate::windows::Exported {
+                seconds: t0.elapsed().as_secs_f64(),
+                reference_points: rc.len(),
+                query_points: qc.len(),
+            });
+            crate::windows::export_clouds(dir, k, &rc, &qc, truth.at(rf, qf))?;
         }
         if let Some(p) = r.solution.pose {
             last_good = Some((rf, qf, p));
@@ -204,6 +209,11 @@ pub fn align_sequences(
                 "sequence solution: {} pairs bridged from their neighbours ({} with their own partial registration), {} still could not be aligned",
                 g.bridged, g.candidates_used, g.still_failed
             ));
+        }
+    }
+    if let (Some(dir), Some(truth)) = (export, &truth) {
+        for (k, (r, x)) in results.iter().zip(exported).enumerate() {
+            crate::windows::export_result(dir, k, truth.at(r.ref_frame, r.query_frame), r, x)?;
         }
     }
     crate::output::write_benchmark_pair(ds, reference, query, cfg, out, &pairs, &results, recorder)

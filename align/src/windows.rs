@@ -77,23 +77,47 @@ struct WindowResult<'a> {
     rotation_error_deg: Option<f64>,
 }
 
-/// Writes window `k` of a sequence pair to `dir/window_NNNN/`.
-pub fn export(
+/// Writes window `k`'s two clouds and its truth to `dir/window_NNNN/`; its result follows with
+/// `export_result` once the sequence-level solution is known.
+pub fn export_clouds(
     dir: &Path,
     k: usize,
     reference: &[Vector3<f64>],
     query: &[Vector3<f64>],
     truth: Option<Pose>,
-    r: &FrameResult,
-    seconds: f64,
 ) -> Result<()> {
-    let w = dir.join(format!("window_{k:04}"));
+    let w = window_dir(dir, k);
     std::fs::create_dir_all(&w).map_err(|e| relockit_core::Error::io(&w, e))?;
     write_cloud(&w.join("reference.ply"), reference)?;
     write_cloud(&w.join("query.ply"), query)?;
     if let Some(t) = &truth {
         write_matrix(&w.join("truth.txt"), t)?;
     }
+    Ok(())
+}
+
+fn window_dir(dir: &Path, k: usize) -> std::path::PathBuf {
+    dir.join(format!("window_{k:04}"))
+}
+
+/// What `export_result` needs of a window beyond its result: registration seconds and the two
+/// clouds' sizes.
+#[derive(Clone, Copy, Debug)]
+pub struct Exported {
+    pub seconds: f64,
+    pub reference_points: usize,
+    pub query_points: usize,
+}
+
+/// Writes window `k`'s `relockit.json`: relockit's final result for it (a bridged pair's pose is
+/// the sequence-level solution's).
+pub fn export_result(
+    dir: &Path,
+    k: usize,
+    truth: Option<Pose>,
+    r: &FrameResult,
+    x: Exported,
+) -> Result<()> {
     let pose = r.solution.pose;
     let error = pose
         .zip(truth)
@@ -103,14 +127,14 @@ pub fn export(
         query_frame: r.query_frame,
         path: r.solution.path.name(),
         reason: &r.solution.reason,
-        seconds,
-        reference_points: reference.len(),
-        query_points: query.len(),
+        seconds: x.seconds,
+        reference_points: x.reference_points,
+        query_points: x.query_points,
         pose: pose.map(|p| to_row_major(&p).to_vec()),
         translation_error_m: error.map(|e| e.0),
         rotation_error_deg: error.map(|e| e.1),
     };
     let text = serde_json::to_string_pretty(&json).expect("serialisable");
-    relockit_core::atomic::write_bytes(&w.join("relockit.json"), text.as_bytes())?;
+    relockit_core::atomic::write_bytes(&window_dir(dir, k).join("relockit.json"), text.as_bytes())?;
     Ok(())
 }

@@ -34,6 +34,8 @@ pub(super) struct AlignRow {
     /// Fraction of the aligned pairs whose error is within 2 of their sigmas (null without).
     translation_within_2_sigma: Option<f64>,
     rotation_within_2_sigma: Option<f64>,
+    /// Aligned pairs the sequence-level solution bridged from their neighbours.
+    bridged: usize,
 }
 
 pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
@@ -55,6 +57,7 @@ pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
         rotation_max_deg: stat(e.rotation_deg.max),
         translation_within_2_sigma: e.translation_within_2_sigma,
         rotation_within_2_sigma: e.rotation_within_2_sigma,
+        bridged: e.bridged,
     })
 }
 
@@ -275,28 +278,29 @@ pub(super) fn write_report(
     md.push_str(
         "## Alignment accuracy (lidar ground truth against the renderer's exact truth)\n\n",
     );
-    md.push_str("Per sequence pair: camera pairs, aligned, the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; the sigmas count every ICP correspondence as independent, so they are lower bounds).\n\n");
-    md.push_str("| reference | query | camera pairs | aligned | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
+    md.push_str("Per sequence pair: camera pairs, aligned (of them bridged: pinned by the sequence-level solution from their neighbours), the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; the sigmas count every ICP correspondence as independent, so they are lower bounds).\n\n");
+    md.push_str("| reference | query | camera pairs | aligned | bridged | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
     md.push_str(
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for a in &align_rows {
         if a.aligned == 0 {
             // No error statistics without an aligned pair (not zeros).
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | 0 | - | - | - | - | - | - | - | - |",
+                "| {} | {} | {} | 0 | 0 | - | - | - | - | - | - | - | - |",
                 a.reference, a.query, a.camera_pairs
             );
             continue;
         }
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
             a.reference,
             a.query,
             a.camera_pairs,
             a.aligned,
+            a.bridged,
             a.translation_median_m,
             a.translation_p95_m,
             a.translation_max_m,

@@ -333,6 +333,12 @@ pub struct ErrorReport {
     pub translation_within_2_sigma: Option<f64>,
     #[serde(default)]
     pub rotation_within_2_sigma: Option<f64>,
+    /// Of the aligned pairs, those the sequence-level solution bridged (`AlignPath::Bridged`),
+    /// and their translation error alone.
+    #[serde(default)]
+    pub bridged: usize,
+    #[serde(default)]
+    pub bridged_translation_m: Option<Stats>,
 }
 
 impl ErrorReport {
@@ -355,7 +361,16 @@ impl ErrorReport {
             rotation_deg: Stats::of(errors.iter().map(|e| e.1).collect()),
             translation_within_2_sigma: within(|e| e.0),
             rotation_within_2_sigma: within(|e| e.1),
+            bridged: 0,
+            bridged_translation_m: None,
         }
+    }
+
+    /// The report with the translation errors of its bridged pairs (metres).
+    pub fn with_bridged(mut self, errors_m: Vec<f64>) -> ErrorReport {
+        self.bridged = errors_m.len();
+        self.bridged_translation_m = (!errors_m.is_empty()).then(|| Stats::of(errors_m));
+        self
     }
 }
 
