@@ -121,12 +121,14 @@ pub struct Candidate {
 }
 
 impl Candidate {
-    /// From a refinement's ICP result; translation directions constrained less than
-    /// `min_constraint` (the normalised eigenvalue `IcpResult::translation_constraint` uses)
-    /// carry no information. `None` without a covariance.
-    pub fn from_icp(res: &IcpResult, min_constraint: f64) -> Option<Candidate> {
-        let info = res.covariance?.try_inverse()?;
-        let t: Matrix3<f64> = info.fixed_view::<3, 3>(0, 0).into_owned();
+    /// From a refinement's ICP result (its covariance as the ICP gave it) and the covariance
+    /// `floor` added to it; translation directions constrained less than `min_constraint` (the
+    /// normalised eigenvalue `IcpResult::translation_constraint` uses) carry no information.
+    /// `None` without a covariance.
+    pub fn from_icp(res: &IcpResult, min_constraint: f64, floor: &Matrix6<f64>) -> Option<Candidate> {
+        let raw = res.covariance?;
+        let t: Matrix3<f64> = raw.try_inverse()?.fixed_view::<3, 3>(0, 0).into_owned();
+        let info = (raw + floor).try_inverse()?;
         let eig = nalgebra::SymmetricEigen::new(t);
         let smallest = eig.eigenvalues.min();
         // Eigenvalues of the information scale with the normalised ones by one factor.

@@ -11,7 +11,7 @@
 //! from the window's solution. The window's solution is kept where the local maps cannot pin it
 //! (too few matches, or a direction the local geometry does not constrain).
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::accumulate::SequenceScans;
@@ -53,6 +53,11 @@ pub struct RefineConfig {
     /// 0.08-0.62 m off (median per kind, two new towns), against 0.003 m for refined ones; a
     /// pair is then "could not align". On, a rig's labels keep more pairs at decimetre error.
     pub keep_window: bool,
+    /// Added to a refined pose's ICP covariance, per axis (the ICP's counts every correspondence
+    /// as independent, and the local maps' own placement error is not in it), so that the
+    /// sigmas in `poses.csv` cover the true error: translation metres, rotation degrees.
+    pub sigma_floor_m: f64,
+    pub sigma_floor_deg: f64,
 }
 
 fn stage(voxel_m: f64, max_correspondence_m: f64, iterations: usize) -> IcpStage {
@@ -95,6 +100,8 @@ impl Default for RefineConfig {
             max_move_deg: 2.0,
             max_move_unconstrained_m: 2.0,
             keep_window: false,
+            sigma_floor_m: 0.002,
+            sigma_floor_deg: 0.012,
         }
     }
 }
@@ -122,6 +129,8 @@ impl RefineConfig {
             ),
             ("refine.max_move_m", self.max_move_m, 0.0, 100.0),
             ("refine.max_move_deg", self.max_move_deg, 0.0, 180.0),
+            ("refine.sigma_floor_m", self.sigma_floor_m, 0.0, 1.0),
+            ("refine.sigma_floor_deg", self.sigma_floor_deg, 0.0, 10.0),
             (
                 "refine.max_move_unconstrained_m",
                 self.max_move_unconstrained_m,
@@ -218,7 +227,14 @@ fn refine_with_candidate(
     unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, (String, Option<Box<crate::graph::Candidate>>)> {
-    let r = icp(query, reference, window, &cfg.icp);
+    let mut r = icp(query, reference, window, &cfg.icp);
+    let (t2, r2) = (
+        cfg.sigma_floor_m.powi(2),
+        cfg.sigma_floor_deg.to_radians().powi(2),
+    );
+    let floor = Matrix6::from_diagonal(&Vector6::new(t2, t2, t2, r2, r2, r2));
+    let candidate = crate::graph::Candidate::from_icp(&r, cfg.min_translation_constraint, &floor);
+    r.covariance = r.covariance.map(|c| c + floor);
     let max_move_m = if unconstrained {
         cfg.max_move_unconstrained_m
     } else {
@@ -236,10 +252,8 @@ fn refine_with_candidate(
             min_translation_constraint: 0.0,
             ..cfg.limits()
         };
-        let candidate = judge(&r, &loose, prior)
-            .is_ok()
-            .then(|| crate::graph::Candidate::from_icp(&r, cfg.min_translation_constraint))
-            .flatten()
+        let candidate = candidate
+            .filter(|_| judge(&r, &loose, prior).is_ok())
             .map(Box::new);
         (why, candidate)
     })?;
