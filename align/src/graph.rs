@@ -581,6 +581,32 @@ mod tests {
         assert!(report.bridged >= 6 && report.bridged < 6 + 30, "{report:?}");
     }
 
+    /// A corridor's registration: its weak direction along the street (x) carries no
+    /// information in the candidate, the well-constrained ones keep theirs (the floor added).
+    #[test]
+    fn a_candidate_drops_its_weak_direction() {
+        let mut cov = Matrix6::identity() * 1e-6;
+        cov[(0, 0)] = 1e-2;
+        let res = IcpResult {
+            target_from_source: Isometry3::identity(),
+            fitness: 0.3,
+            inlier_rmse: 0.02,
+            iterations: 10,
+            // The normalised eigenvalue of x (y and z: 10^4 times it).
+            translation_constraint: 0.005,
+            scale: 1.0,
+            covariance: Some(cov),
+        };
+        let floor = Matrix6::identity() * 1e-6;
+        let c = Candidate::from_icp(&res, 0.01, &floor).expect("a covariance");
+        assert_eq!(c.weak.len(), 1);
+        assert!(c.weak[0].x.abs() > 0.999, "{:?}", c.weak);
+        assert!(c.information[(0, 0)].abs() < 1e-6, "{}", c.information);
+        assert!((c.information[(1, 1)] - 5e5).abs() < 1.0, "{}", c.information);
+        let strict = Candidate::from_icp(&res, 0.001, &floor).expect("a covariance");
+        assert!(strict.weak.is_empty(), "0.005 is enough for a limit of 0.001");
+    }
+
     /// A corridor candidate (no information along the street) joins where it agrees with its
     /// neighbours, and one that is 0.3 m off along the side does not.
     #[test]
