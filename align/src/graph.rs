@@ -439,7 +439,7 @@ pub fn apply(
                 } else {
                     ""
                 },
-                r.solution.reason
+                r.solution.reason.replace(": could not align", "")
             );
             report.bridged += 1;
         } else {
@@ -567,6 +567,7 @@ mod tests {
                 Some(p) if gap(k) || long_gap(k) => {
                     assert!(!middle, "pair {k} in the middle of 15 m without a registration");
                     assert_eq!(r.solution.path, AlignPath::Bridged);
+                    assert!(!why.contains("could not align"), "{why}");
                     let off = translation_error(&p, &truth);
                     assert!(off < 0.002, "pair {k}: {off} m");
                 }
