@@ -45,6 +45,10 @@ pub struct GraphConfig {
     /// A candidate registration enters when it is this close to the solution without it.
     pub gate_m: f64,
     pub gate_deg: f64,
+    /// Whether a candidate's rotation information enters too (off: only its translation
+    /// constrains the solution; the rotation of a sparse or corridor registration was measured
+    /// several times its sigma off).
+    pub candidate_rotation: bool,
     /// A pair without an accepted registration takes the solution's pose when it lies between
     /// two registered pairs (no extrapolation past the last one: the odometry's scale error is
     /// not white) and its standard deviation (RMS norm of the translation / rotation parts) is
@@ -65,6 +69,7 @@ impl Default for GraphConfig {
             odometry_rotation_floor_deg: 0.002,
             gate_m: 0.05,
             gate_deg: 0.3,
+            candidate_rotation: false,
             max_sigma_m: 0.05,
             max_sigma_deg: 0.15,
         }
@@ -399,7 +404,20 @@ pub fn apply(
                 continue;
             }
             if c.gap(pose) <= cfg.gate_m && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg {
-                nodes[k].measurement = Some((c.pose, c.information));
+                let mut info = c.information;
+                if !cfg.candidate_rotation {
+                    // The translation's information with the rotation marginalised out (a
+                    // Schur complement); the rotation is left to the odometry.
+                    let tt: Matrix3<f64> = info.fixed_view::<3, 3>(0, 0).into_owned();
+                    let tr: Matrix3<f64> = info.fixed_view::<3, 3>(0, 3).into_owned();
+                    let rr: Matrix3<f64> = info.fixed_view::<3, 3>(3, 3).into_owned();
+                    let t = rr
+                        .try_inverse()
+                        .map_or(tt, |inv| tt - tr * inv * tr.transpose());
+                    info = Matrix6::zeros();
+                    info.fixed_view_mut::<3, 3>(0, 0).copy_from(&t);
+                }
+                nodes[k].measurement = Some((c.pose, info));
                 added += 1;
             }
         }
