@@ -14,8 +14,8 @@
 //!
 //! Which registrations enter: every accepted one; a refinement that failed only its fitness or
 //! translation-constraint check is a candidate and enters when it agrees with the solution of
-//! the accepted ones (within `gate_m` / `gate_deg`, where that solution's own sigma is within
-//! `gate_m`), grown outward from them over a few rounds. A pair without an accepted registration
+//! the accepted ones (within `gate_m` / `gate_deg` plus twice that solution's sigma there), grown
+//! outward from them over a few rounds. A pair without an accepted registration
 //! of its own takes the solution's pose when its sigma is within `max_sigma_m` / `max_sigma_deg`
 //! ("bridged"); otherwise it stays "could not align", with its sigma in the reason.
 
@@ -42,7 +42,8 @@ pub struct GraphConfig {
     /// Rotation std per axis, degrees per metre of travel, and its floor.
     pub odometry_rotation_deg_per_m: f64,
     pub odometry_rotation_floor_deg: f64,
-    /// A candidate registration enters when it is this close to the solution without it.
+    /// A candidate registration enters when it is this close to the solution without it, plus
+    /// twice that solution's sigma at its pair.
     pub gate_m: f64,
     pub gate_deg: f64,
     /// Whether a candidate's rotation information enters too (off: only its translation
@@ -400,10 +401,10 @@ pub fn apply(
                 continue;
             };
             let (pose, cov) = &solved[k];
-            if sigma(cov).0 > cfg.gate_m {
-                continue;
-            }
-            if c.gap(pose) <= cfg.gate_m && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg {
+            let (st, sr) = sigma(cov);
+            if c.gap(pose) <= cfg.gate_m + 2.0 * st
+                && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg + 2.0 * sr
+            {
                 let mut info = c.information;
                 if !cfg.candidate_rotation {
                     // The translation's information with the rotation marginalised out (a

@@ -52,7 +52,7 @@ fn solve_frame_pair(
         candidate: None,
     };
     if let Some((rl, ql)) = local {
-        crate::refine::apply(&mut r, rl, ql, &cfg.refine);
+        crate::refine::apply(&mut r, rl, ql, &cfg.refine, guess);
     }
     let solution = &r.solution;
     recorder.log_pair(qf, reference, query, guess.map(|g| g.0), solution.pose)?;

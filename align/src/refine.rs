@@ -264,12 +264,21 @@ fn refine_with_candidate(
 /// is replaced by the refined pose, or, when the local maps cannot confirm it, the pair fails
 /// (unless `keep_window`); a pair that failed only because its window left the
 /// translation unconstrained (a corridor) is aligned when the local maps pin it, and stays
-/// failed, with both reasons, when they do not.
-pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg: &RefineConfig) {
-    let (start, corridor) = match (r.solution.pose, r.unconstrained) {
-        (Some(p), _) => (p, None),
-        (None, Some((path, p))) => (p, Some(path)),
-        (None, None) => return,
+/// failed, with both reasons, when they do not. A pair whose window gave no pose at all starts
+/// from `guess` (the chained guess: the last solution moved by both odometries, off by
+/// centimetres over a few metres) and is treated as a corridor's.
+pub fn apply(
+    r: &mut FrameResult,
+    reference: &LocalMaps,
+    query: &LocalMaps,
+    cfg: &RefineConfig,
+    guess: Option<(Isometry3<f64>, AlignPath)>,
+) {
+    let (start, corridor, from_guess) = match (r.solution.pose, r.unconstrained, guess) {
+        (Some(p), _, _) => (p, None, false),
+        (None, Some((path, p)), _) => (p, Some(path), false),
+        (None, None, Some((p, path))) => (p, Some(path), true),
+        (None, None, None) => return,
     };
     let (rm, qm) = (reference.around(r.ref_frame), query.around(r.query_frame));
     let refined = refine_with_candidate(&rm, &qm, &start, corridor.is_some(), cfg);
@@ -291,8 +300,14 @@ pub fn apply(r: &mut FrameResult, reference: &LocalMaps, query: &LocalMaps, cfg:
             r.solution.pose = Some(res.target_from_source);
             r.covariance = res.covariance;
             r.solution.reason = format!(
-                "window translation unconstrained, pinned by the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
-                res.fitness, res.inlier_rmse
+                "{}, pinned by the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
+                if from_guess {
+                    "window registration failed, started from the chained guess"
+                } else {
+                    "window translation unconstrained"
+                },
+                res.fitness,
+                res.inlier_rmse
             );
         }
         (Err(why), None) if cfg.keep_window => {
