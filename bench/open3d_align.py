@@ -13,13 +13,16 @@ very windows `align-sequences` registered.
 With `--windows`, each `window_NNNN/` (reference.ply, query.ply, truth.txt, relockit.json) is
 registered by Open3D from scratch (global registration + ICP: the paper's procedure) and its
 error against the truth is printed beside relockit's on the same clouds, with the time per window
-of both, and the fraction of windows where relockit's translation error is the lower.
+of both, and the fraction of windows where relockit's translation error is the lower. Open3D's
+result per window is kept in `window_NNNN/open3d.json` (keyed by the clouds' SHA-1) and reused
+by a later run on the same clouds, when only relockit's result changed.
 
 The same schedule as relockit's defaults: 1 m voxels, normals within 2 m, FPFH within 5 m, mutual
 filter, RANSAC (edge-length 0.9 and distance 1.5 m checkers), then point-to-plane ICP at 0.6 / 0.3 /
 0.15 m voxels with 2.0 / 0.8 / 0.3 m correspondence distances. Prints times and errors against the
 known transform in truth.txt, and relockit's figures from relockit.json beside them.
 """
+import hashlib
 import json
 import math
 import sys
@@ -104,6 +107,31 @@ def main(folder):
         print(f"  right in {o['successes']} of {o['trials']} trials")
 
 
+def open3d_on_window(d):
+    """Open3D's (translation error, rotation error, seconds) on window `d`, from `open3d.json`
+    when that was made from these very clouds (their SHA-1), else registered now and written
+    there: a second run over the same export, e.g. after a relockit change, reuses it."""
+    digest = hashlib.sha1()
+    for name in ("query.ply", "reference.ply", "truth.txt"):
+        digest.update((d / name).read_bytes())
+    key = f"{digest.hexdigest()} open3d {o3d.__version__}"
+    cache = d / "open3d.json"
+    if cache.exists():
+        c = json.loads(cache.read_text())
+        if c.get("key") == key:
+            return c["translation_error_m"], c["rotation_error_deg"], c["seconds"]
+    src = o3d.io.read_point_cloud(str(d / "query.ply"))
+    tgt = o3d.io.read_point_cloud(str(d / "reference.ply"))
+    truth = np.loadtxt(d / "truth.txt")
+    _, t, t_global, t_icp, _ = register(src, tgt)
+    te, rerr = errors(t, truth)
+    c = {"key": key, "translation_error_m": te, "rotation_error_deg": rerr, "seconds": t_global + t_icp}
+    tmp = cache.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(c))
+    tmp.replace(cache)
+    return te, rerr, t_global + t_icp
+
+
 def windows(folder):
     folder = Path(folder)
     dirs = sorted(d for d in folder.glob("window_*") if (d / "truth.txt").exists())
@@ -115,11 +143,7 @@ def windows(folder):
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     ours_better, o3d_t, our_t, o3d_s, our_s = 0, [], [], [], []
     for d in dirs:
-        src = o3d.io.read_point_cloud(str(d / "query.ply"))
-        tgt = o3d.io.read_point_cloud(str(d / "reference.ply"))
-        truth = np.loadtxt(d / "truth.txt")
-        _, t, t_global, t_icp, _ = register(src, tgt)
-        te, rerr = errors(t, truth)
+        te, rerr, seconds = open3d_on_window(d)
         o = json.loads((d / "relockit.json").read_text())
         rt = o["translation_error_m"]
         rr = o["rotation_error_deg"]
@@ -127,10 +151,10 @@ def windows(folder):
         ours_better += rt_v < te
         o3d_t.append(te)
         our_t.append(rt_v)
-        o3d_s.append(t_global + t_icp)
+        o3d_s.append(seconds)
         our_s.append(o["seconds"])
         fmt = lambda v, p: "failed" if v is None else f"{v:.{p}f}"
-        print(f"| {d.name} | {o['ref_frame']}, {o['query_frame']} | {te:.3f} | {rerr:.3f} | {t_global + t_icp:.2f} | "
+        print(f"| {d.name} | {o['ref_frame']}, {o['query_frame']} | {te:.3f} | {rerr:.3f} | {seconds:.2f} | "
               f"{fmt(rt, 3)} | {fmt(rr, 3)} | {o['seconds']:.2f} | {o['path']} |")
     print(f"relockit's translation error is the lower in {ours_better} of {len(dirs)} windows; "
           f"median error Open3D {np.median(o3d_t):.3f} m, relockit {np.median(our_t):.3f} m; "
