@@ -46,10 +46,10 @@ pub struct GraphConfig {
     /// twice that solution's sigma at its pair.
     pub gate_m: f64,
     pub gate_deg: f64,
-    /// Whether a candidate's rotation information enters too (off: only its translation
-    /// constrains the solution; the rotation of a sparse or corridor registration was measured
-    /// several times its sigma off).
-    pub candidate_rotation: bool,
+    /// The rotation std per axis a candidate's rotation enters with, degrees (its ICP's
+    /// covariance is not used for the rotation: the rotation of a sparse or corridor
+    /// registration was measured several times its sigma off); 0 = its rotation stays out.
+    pub candidate_sigma_deg: f64,
     /// A pair without an accepted registration takes the solution's pose when it lies between
     /// two registered pairs (no extrapolation past the last one: the odometry's scale error is
     /// not white) and its standard deviation (RMS norm of the translation / rotation parts) is
@@ -70,7 +70,7 @@ impl Default for GraphConfig {
             odometry_rotation_floor_deg: 0.002,
             gate_m: 0.05,
             gate_deg: 0.3,
-            candidate_rotation: false,
+            candidate_sigma_deg: 0.07,
             max_sigma_m: 0.05,
             max_sigma_deg: 0.15,
         }
@@ -106,6 +106,7 @@ impl GraphConfig {
             ),
             ("graph.gate_m", self.gate_m, 0.0, 10.0),
             ("graph.gate_deg", self.gate_deg, 0.0, 180.0),
+            ("graph.candidate_sigma_deg", self.candidate_sigma_deg, 0.0, 10.0),
             ("graph.max_sigma_m", self.max_sigma_m, 0.0, 10.0),
             ("graph.max_sigma_deg", self.max_sigma_deg, 0.0, 180.0),
         ] {
@@ -405,18 +406,22 @@ pub fn apply(
             if c.gap(pose) <= cfg.gate_m + 2.0 * st
                 && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg + 2.0 * sr
             {
-                let mut info = c.information;
-                if !cfg.candidate_rotation {
-                    // The translation's information with the rotation marginalised out (a
-                    // Schur complement); the rotation is left to the odometry.
-                    let tt: Matrix3<f64> = info.fixed_view::<3, 3>(0, 0).into_owned();
-                    let tr: Matrix3<f64> = info.fixed_view::<3, 3>(0, 3).into_owned();
-                    let rr: Matrix3<f64> = info.fixed_view::<3, 3>(3, 3).into_owned();
-                    let t = rr
-                        .try_inverse()
-                        .map_or(tt, |inv| tt - tr * inv * tr.transpose());
-                    info = Matrix6::zeros();
-                    info.fixed_view_mut::<3, 3>(0, 0).copy_from(&t);
+                // The translation's information with the rotation marginalised out (a Schur
+                // complement), and the rotation at `candidate_sigma_deg`.
+                let i = &c.information;
+                let tt: Matrix3<f64> = i.fixed_view::<3, 3>(0, 0).into_owned();
+                let tr: Matrix3<f64> = i.fixed_view::<3, 3>(0, 3).into_owned();
+                let rr: Matrix3<f64> = i.fixed_view::<3, 3>(3, 3).into_owned();
+                let t = rr
+                    .try_inverse()
+                    .map_or(tt, |inv| tt - tr * inv * tr.transpose());
+                let mut info = Matrix6::zeros();
+                info.fixed_view_mut::<3, 3>(0, 0).copy_from(&t);
+                if cfg.candidate_sigma_deg > 0.0 {
+                    let w = cfg.candidate_sigma_deg.to_radians().powi(-2);
+                    for a in 3..6 {
+                        info[(a, a)] = w;
+                    }
                 }
                 nodes[k].measurement = Some((c.pose, info));
                 added += 1;

@@ -274,8 +274,11 @@ pub fn apply(
     cfg: &RefineConfig,
     guess: Option<(Isometry3<f64>, AlignPath)>,
 ) {
+    // A corridor window's position along the street is arbitrary; the chained guess's is off
+    // by the odometry's drift since the last solution: it is the better start.
     let (start, corridor, from_guess) = match (r.solution.pose, r.unconstrained, guess) {
         (Some(p), _, _) => (p, None, false),
+        (None, Some((path, _)), Some((g, AlignPath::Chained))) => (g, Some(path), false),
         (None, Some((path, p)), _) => (p, Some(path), false),
         (None, None, Some((p, path))) => (p, Some(path), true),
         (None, None, None) => return,
