@@ -14,7 +14,8 @@
 //!
 //! Which registrations enter: every accepted one; a refinement that failed only its fitness or
 //! translation-constraint check is a candidate and enters when it agrees with the solution of
-//! the accepted ones (within `gate_m` / `gate_deg` plus twice that solution's sigma there), grown
+//! the accepted ones (within `gate_m` / `gate_deg`, where that solution's own sigma is within
+//! `gate_m`: a looser gate let candidates 0.1 m off into the medium preset's sparse pairs), grown
 //! outward from them over a few rounds. A pair without an accepted registration
 //! of its own takes the solution's pose when its sigma is within `max_sigma_m` / `max_sigma_deg`
 //! ("bridged"); otherwise it stays "could not align", with its sigma in the reason.
@@ -42,8 +43,8 @@ pub struct GraphConfig {
     /// Rotation std per axis, degrees per metre of travel, and its floor.
     pub odometry_rotation_deg_per_m: f64,
     pub odometry_rotation_floor_deg: f64,
-    /// A candidate registration enters when it is this close to the solution without it, plus
-    /// twice that solution's sigma at its pair.
+    /// A candidate registration enters when it is this close to the solution without it, and
+    /// that solution's sigma at its pair is within `gate_m`.
     pub gate_m: f64,
     pub gate_deg: f64,
     /// The rotation std per axis a candidate's rotation enters with, degrees (its ICP's
@@ -402,10 +403,12 @@ pub fn apply(
                 continue;
             };
             let (pose, cov) = &solved[k];
-            let (st, sr) = sigma(cov);
-            if c.gap(pose) <= cfg.gate_m + 2.0 * st
-                && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg + 2.0 * sr
-            {
+            // Only where the others pin the pair well enough to judge: with a loose solution
+            // (pairs metres apart) a candidate decimetres off would pass and be trusted.
+            if sigma(cov).0 > cfg.gate_m {
+                continue;
+            }
+            if c.gap(pose) <= cfg.gate_m && rotation_error_deg(pose, &c.pose) <= cfg.gate_deg {
                 // The translation's information with the rotation marginalised out (a Schur
                 // complement), and the rotation at `candidate_sigma_deg`.
                 let i = &c.information;
