@@ -107,7 +107,12 @@ impl GraphConfig {
             ),
             ("graph.gate_m", self.gate_m, 0.0, 10.0),
             ("graph.gate_deg", self.gate_deg, 0.0, 180.0),
-            ("graph.candidate_sigma_deg", self.candidate_sigma_deg, 0.0, 10.0),
+            (
+                "graph.candidate_sigma_deg",
+                self.candidate_sigma_deg,
+                0.0,
+                10.0,
+            ),
             ("graph.max_sigma_m", self.max_sigma_m, 0.0, 10.0),
             ("graph.max_sigma_deg", self.max_sigma_deg, 0.0, 180.0),
         ] {
@@ -133,7 +138,11 @@ impl Candidate {
     /// `floor` added to it; translation directions constrained less than `min_constraint` (the
     /// normalised eigenvalue `IcpResult::translation_constraint` uses) carry no information.
     /// `None` without a covariance.
-    pub fn from_icp(res: &IcpResult, min_constraint: f64, floor: &Matrix6<f64>) -> Option<Candidate> {
+    pub fn from_icp(
+        res: &IcpResult,
+        min_constraint: f64,
+        floor: &Matrix6<f64>,
+    ) -> Option<Candidate> {
         let raw = res.covariance?;
         let t: Matrix3<f64> = raw.try_inverse()?.fixed_view::<3, 3>(0, 0).into_owned();
         let info = (raw + floor).try_inverse()?;
@@ -180,7 +189,8 @@ impl Candidate {
 fn vee(e: &Isometry3<f64>) -> Vector6<f64> {
     let mut v = Vector6::zeros();
     v.fixed_rows_mut::<3>(0).copy_from(&e.translation.vector);
-    v.fixed_rows_mut::<3>(3).copy_from(&e.rotation.scaled_axis());
+    v.fixed_rows_mut::<3>(3)
+        .copy_from(&e.rotation.scaled_axis());
     v
 }
 
@@ -341,7 +351,12 @@ fn solve(
 /// The RMS norms of a covariance's translation and rotation parts (metres, degrees).
 fn sigma(c: &Matrix6<f64>) -> (f64, f64) {
     let t = c.fixed_view::<3, 3>(0, 0).trace().max(0.0).sqrt();
-    let r = c.fixed_view::<3, 3>(3, 3).trace().max(0.0).sqrt().to_degrees();
+    let r = c
+        .fixed_view::<3, 3>(3, 3)
+        .trace()
+        .max(0.0)
+        .sqrt()
+        .to_degrees();
     (t, r)
 }
 
@@ -592,7 +607,10 @@ mod tests {
             let middle = (32..38).contains(&k);
             match r.solution.pose {
                 Some(p) if gap(k) || long_gap(k) => {
-                    assert!(!middle, "pair {k} in the middle of 15 m without a registration");
+                    assert!(
+                        !middle,
+                        "pair {k} in the middle of 15 m without a registration"
+                    );
                     assert_eq!(r.solution.path, AlignPath::Bridged);
                     assert!(!why.contains("could not align"), "{why}");
                     let off = translation_error(&p, &truth);
@@ -630,9 +648,16 @@ mod tests {
         assert_eq!(c.weak.len(), 1);
         assert!(c.weak[0].x.abs() > 0.999, "{:?}", c.weak);
         assert!(c.information[(0, 0)].abs() < 1e-6, "{}", c.information);
-        assert!((c.information[(1, 1)] - 5e5).abs() < 1.0, "{}", c.information);
+        assert!(
+            (c.information[(1, 1)] - 5e5).abs() < 1.0,
+            "{}",
+            c.information
+        );
         let strict = Candidate::from_icp(&res, 0.001, &floor).expect("a covariance");
-        assert!(strict.weak.is_empty(), "0.005 is enough for a limit of 0.001");
+        assert!(
+            strict.weak.is_empty(),
+            "0.005 is enough for a limit of 0.001"
+        );
     }
 
     /// A corridor candidate (no information along the street) joins where it agrees with its
