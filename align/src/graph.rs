@@ -185,6 +185,11 @@ impl Candidate {
     }
 }
 
+/// The 6x6 diagonal with `t` on the three translation entries and `r` on the three rotation ones.
+pub(crate) fn diagonal(t: f64, r: f64) -> Matrix6<f64> {
+    Matrix6::from_diagonal(&Vector6::new(t, t, t, r, r, r))
+}
+
 /// The 6-vector `[translation; rotation scaled axis]` of a near-identity pose.
 fn vee(e: &Isometry3<f64>) -> Vector6<f64> {
     let mut v = Vector6::zeros();
@@ -287,12 +292,7 @@ fn solve(
             let st = cfg.odometry_translation_per_m * travel + cfg.odometry_translation_floor_m;
             let sr = (cfg.odometry_rotation_deg_per_m * travel + cfg.odometry_rotation_floor_deg)
                 .to_radians();
-            let mut w = Matrix6::zeros();
-            for i in 0..3 {
-                w[(i, i)] = 1.0 / (st * st);
-                w[(i + 3, i + 3)] = 1.0 / (sr * sr);
-            }
-            (a, b, w)
+            (a, b, diagonal(1.0 / (st * st), 1.0 / (sr * sr)))
         })
         .collect();
     // The linearisation point: each measured pair at its measurement, the others propagated by
@@ -375,14 +375,7 @@ pub struct GraphReport {
 fn accepted_information(r: &FrameResult) -> Matrix6<f64> {
     r.covariance
         .and_then(|c| c.try_inverse())
-        .unwrap_or_else(|| {
-            let mut m = Matrix6::zeros();
-            for i in 0..3 {
-                m[(i, i)] = 1.0 / 0.01f64.powi(2);
-                m[(i + 3, i + 3)] = 1.0 / 0.05f64.to_radians().powi(2);
-            }
-            m
-        })
+        .unwrap_or_else(|| diagonal(0.01f64.powi(-2), 0.05f64.to_radians().powi(-2)))
 }
 
 /// Solves the pose graph over `results` (in chain order) and gives every pair without an

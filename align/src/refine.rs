@@ -11,7 +11,7 @@
 //! from the window's solution. The window's solution is kept where the local maps cannot pin it
 //! (too few matches, or a direction the local geometry does not constrain).
 
-use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
+use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::accumulate::SequenceScans;
@@ -227,14 +227,15 @@ fn refine_with_candidate(
     unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, (String, Option<Box<crate::graph::Candidate>>)> {
-    let mut r = icp(query, reference, window, &cfg.icp);
-    let (t2, r2) = (
+    let raw = icp(query, reference, window, &cfg.icp);
+    let floor = crate::graph::diagonal(
         cfg.sigma_floor_m.powi(2),
         cfg.sigma_floor_deg.to_radians().powi(2),
     );
-    let floor = Matrix6::from_diagonal(&Vector6::new(t2, t2, t2, r2, r2, r2));
-    let candidate = crate::graph::Candidate::from_icp(&r, cfg.min_translation_constraint, &floor);
-    r.covariance = r.covariance.map(|c| c + floor);
+    let r = IcpResult {
+        covariance: raw.covariance.map(|c| c + floor),
+        ..raw.clone()
+    };
     let max_move_m = if unconstrained {
         cfg.max_move_unconstrained_m
     } else {
@@ -252,8 +253,12 @@ fn refine_with_candidate(
             min_translation_constraint: 0.0,
             ..cfg.limits()
         };
-        let candidate = candidate
-            .filter(|_| judge(&r, &loose, prior).is_ok())
+        let candidate = judge(&r, &loose, prior)
+            .is_ok()
+            .then(|| {
+                crate::graph::Candidate::from_icp(&raw, cfg.min_translation_constraint, &floor)
+            })
+            .flatten()
             .map(Box::new);
         (why, candidate)
     })?;
