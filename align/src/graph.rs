@@ -369,6 +369,8 @@ pub struct GraphReport {
     pub bridged: usize,
     /// Pairs that stay "could not align".
     pub still_failed: usize,
+    /// Of them, those before the first or after the last registered pair.
+    pub open_ends: usize,
 }
 
 /// The information of an accepted pair's covariance (a default when it has none).
@@ -463,6 +465,7 @@ pub fn apply(
                 if k < first { "before" } else { "after" }
             );
             report.still_failed += 1;
+            report.open_ends += 1;
         } else if st <= cfg.max_sigma_m && sr <= cfg.max_sigma_deg {
             r.solution.path = AlignPath::Bridged;
             r.solution.pose = Some(pose);
@@ -618,6 +621,7 @@ mod tests {
             }
         }
         assert!(report.bridged >= 6 && report.bridged < 6 + 30, "{report:?}");
+        assert_eq!(report.open_ends, n - 64, "{report:?}");
     }
 
     /// A corridor's registration: its weak direction along the street (x) carries no

@@ -206,8 +206,8 @@ pub fn align_sequences(
         let g = crate::graph::apply(&mut results, &rs, &qs, &cfg.graph);
         if g.bridged + g.still_failed > 0 {
             say(&format!(
-                "sequence solution: {} pairs bridged from their neighbours ({} with their own partial registration), {} still could not be aligned",
-                g.bridged, g.candidates_used, g.still_failed
+                "sequence solution: {} pairs bridged from their neighbours ({} with their own partial registration), {} still could not be aligned ({} of them before the first or after the last registered pair)",
+                g.bridged, g.candidates_used, g.still_failed, g.open_ends
             ));
         }
     }
