@@ -9,8 +9,11 @@
 //! covariance; for a registration whose translation was unconstrained, without its weak
 //! directions), and between consecutive pairs `T_k = A_k T_{k-1} B_k` (`A_k` the reference
 //! odometry from frame `r_{k-1}` to `r_k`, `B_k` the query odometry from `q_k` to `q_{k-1}`) with
-//! a noise proportional to the travel of both. A chain: the normal equations are block
-//! tridiagonal and are solved, with the marginal covariances, by a block Cholesky in O(n).
+//! the odometry's error model: white noise per frame step and a scale error per sequence that is
+//! itself an unknown at every pair (a random walk along the chain, a prior at its start), so the
+//! registered pairs measure each odometry's scale and a gap is carried with it removed. A chain:
+//! the normal equations are block tridiagonal (8 unknowns per pair) and are solved, with the
+//! marginal covariances, by a block Cholesky in O(n).
 //!
 //! Which registrations enter: every accepted one; a refinement that failed only its fitness or
 //! translation-constraint check is a candidate and enters when it agrees with the solution of
@@ -18,9 +21,10 @@
 //! `gate_m`: a looser gate let candidates 0.1 m off into the medium preset's sparse pairs), grown
 //! outward from them over a few rounds. A pair without an accepted registration
 //! of its own takes the solution's pose when its sigma is within `max_sigma_m` / `max_sigma_deg`
-//! ("bridged"); otherwise it stays "could not align", with its sigma in the reason.
+//! ("bridged"), between registered pairs or past the last one alike (the sigma grows with the
+//! odometry's travel from them); otherwise it stays "could not align", with its sigma in the reason.
 
-use nalgebra::{Isometry3, Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix3, Matrix6, SMatrix, SVector, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::accumulate::SequenceScans;
@@ -36,12 +40,21 @@ use relockit_core::solver::apply_left;
 pub struct GraphConfig {
     /// Solve the pose graph (off: every pair stands on its own registration).
     pub enabled: bool,
-    /// Odometry error between consecutive pairs: translation std per axis per metre of travel
-    /// (the two sequences' travel added), and its floor.
-    pub odometry_translation_per_m: f64,
+    /// The odometries' error model, that of the simulated odometry (`gen/src/odometry.rs`) with
+    /// its defaults: each frame step's translation is off by this fraction of its length per
+    /// axis (white) ...
+    pub odometry_translation_noise: f64,
+    /// ... and its rotation by this many degrees per metre of the step, per axis ...
+    pub odometry_rotation_noise_deg_per_m: f64,
+    /// ... and all translations are scaled by `1 + b`, `b` a random walk over the distance
+    /// driven starting with this standard deviation ...
+    pub odometry_scale_bias: f64,
+    /// ... and walking this much per square-root metre. The scale errors of both sequences are
+    /// unknowns of the solution, so a gap or an open end is carried by odometry with its scale
+    /// estimated from the registered pairs.
+    pub odometry_scale_walk_per_sqrt_m: f64,
+    /// Floors of the odometry's error between consecutive pairs (per axis).
     pub odometry_translation_floor_m: f64,
-    /// Rotation std per axis, degrees per metre of travel, and its floor.
-    pub odometry_rotation_deg_per_m: f64,
     pub odometry_rotation_floor_deg: f64,
     /// A candidate registration enters when it is this close to the solution without it, and
     /// that solution's sigma at its pair is within `gate_m`.
@@ -51,10 +64,9 @@ pub struct GraphConfig {
     /// covariance is not used for the rotation: the rotation of a sparse or corridor
     /// registration was measured several times its sigma off); 0 = its rotation stays out.
     pub candidate_sigma_deg: f64,
-    /// A pair without an accepted registration takes the solution's pose when it lies between
-    /// two registered pairs (no extrapolation past the last one: the odometry's scale error is
-    /// not white) and its standard deviation (RMS norm of the translation / rotation parts) is
-    /// within these.
+    /// A pair without an accepted registration takes the solution's pose when its standard
+    /// deviation (RMS norm of the translation / rotation parts) is within these: between two
+    /// registered pairs or past the last one (the odometry carries it, scale included).
     pub max_sigma_m: f64,
     pub max_sigma_deg: f64,
 }
@@ -63,11 +75,11 @@ impl Default for GraphConfig {
     fn default() -> Self {
         GraphConfig {
             enabled: true,
-            // The simulated odometry: 1 % white noise per axis per step and a ~1 % scale error
-            // that is nearly constant over a gap (which the bridge interpolates away).
-            odometry_translation_per_m: 0.01,
+            odometry_translation_noise: 0.01,
+            odometry_rotation_noise_deg_per_m: 0.02,
+            odometry_scale_bias: 0.01,
+            odometry_scale_walk_per_sqrt_m: 0.0005,
             odometry_translation_floor_m: 0.001,
-            odometry_rotation_deg_per_m: 0.02,
             odometry_rotation_floor_deg: 0.002,
             gate_m: 0.05,
             gate_deg: 0.3,
@@ -82,9 +94,21 @@ impl GraphConfig {
     pub fn validate(&self) -> Result<(), String> {
         for (k, v, lo, hi) in [
             (
-                "graph.odometry_translation_per_m",
-                self.odometry_translation_per_m,
+                "graph.odometry_translation_noise",
+                self.odometry_translation_noise,
                 0.0,
+                1.0,
+            ),
+            (
+                "graph.odometry_scale_bias",
+                self.odometry_scale_bias,
+                1e-6,
+                1.0,
+            ),
+            (
+                "graph.odometry_scale_walk_per_sqrt_m",
+                self.odometry_scale_walk_per_sqrt_m,
+                1e-9,
                 1.0,
             ),
             (
@@ -94,8 +118,8 @@ impl GraphConfig {
                 1.0,
             ),
             (
-                "graph.odometry_rotation_deg_per_m",
-                self.odometry_rotation_deg_per_m,
+                "graph.odometry_rotation_noise_deg_per_m",
+                self.odometry_rotation_noise_deg_per_m,
                 0.0,
                 10.0,
             ),
@@ -210,20 +234,24 @@ fn adjoint(a: &Isometry3<f64>) -> Matrix6<f64> {
     m
 }
 
+/// A pair's unknowns: the left perturbation of its pose (6) and the scale errors of the
+/// reference and the query odometry at it.
+const N: usize = 8;
+/// A block of the chain's normal equations.
+pub type Block = SMatrix<f64, N, N>;
+/// A pair's part of a vector of unknowns.
+pub type Part = SVector<f64, N>;
+
 /// The solution of a chain and the diagonal blocks of its inverse.
-pub type ChainSolution = (Vec<Vector6<f64>>, Vec<Matrix6<f64>>);
+pub type ChainSolution = (Vec<Part>, Vec<Block>);
 
 /// Solves the symmetric positive definite block-tridiagonal system `H x = b` (`diag[k] = H_kk`,
 /// `sub[k] = H_{k+1,k}`) by block Cholesky; returns `x` and the diagonal blocks of `H^-1`.
-pub fn solve_chain(
-    diag: &[Matrix6<f64>],
-    sub: &[Matrix6<f64>],
-    b: &[Vector6<f64>],
-) -> Option<ChainSolution> {
+pub fn solve_chain(diag: &[Block], sub: &[Block], b: &[Part]) -> Option<ChainSolution> {
     let n = diag.len();
     // H = L L^T, L block lower bidiagonal: D_k on the diagonal, E_k = L_{k+1,k} below it.
-    let mut dinv: Vec<Matrix6<f64>> = Vec::with_capacity(n);
-    let mut e: Vec<Matrix6<f64>> = Vec::with_capacity(n.saturating_sub(1));
+    let mut dinv: Vec<Block> = Vec::with_capacity(n);
+    let mut e: Vec<Block> = Vec::with_capacity(n.saturating_sub(1));
     for k in 0..n {
         let mut a = diag[k];
         if k > 0 {
@@ -237,7 +265,7 @@ pub fn solve_chain(
         dinv.push(di);
     }
     // L y = b, then L^T x = y.
-    let mut y: Vec<Vector6<f64>> = Vec::with_capacity(n);
+    let mut y: Vec<Part> = Vec::with_capacity(n);
     for k in 0..n {
         let mut r = b[k];
         if k > 0 {
@@ -245,11 +273,11 @@ pub fn solve_chain(
         }
         y.push(dinv[k] * r);
     }
-    let mut x = vec![Vector6::zeros(); n];
-    let mut s = vec![Matrix6::zeros(); n];
+    let mut x = vec![Part::zeros(); n];
+    let mut s = vec![Block::zeros(); n];
     for k in (0..n).rev() {
         let mut r = y[k];
-        let mut inner = Matrix6::identity();
+        let mut inner = Block::identity();
         if k + 1 < n {
             r -= e[k].transpose() * x[k + 1];
             inner += e[k].transpose() * s[k + 1] * e[k];
@@ -271,6 +299,39 @@ struct Node {
 /// The pose graph's solution at every pair: pose and covariance.
 type Solved = Vec<(Pose, Matrix6<f64>)>;
 
+/// The odometry of one sequence between two of its frames: `odom(to)^-1 odom(from)` (the motion
+/// that takes `from`'s vehicle coordinates into `to`'s), the white part of its error (variance
+/// per axis of the translation, of the rotation in rad^2) and the distance between them.
+fn segment(s: &SequenceScans, from: usize, to: usize, cfg: &GraphConfig) -> (Pose, f64, f64, f64) {
+    let motion = s.frame_odom[to].inverse() * s.frame_odom[from];
+    let (lo, hi) = (from.min(to), from.max(to));
+    let squares: f64 = (lo..hi)
+        .map(|i| (s.frame_distance[i + 1] - s.frame_distance[i]).powi(2))
+        .sum();
+    let vt = cfg.odometry_translation_noise.powi(2) * squares;
+    let vr = cfg.odometry_rotation_noise_deg_per_m.to_radians().powi(2) * squares;
+    (motion, vt, vr, s.frame_distance[hi] - s.frame_distance[lo])
+}
+
+/// `a` with its translation divided by `1 + scale` (the odometry's scale error removed).
+fn rescaled(a: &Pose, scale: f64) -> Pose {
+    let mut out = *a;
+    out.translation.vector /= 1.0 + scale;
+    out
+}
+
+/// Between pairs `k-1` and `k`: `T_k = A_k T_{k-1} B_k` with `A_k` the reference odometry from
+/// frame `r_{k-1}` to `r_k`, `B_k` the query odometry from `q_k` to `q_{k-1}` (both as reported),
+/// the covariance of their white error at the residual, and the two travels.
+struct Odometry {
+    a: Pose,
+    b: Pose,
+    ref_var: (f64, f64),
+    query_var: (f64, f64),
+    ref_travel: f64,
+    query_travel: f64,
+}
+
 /// Solves the chain with the measurements of `nodes` (Gauss-Newton, a few relinearisations);
 /// `None` when no pair has a measurement.
 fn solve(
@@ -281,71 +342,122 @@ fn solve(
 ) -> Option<Solved> {
     let n = nodes.len();
     let first = nodes.iter().position(|x| x.measurement.is_some())?;
-    // Between pairs k-1 and k: (A_k, B_k, noise information).
-    let odom: Vec<(Pose, Pose, Matrix6<f64>)> = (1..n)
+    let odom: Vec<Odometry> = (1..n)
         .map(|k| {
             let (p, c) = (&nodes[k - 1], &nodes[k]);
-            let a = rs.frame_odom[c.ref_frame].inverse() * rs.frame_odom[p.ref_frame];
-            let b = qs.frame_odom[p.query_frame].inverse() * qs.frame_odom[c.query_frame];
-            let travel = (rs.frame_distance[c.ref_frame] - rs.frame_distance[p.ref_frame]).abs()
-                + (qs.frame_distance[c.query_frame] - qs.frame_distance[p.query_frame]).abs();
-            let st = cfg.odometry_translation_per_m * travel + cfg.odometry_translation_floor_m;
-            let sr = (cfg.odometry_rotation_deg_per_m * travel + cfg.odometry_rotation_floor_deg)
-                .to_radians();
-            (a, b, diagonal(1.0 / (st * st), 1.0 / (sr * sr)))
+            let (a, rvt, rvr, ref_travel) = segment(rs, p.ref_frame, c.ref_frame, cfg);
+            let (qinv, qvt, qvr, query_travel) = segment(qs, c.query_frame, p.query_frame, cfg);
+            Odometry {
+                a,
+                b: qinv,
+                ref_var: (rvt, rvr),
+                query_var: (qvt, qvr),
+                ref_travel,
+                query_travel,
+            }
         })
         .collect();
     // The linearisation point: each measured pair at its measurement, the others propagated by
-    // odometry from the one before (before the first measured pair: back from it).
+    // odometry from the one before (before the first measured pair: back from it); no scale error.
     let mut t: Vec<Pose> = vec![Pose::identity(); n];
+    let mut scale = vec![(0.0f64, 0.0f64); n];
     t[first] = nodes[first].measurement.as_ref()?.0;
     for k in (0..first).rev() {
-        let (a, b, _) = &odom[k];
-        t[k] = a.inverse() * t[k + 1] * b.inverse();
+        let o = &odom[k];
+        t[k] = o.a.inverse() * t[k + 1] * o.b.inverse();
     }
     for k in first + 1..n {
-        let (a, b, _) = &odom[k - 1];
+        let o = &odom[k - 1];
         t[k] = match &nodes[k].measurement {
             Some((z, _)) => *z,
-            None => a * t[k - 1] * b,
+            None => o.a * t[k - 1] * o.b,
         };
     }
+    let floor_t = cfg.odometry_translation_floor_m.powi(2);
+    let floor_r = cfg.odometry_rotation_floor_deg.to_radians().powi(2);
+    let walk = cfg.odometry_scale_walk_per_sqrt_m.powi(2);
     let mut cov = Vec::new();
-    for _ in 0..4 {
+    for _ in 0..6 {
         // A faint prior keeps a direction no factor constrains solvable; its sigma shows it.
-        let mut diag = vec![Matrix6::identity() * 1e-8; n];
-        let mut sub = vec![Matrix6::zeros(); n.saturating_sub(1)];
-        let mut b = vec![Vector6::zeros(); n];
+        let mut diag = vec![Block::identity() * 1e-8; n];
+        let mut sub = vec![Block::zeros(); n.saturating_sub(1)];
+        let mut b = vec![Part::zeros(); n];
         for (k, node) in nodes.iter().enumerate() {
             if let Some((z, info)) = &node.measurement {
                 // r = vee(Z T^-1) - d_k
                 let r0 = vee(&(z * t[k].inverse()));
-                diag[k] += info;
-                b[k] += info * r0;
+                let mut d = diag[k].fixed_view_mut::<6, 6>(0, 0);
+                d += info;
+                let mut bk = b[k].fixed_rows_mut::<6>(0);
+                bk += info * r0;
             }
         }
+        // The scale errors at the first pair: the prior.
+        let w0 = cfg.odometry_scale_bias.powi(-2);
+        for (i, s0) in [(6, scale[0].0), (7, scale[0].1)] {
+            diag[0][(i, i)] += w0;
+            b[0][i] -= w0 * s0;
+        }
         for k in 1..n {
-            // r = vee(T_k (A T_{k-1} B)^-1) + d_k - Ad_A d_{k-1}
-            let (a, bb, w) = &odom[k - 1];
-            let r0 = vee(&(t[k] * (a * t[k - 1] * bb).inverse()));
-            let f = adjoint(a);
-            diag[k] += w;
-            diag[k - 1] += f.transpose() * w * f;
-            sub[k - 1] -= w * f;
-            b[k] -= w * r0;
-            b[k - 1] += f.transpose() * w * r0;
+            let o = &odom[k - 1];
+            let (sr, sq) = scale[k];
+            let a = rescaled(&o.a, sr);
+            let bb = rescaled(&o.b, sq);
+            let at = a * t[k - 1];
+            // r = vee(T_k (A T_{k-1} B)^-1) + d_k - Ad_A d_{k-1} + g_r ds_r + g_q ds_q
+            let r0 = vee(&(t[k] * (at * bb).inverse()));
+            let f = adjoint(&a);
+            let mut jk = SMatrix::<f64, 6, N>::zeros();
+            jk.fixed_view_mut::<6, 6>(0, 0)
+                .copy_from(&Matrix6::identity());
+            let gr = o.a.translation.vector / (1.0 + sr).powi(2);
+            let gq = at.rotation * o.b.translation.vector / (1.0 + sq).powi(2);
+            jk.fixed_view_mut::<3, 1>(0, 6).copy_from(&gr);
+            jk.fixed_view_mut::<3, 1>(0, 7).copy_from(&gq);
+            let mut jp = SMatrix::<f64, 6, N>::zeros();
+            jp.fixed_view_mut::<6, 6>(0, 0).copy_from(&(-f));
+            // The white errors: the reference's at the residual, the query's (at q_k) through T_k.
+            let adq = adjoint(&(at * bb));
+            let c = diagonal(o.ref_var.0 + floor_t, o.ref_var.1 + floor_r)
+                + adq * diagonal(o.query_var.0, o.query_var.1) * adq.transpose();
+            let w = c.try_inverse()?;
+            diag[k] += jk.transpose() * w * jk;
+            diag[k - 1] += jp.transpose() * w * jp;
+            sub[k - 1] += jk.transpose() * w * jp;
+            b[k] -= jk.transpose() * w * r0;
+            b[k - 1] -= jp.transpose() * w * r0;
+            // The scale errors' random walk from pair k-1 to k.
+            for (i, travel, d) in [
+                (6, o.ref_travel, sr - scale[k - 1].0),
+                (7, o.query_travel, sq - scale[k - 1].1),
+            ] {
+                let ws = 1.0 / (walk * travel + 1e-12);
+                diag[k][(i, i)] += ws;
+                diag[k - 1][(i, i)] += ws;
+                sub[k - 1][(i, i)] -= ws;
+                b[k][i] -= ws * d;
+                b[k - 1][i] += ws * d;
+            }
         }
         let (dx, s) = solve_chain(&diag, &sub, &b)?;
         let step = dx.iter().map(|d| d.norm()).fold(0.0, f64::max);
         for k in 0..n {
-            t[k] = apply_left(&dx[k], &t[k]);
+            let d6: Vector6<f64> = dx[k].fixed_rows::<6>(0).into_owned();
+            t[k] = apply_left(&d6, &t[k]);
+            scale[k].0 += dx[k][6];
+            scale[k].1 += dx[k][7];
         }
         cov = s;
         if step < 1e-9 {
             break;
         }
     }
-    Some(t.into_iter().zip(cov).collect())
+    Some(
+        t.into_iter()
+            .zip(cov)
+            .map(|(p, c)| (p, c.fixed_view::<6, 6>(0, 0).into_owned()))
+            .collect(),
+    )
 }
 
 /// The RMS norms of a covariance's translation and rotation parts (metres, degrees).
@@ -458,34 +570,47 @@ pub fn apply(
             continue;
         }
         let (st, sr) = sigma(&cov);
-        if k < first || k > last {
-            r.solution.reason = format!(
-                "{}; no registered pair {} it along the sequence to bridge from",
-                r.solution.reason,
-                if k < first { "before" } else { "after" }
-            );
-            report.still_failed += 1;
-            report.open_ends += 1;
-        } else if st <= cfg.max_sigma_m && sr <= cfg.max_sigma_deg {
+        let end = if k < first {
+            Some("before")
+        } else if k > last {
+            Some("after")
+        } else {
+            None
+        };
+        if st <= cfg.max_sigma_m && sr <= cfg.max_sigma_deg {
             r.solution.path = AlignPath::Bridged;
             r.solution.pose = Some(pose);
             r.covariance = Some(cov);
             r.solution.reason = format!(
-                "bridged by the sequence solution (sigma {st:.3} m, {sr:.3} deg{}); on its own: {}",
+                "bridged by the sequence solution (sigma {st:.3} m, {sr:.3} deg{}{}); on its own: {}",
                 if r.candidate.is_some() {
                     ", with its own registration"
                 } else {
                     ""
                 },
+                end.map_or(String::new(), |e| format!(
+                    ", carried by odometry from the registered pairs {}",
+                    if e == "before" {
+                        "after it"
+                    } else {
+                        "before it"
+                    }
+                )),
                 r.solution.reason.replace(": could not align", "")
             );
             report.bridged += 1;
         } else {
             r.solution.reason = format!(
-                "{}; the sequence solution does not pin it either (sigma {st:.3} m, {sr:.3} deg)",
-                r.solution.reason
+                "{}; the sequence solution does not pin it either (sigma {st:.3} m, {sr:.3} deg{})",
+                r.solution.reason,
+                end.map_or(String::new(), |e| format!(
+                    ", no registered pair {e} it along the sequence"
+                ))
             );
             report.still_failed += 1;
+            if end.is_some() {
+                report.open_ends += 1;
+            }
         }
     }
     report
@@ -497,31 +622,31 @@ mod tests {
     use nalgebra::{DMatrix, DVector, Translation3, UnitQuaternion};
     use relockit_core::pose::translation_error;
 
-    fn random_block(seed: u64) -> Matrix6<f64> {
-        Matrix6::from_fn(|i, j| (((seed * 31 + (i * 6 + j) as u64 * 17) % 97) as f64) / 97.0 - 0.5)
+    fn random_block(seed: u64) -> Block {
+        Block::from_fn(|i, j| (((seed * 31 + (i * N + j) as u64 * 17) % 97) as f64) / 97.0 - 0.5)
     }
 
     #[test]
     fn the_chain_solve_equals_the_dense_one() {
         let n = 5;
-        let sub: Vec<Matrix6<f64>> = (0..n - 1).map(|k| random_block(k as u64 + 1)).collect();
-        let diag: Vec<Matrix6<f64>> = (0..n)
+        let sub: Vec<Block> = (0..n - 1).map(|k| random_block(k as u64 + 1)).collect();
+        let diag: Vec<Block> = (0..n)
             .map(|k| {
                 let g = random_block(k as u64 + 11);
-                g * g.transpose() + Matrix6::identity() * 4.0
+                g * g.transpose() + Block::identity() * 4.0
             })
             .collect();
-        let b: Vec<Vector6<f64>> = (0..n)
-            .map(|k| Vector6::from_fn(|i, _| (k * 6 + i) as f64 * 0.1 - 1.0))
+        let b: Vec<Part> = (0..n)
+            .map(|k| Part::from_fn(|i, _| (k * N + i) as f64 * 0.1 - 1.0))
             .collect();
-        let mut h = DMatrix::<f64>::zeros(6 * n, 6 * n);
-        let mut rhs = DVector::<f64>::zeros(6 * n);
+        let mut h = DMatrix::<f64>::zeros(N * n, N * n);
+        let mut rhs = DVector::<f64>::zeros(N * n);
         for k in 0..n {
-            h.view_mut((6 * k, 6 * k), (6, 6)).copy_from(&diag[k]);
-            rhs.rows_mut(6 * k, 6).copy_from(&b[k]);
+            h.view_mut((N * k, N * k), (N, N)).copy_from(&diag[k]);
+            rhs.rows_mut(N * k, N).copy_from(&b[k]);
             if k + 1 < n {
-                h.view_mut((6 * k + 6, 6 * k), (6, 6)).copy_from(&sub[k]);
-                h.view_mut((6 * k, 6 * k + 6), (6, 6))
+                h.view_mut((N * k + N, N * k), (N, N)).copy_from(&sub[k]);
+                h.view_mut((N * k, N * k + N), (N, N))
                     .copy_from(&sub[k].transpose());
             }
         }
@@ -529,8 +654,8 @@ mod tests {
         let dense = &inv * &rhs;
         let (x, s) = solve_chain(&diag, &sub, &b).expect("positive definite");
         for k in 0..n {
-            let dx = (x[k] - dense.rows(6 * k, 6)).norm();
-            let ds = (s[k] - inv.view((6 * k, 6 * k), (6, 6))).norm();
+            let dx = (x[k] - dense.rows(N * k, N)).norm();
+            let ds = (s[k] - inv.view((N * k, N * k), (N, N))).norm();
             assert!(dx < 1e-9 && ds < 1e-9, "block {k}: {dx} {ds}");
         }
     }
@@ -579,49 +704,147 @@ mod tests {
         }
     }
 
-    /// The query drive is 0.5 m to the side, its odometry 1 % long, frames 0.5 m apart: a gap
-    /// of six pairs in the middle is bridged to within millimetres of the truth (the scale error
-    /// is a ramp between the two ends), and pairs beyond the last registration are not given a
-    /// pose, nor is a gap too long for the odometry to carry.
+    /// The query drive is 0.5 m to the side, its odometry 1 % long, frames 0.5 m apart: the
+    /// registered pairs measure the scale error, so a gap of six pairs and the first pairs past
+    /// the last registration are carried to within millimetres of the truth; the middle of a 50 m
+    /// gap and the pairs 15 m or more past the end are not given a pose (the odometry's white
+    /// noise alone leaves them several centimetres loose).
     #[test]
-    fn a_gap_is_bridged_and_an_open_end_is_not() {
-        let n = 70;
+    fn gaps_and_open_ends_are_carried_only_as_far_as_the_odometry_pins_them() {
+        let n = 300;
         let rs = drive(n, 0.5);
         let qs = drive(n, 0.505);
         let truth = Isometry3::translation(0.0, 0.5, 0.0);
         let gap = |k: usize| (10..16).contains(&k);
-        let long_gap = |k: usize| (20..50).contains(&k);
+        let long_gap = |k: usize| (40..140).contains(&k);
+        let last = 249;
         let mut results: Vec<FrameResult> = (0..n)
-            .map(|k| {
-                let measured = !gap(k) && !long_gap(k) && k < 64;
-                result(k, measured.then_some(truth))
-            })
+            .map(|k| result(k, (!gap(k) && !long_gap(k) && k <= last).then_some(truth)))
             .collect();
         let report = apply(&mut results, &rs, &qs, &GraphConfig::default());
         for (k, r) in results.iter().enumerate() {
             let why = &r.solution.reason;
-            let middle = (32..38).contains(&k);
+            let carried = gap(k) || long_gap(k) || k > last;
             match r.solution.pose {
-                Some(p) if gap(k) || long_gap(k) => {
-                    assert!(
-                        !middle,
-                        "pair {k} in the middle of 15 m without a registration"
-                    );
+                Some(p) if carried => {
+                    assert!(!(80..100).contains(&k) && k < last + 30, "pair {k}: {why}");
                     assert_eq!(r.solution.path, AlignPath::Bridged);
                     assert!(!why.contains("could not align"), "{why}");
                     let off = translation_error(&p, &truth);
-                    assert!(off < 0.002, "pair {k}: {off} m");
+                    assert!(off < 0.003, "pair {k}: {off} m");
                 }
-                Some(_) => assert!(k < 64, "pair {k} is after the last registration"),
-                None if k >= 64 => assert!(why.contains("no registered pair after"), "{why}"),
+                Some(_) => {}
                 None => {
-                    assert!(long_gap(k), "pair {k}: {why}");
+                    assert!(carried && !gap(k), "pair {k}: {why}");
                     assert!(why.contains("does not pin it"), "pair {k}: {why}");
+                    if k > last {
+                        assert!(why.contains("no registered pair after"), "{why}");
+                    }
                 }
             }
         }
-        assert!(report.bridged >= 6 && report.bridged < 6 + 30, "{report:?}");
-        assert_eq!(report.open_ends, n - 64, "{report:?}");
+        assert!(results[last + 1].solution.pose.is_some(), "{report:?}");
+        assert!(results[n - 1].solution.pose.is_none(), "{report:?}");
+        assert!(results[90].solution.pose.is_none(), "{report:?}");
+        assert!(
+            report.open_ends > 0 && report.open_ends < n - last,
+            "{report:?}"
+        );
+    }
+
+    /// With odometry drawn from the model itself (white noise per step, a scale error that
+    /// walks), the carried pairs' true errors fall within their 2 sigma about as often as a
+    /// Gaussian's do: the sigma the solution reports is neither optimistic nor needlessly loose.
+    #[test]
+    fn carried_pairs_are_within_two_sigma_as_often_as_a_gaussian() {
+        use rand::SeedableRng;
+        use relockit_core::standard_normal;
+        let cfg = GraphConfig::default();
+        let n = 80;
+        let step = 0.7;
+        let truth_r: Vec<Pose> = (0..n)
+            .map(|i| Isometry3::translation(i as f64 * step, 0.0, 0.0))
+            .collect();
+        let truth_q: Vec<Pose> = (0..n)
+            .map(|i| Isometry3::translation(i as f64 * step + 0.3, 1.5, 0.0))
+            .collect();
+        let truth = |k: usize| truth_r[k].inverse() * truth_q[k];
+        let (mut within, mut count) = (0usize, 0usize);
+        for seed in 0..40u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut simulate = |gt: &[Pose]| {
+                let mut odom = vec![Pose::identity()];
+                let mut bias = cfg.odometry_scale_bias * standard_normal(&mut rng);
+                for w in gt.windows(2) {
+                    let mut st = w[0].inverse() * w[1];
+                    let len = st.translation.vector.norm();
+                    st.translation.vector *= 1.0 + bias;
+                    bias +=
+                        cfg.odometry_scale_walk_per_sqrt_m * len.sqrt() * standard_normal(&mut rng);
+                    let mut n3 = |s: f64| {
+                        Vector3::new(
+                            standard_normal(&mut rng),
+                            standard_normal(&mut rng),
+                            standard_normal(&mut rng),
+                        ) * s
+                    };
+                    let dt = n3(cfg.odometry_translation_noise * len);
+                    let dr = n3(cfg.odometry_rotation_noise_deg_per_m.to_radians() * len);
+                    let noise = Isometry3::from_parts(
+                        Translation3::from(dt),
+                        UnitQuaternion::from_scaled_axis(dr),
+                    );
+                    let last = odom[odom.len() - 1];
+                    odom.push(last * st * noise);
+                }
+                odom
+            };
+            let as_scans = |odom: Vec<Pose>| SequenceScans {
+                frame_distance: (0..n).map(|i| i as f64 * step).collect(),
+                frame_odom: odom,
+                ..SequenceScans::default()
+            };
+            let rs = as_scans(simulate(&truth_r));
+            let qs = as_scans(simulate(&truth_q));
+            // Registered every 4th pair from 0 to 59 (1 mm, as their covariance says); the rest
+            // carried, 20 pairs of them past the end.
+            let mut results: Vec<FrameResult> = (0..n)
+                .map(|k| {
+                    let z = (k % 4 == 0 && k < 60).then(|| {
+                        let mut z = truth(k);
+                        z.translation.vector += Vector3::new(
+                            standard_normal(&mut rng),
+                            standard_normal(&mut rng),
+                            standard_normal(&mut rng),
+                        ) * 1e-3;
+                        z
+                    });
+                    result(k, z)
+                })
+                .collect();
+            apply(&mut results, &rs, &qs, &cfg);
+            for (k, r) in results.iter().enumerate() {
+                if r.solution.path != AlignPath::Bridged {
+                    continue;
+                }
+                let p = r.solution.pose.expect("a bridged pose");
+                let c = r.covariance.expect("its covariance");
+                // The error's Mahalanobis distance in translation (3 dof): within the 2-sigma
+                // ellipsoid of a Gaussian 73.8 % of the time.
+                let e = p.translation.vector - truth(k).translation.vector;
+                let ct: Matrix3<f64> = c.fixed_view::<3, 3>(0, 0).into_owned();
+                let m = e.dot(&(ct.try_inverse().expect("invertible") * e));
+                within += usize::from(m <= 4.0);
+                count += 1;
+            }
+        }
+        let fraction = within as f64 / count as f64;
+        eprintln!("{within} of {count} carried pairs within 2 sigma ({fraction:.3})");
+        assert!(count > 40 * 30, "{count} carried pairs");
+        assert!(
+            (0.62..=0.86).contains(&fraction),
+            "{fraction}: within 2 sigma in 3 dof should be about 0.74"
+        );
     }
 
     /// A corridor's registration: its weak direction along the street (x) carries no
