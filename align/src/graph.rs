@@ -69,6 +69,9 @@ pub struct GraphConfig {
     /// registered pairs or past the last one (the odometry carries it, scale included).
     pub max_sigma_m: f64,
     pub max_sigma_deg: f64,
+    /// A registered pair takes the solution too (its registration combined with its neighbours'
+    /// through the odometry, and the solution's covariance) instead of its own registration.
+    pub smooth_registered: bool,
 }
 
 impl Default for GraphConfig {
@@ -85,7 +88,8 @@ impl Default for GraphConfig {
             gate_deg: 0.3,
             candidate_sigma_deg: 0.07,
             max_sigma_m: 0.05,
-            max_sigma_deg: 0.15,
+            max_sigma_deg: 0.2,
+            smooth_registered: true,
         }
     }
 }
@@ -494,7 +498,8 @@ fn accepted_information(r: &FrameResult) -> Matrix6<f64> {
 
 /// Solves the pose graph over `results` (in chain order) and gives every pair without an
 /// accepted registration the solution's pose where it is well constrained (`AlignPath::Bridged`);
-/// accepted pairs keep their own registration.
+/// accepted pairs take the solution too with `smooth_registered`, else keep their own
+/// registration.
 pub fn apply(
     results: &mut [FrameResult],
     rs: &SequenceScans,
@@ -567,6 +572,10 @@ pub fn apply(
     let (first, last) = (measured[0], measured[measured.len() - 1]);
     for (k, (r, (pose, cov))) in results.iter_mut().zip(solved).enumerate() {
         if r.solution.pose.is_some() {
+            if cfg.smooth_registered {
+                r.solution.pose = Some(pose);
+                r.covariance = Some(cov);
+            }
             continue;
         }
         let (st, sr) = sigma(&cov);

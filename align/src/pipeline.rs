@@ -210,6 +210,12 @@ pub fn align_sequences(
                 g.bridged, g.candidates_used, g.still_failed, g.open_ends
             ));
         }
+        for r in &results {
+            if let (AlignPath::Bridged, Some(p)) = (r.solution.path, &r.solution.pose) {
+                let qc = qs.accumulate(r.query_frame, cfg.window_m, cfg.accumulate_voxel_m);
+                recorder.log_bridged(r.query_frame, &qc, p)?;
+            }
+        }
     }
     if let (Some(dir), Some(truth)) = (export, &truth) {
         for (k, (r, x)) in results.iter().zip(exported).enumerate() {

@@ -209,6 +209,30 @@ impl AlignRecorder {
         Ok(())
     }
 
+    /// A pair the sequence solution bridged: its query cloud at the bridged pose (replacing the
+    /// pair's "no solution" in the viewer).
+    pub fn log_bridged(
+        &mut self,
+        query_frame: usize,
+        query: &[Vector3<f64>],
+        pose: &Pose,
+    ) -> Result<()> {
+        viz::set_frame(&self.rec.rec, query_frame, 0.0);
+        let moved: Vec<Vector3<f64>> = query
+            .iter()
+            .map(|p| (pose * Point3::from(*p)).coords)
+            .collect();
+        self.rec
+            .rec
+            .log(
+                format!("{}/query_after", self.base),
+                &Points3D::new(to_f32(&voxel_downsample(&moved, 0.3)))
+                    .with_colors([Rgba32::from_rgb(AFTER_RGB[0], AFTER_RGB[1], AFTER_RGB[2])])
+                    .with_radii([0.05f32]),
+            )
+            .map_err(err)
+    }
+
     /// Per pair: fitness, and the vehicle-level translation error against the truth when known.
     pub fn log_series(&mut self, results: &[FrameResult], errors: &[Option<f64>]) -> Result<()> {
         for (r, e) in results.iter().zip(errors) {

@@ -55,7 +55,8 @@ pub struct RefineConfig {
     pub keep_window: bool,
     /// Added to a refined pose's ICP covariance, per axis (the ICP's counts every correspondence
     /// as independent, and the local maps' own placement error is not in it), so that the
-    /// sigmas in `poses.csv` cover the true error: translation metres, rotation degrees.
+    /// sigmas in `poses.csv` cover the true error: translation metres, rotation degrees (0.04:
+    /// 95-97 % of medium's rotation errors within 2 sigma, against 64-67 % at 0.012).
     pub sigma_floor_m: f64,
     pub sigma_floor_deg: f64,
 }
@@ -101,7 +102,7 @@ impl Default for RefineConfig {
             max_move_unconstrained_m: 2.0,
             keep_window: false,
             sigma_floor_m: 0.002,
-            sigma_floor_deg: 0.012,
+            sigma_floor_deg: 0.04,
         }
     }
 }
