@@ -579,10 +579,11 @@ pub fn apply(
             continue;
         }
         let (st, sr) = sigma(&cov);
+        // Past an end of the registered pairs: (the side without them, the side with them).
         let end = if k < first {
-            Some("before")
+            Some(("before", "after"))
         } else if k > last {
-            Some("after")
+            Some(("after", "before"))
         } else {
             None
         };
@@ -597,13 +598,8 @@ pub fn apply(
                 } else {
                     ""
                 },
-                end.map_or(String::new(), |e| format!(
-                    ", carried by odometry from the registered pairs {}",
-                    if e == "before" {
-                        "after it"
-                    } else {
-                        "before it"
-                    }
+                end.map_or(String::new(), |(_, side)| format!(
+                    ", carried by odometry from the registered pairs {side} it"
                 )),
                 r.solution.reason.replace(": could not align", "")
             );
@@ -612,8 +608,8 @@ pub fn apply(
             r.solution.reason = format!(
                 "{}; the sequence solution does not pin it either (sigma {st:.3} m, {sr:.3} deg{})",
                 r.solution.reason,
-                end.map_or(String::new(), |e| format!(
-                    ", no registered pair {e} it along the sequence"
+                end.map_or(String::new(), |(none, _)| format!(
+                    ", no registered pair {none} it along the sequence"
                 ))
             );
             report.still_failed += 1;
@@ -761,14 +757,23 @@ mod tests {
         );
     }
 
-    /// With odometry drawn from the model itself (white noise per step, a scale error that
-    /// walks), the carried pairs' true errors fall within their 2 sigma about as often as a
-    /// Gaussian's do: the sigma the solution reports is neither optimistic nor needlessly loose.
+    /// With odometry drawn by the generator (`relockit_gen::odometry`: white noise per step, a
+    /// scale error that walks) with the graph's model, the carried pairs' true errors fall
+    /// within their 2 sigma about as often as a Gaussian's do: the sigma the solution reports is
+    /// neither optimistic nor needlessly loose.
     #[test]
     fn carried_pairs_are_within_two_sigma_as_often_as_a_gaussian() {
         use rand::SeedableRng;
         use relockit_core::standard_normal;
+        use relockit_gen::odometry::{OdometryConfig, simulate_odometry};
         let cfg = GraphConfig::default();
+        // The generator's own odometry, with the error model the graph assumes.
+        let model = OdometryConfig {
+            translation_noise: cfg.odometry_translation_noise,
+            rotation_noise_deg_per_m: cfg.odometry_rotation_noise_deg_per_m,
+            scale_bias: cfg.odometry_scale_bias,
+            scale_walk_per_sqrt_m: cfg.odometry_scale_walk_per_sqrt_m,
+        };
         let n = 80;
         let step = 0.7;
         let truth_r: Vec<Pose> = (0..n)
@@ -781,40 +786,13 @@ mod tests {
         let (mut within, mut count) = (0usize, 0usize);
         for seed in 0..40u64 {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let mut simulate = |gt: &[Pose]| {
-                let mut odom = vec![Pose::identity()];
-                let mut bias = cfg.odometry_scale_bias * standard_normal(&mut rng);
-                for w in gt.windows(2) {
-                    let mut st = w[0].inverse() * w[1];
-                    let len = st.translation.vector.norm();
-                    st.translation.vector *= 1.0 + bias;
-                    bias +=
-                        cfg.odometry_scale_walk_per_sqrt_m * len.sqrt() * standard_normal(&mut rng);
-                    let mut n3 = |s: f64| {
-                        Vector3::new(
-                            standard_normal(&mut rng),
-                            standard_normal(&mut rng),
-                            standard_normal(&mut rng),
-                        ) * s
-                    };
-                    let dt = n3(cfg.odometry_translation_noise * len);
-                    let dr = n3(cfg.odometry_rotation_noise_deg_per_m.to_radians() * len);
-                    let noise = Isometry3::from_parts(
-                        Translation3::from(dt),
-                        UnitQuaternion::from_scaled_axis(dr),
-                    );
-                    let last = odom[odom.len() - 1];
-                    odom.push(last * st * noise);
-                }
-                odom
-            };
             let as_scans = |odom: Vec<Pose>| SequenceScans {
                 frame_distance: (0..n).map(|i| i as f64 * step).collect(),
                 frame_odom: odom,
                 ..SequenceScans::default()
             };
-            let rs = as_scans(simulate(&truth_r));
-            let qs = as_scans(simulate(&truth_q));
+            let rs = as_scans(simulate_odometry(&truth_r, &model, 2 * seed));
+            let qs = as_scans(simulate_odometry(&truth_q, &model, 2 * seed + 1));
             // Registered every 4th pair from 0 to 59 (1 mm, as their covariance says); the rest
             // carried, 20 pairs of them past the end.
             let mut results: Vec<FrameResult> = (0..n)
