@@ -56,7 +56,9 @@ pub struct RefineConfig {
     /// Added to a refined pose's ICP covariance, per axis (the ICP's counts every correspondence
     /// as independent, and the local maps' own placement error is not in it), so that the
     /// sigmas in `poses.csv` cover the true error: translation metres, rotation degrees (0.04:
-    /// 95-97 % of medium's rotation errors within 2 sigma, against 64-67 % at 0.012).
+    /// 95-97 % of medium's rotation errors within 2 sigma, against 64-67 % at 0.012; 0.004 m:
+    /// with the scans a local map's ICP cannot place kept at their odometry placement, 75-79 %
+    /// of medium `test_b`'s translation errors were within 2 sigma at 0.002).
     pub sigma_floor_m: f64,
     pub sigma_floor_deg: f64,
 }
@@ -101,7 +103,7 @@ impl Default for RefineConfig {
             max_move_deg: 2.0,
             max_move_unconstrained_m: 2.0,
             keep_window: false,
-            sigma_floor_m: 0.002,
+            sigma_floor_m: 0.004,
             sigma_floor_deg: 0.04,
         }
     }
@@ -158,7 +160,8 @@ impl<'a> LocalMaps<'a> {
 
     /// The local map around `frame` in that frame's vehicle coordinates: the scan nearest the
     /// frame (placed by odometry over less than a scan period), then the others within `span_m`
-    /// in order of their distance from it, each placed by ICP against the map so far.
+    /// in order of their distance from it, each placed by ICP against the map so far (by the
+    /// odometry where the ICP cannot place it).
     pub fn around(&self, frame: usize) -> Vec<Vector3<f64>> {
         let s = self.scans;
         let frame = frame.min(s.frame_odom.len() - 1);
@@ -194,13 +197,17 @@ impl<'a> LocalMaps<'a> {
                 continue;
             }
             let r = icp(&scan, &map, &Isometry3::identity(), &self.cfg.scan_icp);
-            // A scan ICP cannot place (too little overlap or a degenerate street) stays out: the
-            // map is only as good as its worst scan.
+            // A scan ICP cannot place (too little overlap, or an open square where the ground
+            // leaves the translation unconstrained) keeps its odometry placement, off by a
+            // centimetre or two over the span: dropping it left such places a single sparse
+            // scan, whose rings the other sequence's scans do not meet within the ICP's reach.
             if judge(&r, &self.cfg.limits(), None).is_ok() {
                 map.extend(
                     scan.iter()
                         .map(|p| (r.target_from_source * Point3::from(*p)).coords),
                 );
+            } else {
+                map.extend(scan);
             }
         }
         voxel_downsample(&map, self.cfg.voxel_m)
@@ -343,6 +350,46 @@ pub fn apply(
 mod tests {
     use super::*;
     use crate::synthetic::street_cloud;
+
+    /// On an open square the scans see only the ground, which leaves the scan-to-map ICP's
+    /// translation free: the local map keeps every scan of the span at its odometry placement
+    /// (a single scan's sparse rings are what another sequence's scans fail to meet).
+    #[test]
+    fn a_local_map_on_open_ground_keeps_every_scan() {
+        let ring = |x: f64| -> Vec<Vector3<f64>> {
+            let mut pts = Vec::new();
+            for r in [4.0, 6.0, 8.0, 10.0] {
+                for k in 0..180 {
+                    let a = (k as f64 * 2.0).to_radians();
+                    pts.push(Vector3::new(x + r * a.cos(), r * a.sin(), 0.0));
+                }
+            }
+            pts
+        };
+        let xs: Vec<f64> = (0..5).map(|i| i as f64 * 0.4).collect();
+        let scans = SequenceScans {
+            sequence: "square".into(),
+            frame_odom: xs
+                .iter()
+                .map(|&x| Isometry3::translation(x, 0.0, 0.0))
+                .collect(),
+            frame_distance: xs.clone(),
+            scan_distance: xs.clone(),
+            scans: xs.iter().map(|&x| ring(x)).collect(),
+        };
+        let cfg = RefineConfig::default();
+        let one = voxel_downsample(&ring(0.0), cfg.voxel_m).len();
+        let map = LocalMaps::new(&scans, &cfg).around(2);
+        assert!(
+            map.len() > 3 * one,
+            "{} points in the map, {one} in one scan",
+            map.len()
+        );
+        assert!(
+            map.iter().all(|p| p.z.abs() < 1e-9),
+            "every point on the ground"
+        );
+    }
 
     /// A window 0.7 m off along the street: beyond a 0.5 m limit for a window that was accepted,
     /// within reach for one whose translation was unconstrained, and the refined pose is the truth.
