@@ -76,9 +76,11 @@ impl Default for RefineConfig {
         RefineConfig {
             enabled: true,
             lidar: String::new(),
-            span_m: 1.0,
+            // 2.5 m, up from 1: denser local maps (medium `val_b` soft rain: 100 % of its pairs
+            // aligned, p95 0.012 m, against 95 % and 0.022 m at 1 m).
+            span_m: 2.5,
             voxel_m: 0.1,
-            // Over 1 m of travel the odometry's rotation is good to ~0.02 deg, better than ICP
+            // Over 2.5 m of travel the odometry's rotation is good to ~0.05 deg, better than ICP
             // of sparse scans gives; its translation is off by its scale error: so the scans of
             // a local map are placed by their translation only.
             scan_icp: IcpConfig {
