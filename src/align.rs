@@ -64,6 +64,10 @@ pub fn config(
     Ok(cfg)
 }
 
+/// Aligns every `(reference, query)` of `pairs`, as many at once as the machine has cores (each
+/// sequence pair is one chain of frame pairs, solved in order); with more than one at once, every
+/// progress line names its sequence pair. Each pair's summary is printed as it finishes; the
+/// first error (in the order of `pairs`) is returned once the others are done.
 pub fn align(
     benchmark: &std::path::Path,
     pairs: &[(String, String)],
@@ -72,64 +76,106 @@ pub fn align(
     out: Option<&std::path::Path>,
     export_windows: Option<&std::path::Path>,
 ) -> Result<()> {
-    use relockit_align::pipeline::align_sequences;
     let ds = relockit_core::dataset::Dataset::open(benchmark)
         .with_context(|| format!("opening {}", benchmark.display()))?;
     let init = init.map(parse_init).transpose()?;
     let root = out
         .map(std::path::Path::to_path_buf)
         .unwrap_or_else(|| benchmark.join("alignment"));
-    let say = |m: &str| eprintln!("{m}");
-    for (r, q) in pairs {
-        let dir = root.join(format!("{r}__{q}"));
-        let export = export_windows.map(|e| e.join(format!("{r}__{q}")));
-        let s = align_sequences(&ds, r, q, init, cfg, &dir, export.as_deref(), &say)
-            .with_context(|| format!("aligning {q} to {r}"))?;
-        println!(
-            "{q} -> {r}: {} frame pairs, {} could not be aligned; output in {}",
-            s.frame_pairs,
-            s.failed,
-            s.out.display()
-        );
-        if let Some(e) = s.errors.as_ref().filter(|e| e.aligned == 0) {
-            println!(
-                "  error against the exact truth: none of the {} camera pairs could be aligned (see the reasons in poses.csv)",
-                e.pairs
-            );
-        } else if let Some(e) = &s.errors {
-            println!(
-                "  error against the exact truth ({} of {} camera pairs aligned): translation median {:.3} m, p95 {:.3} m, max {:.3} m; rotation median {:.3} deg, p95 {:.3}, max {:.3}",
-                e.aligned,
-                e.pairs,
-                e.translation_m.median,
-                e.translation_m.p95,
-                e.translation_m.max,
-                e.rotation_deg.median,
-                e.rotation_deg.p95,
-                e.rotation_deg.max
-            );
-            if let Some(b) = &e.bridged_translation_m {
-                println!(
-                    "  of them {} bridged by the sequence solution: translation median {:.3} m, p95 {:.3} m, max {:.3} m",
-                    e.bridged, b.median, b.p95, b.max
-                );
-            }
-            if let (Some(t), Some(r)) = (e.translation_within_2_sigma, e.rotation_within_2_sigma) {
-                println!(
-                    "  per-pair sigma (poses.csv): error within 2 sigma for {:.0} % (translation), {:.0} % (rotation) of the aligned pairs",
-                    100.0 * t,
-                    100.0 * r
-                );
-            }
+    let workers = std::thread::available_parallelism()
+        .map_or(1, std::num::NonZeroUsize::get)
+        .min(pairs.len())
+        .max(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let outcomes = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some((r, q)) = pairs.get(i) else { break };
+                    let say = |m: &str| {
+                        if workers > 1 {
+                            eprintln!("{q} -> {r}: {m}");
+                        } else {
+                            eprintln!("{m}");
+                        }
+                    };
+                    let dir = root.join(format!("{r}__{q}"));
+                    let export = export_windows.map(|e| e.join(format!("{r}__{q}")));
+                    let outcome = relockit_align::pipeline::align_sequences(
+                        &ds,
+                        r,
+                        q,
+                        init,
+                        cfg,
+                        &dir,
+                        export.as_deref(),
+                        &say,
+                    )
+                    .with_context(|| format!("aligning {q} to {r}"))
+                    .map(|s| println!("{}", summary_lines(r, q, &s, &dir)));
+                    outcomes.lock().expect("no worker panics holding it").push((i, outcome));
+                }
+            });
         }
-        println!(
-            "  {} correspondence files, {} correspondences; view: rerun {}",
-            s.correspondence_files,
-            s.correspondences,
-            dir.join("recording.rrd").display()
-        );
+    });
+    let mut outcomes = outcomes.into_inner().expect("no worker panicked");
+    outcomes.sort_by_key(|(i, _)| *i);
+    outcomes.into_iter().try_for_each(|(_, o)| o)
+}
+
+/// What `align-sequences` prints for one aligned sequence pair.
+fn summary_lines(
+    r: &str,
+    q: &str,
+    s: &relockit_align::pipeline::AlignSummary,
+    dir: &Path,
+) -> String {
+    let mut lines = vec![format!(
+        "{q} -> {r}: {} frame pairs, {} could not be aligned; output in {}",
+        s.frame_pairs,
+        s.failed,
+        s.out.display()
+    )];
+    if let Some(e) = s.errors.as_ref().filter(|e| e.aligned == 0) {
+        lines.push(format!(
+            "  error against the exact truth: none of the {} camera pairs could be aligned (see the reasons in poses.csv)",
+            e.pairs
+        ));
+    } else if let Some(e) = &s.errors {
+        lines.push(format!(
+            "  error against the exact truth ({} of {} camera pairs aligned): translation median {:.3} m, p95 {:.3} m, max {:.3} m; rotation median {:.3} deg, p95 {:.3}, max {:.3}",
+            e.aligned,
+            e.pairs,
+            e.translation_m.median,
+            e.translation_m.p95,
+            e.translation_m.max,
+            e.rotation_deg.median,
+            e.rotation_deg.p95,
+            e.rotation_deg.max
+        ));
+        if let Some(b) = &e.bridged_translation_m {
+            lines.push(format!(
+                "  of them {} bridged by the sequence solution: translation median {:.3} m, p95 {:.3} m, max {:.3} m",
+                e.bridged, b.median, b.p95, b.max
+            ));
+        }
+        if let (Some(t), Some(r)) = (e.translation_within_2_sigma, e.rotation_within_2_sigma) {
+            lines.push(format!(
+                "  per-pair sigma (poses.csv): error within 2 sigma for {:.0} % (translation), {:.0} % (rotation) of the aligned pairs",
+                100.0 * t,
+                100.0 * r
+            ));
+        }
     }
-    Ok(())
+    lines.push(format!(
+        "  {} correspondence files, {} correspondences; view: rerun {}",
+        s.correspondence_files,
+        s.correspondences,
+        dir.join("recording.rrd").display()
+    ));
+    lines.join("\n")
 }
 
 #[allow(clippy::too_many_arguments)]

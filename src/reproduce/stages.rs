@@ -79,15 +79,12 @@ pub(super) fn alignment_problem(dir: &Path) -> Option<String> {
 
 pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((), String)> {
     let root = bench.join("alignment");
-    let (mut reused, mut redone) = (0, 0);
+    let (mut todo, mut redone) = (Vec::new(), 0);
     for (r, q) in pairs {
         let dir = root.join(format!("{r}__{q}"));
         if dir.exists() {
             match alignment_problem(&dir) {
-                None => {
-                    reused += 1;
-                    continue;
-                }
+                None => continue,
                 Some(why) => {
                     eprintln!(
                         "alignment {r}__{q} is incomplete or corrupt, aligning it again: {why}"
@@ -97,14 +94,19 @@ pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((
                 }
             }
         }
-        crate::align::align(
-            bench,
-            &[(r.clone(), q.clone())],
-            None,
-            &relockit_align::config::AlignConfig::default(),
-            Some(&root),
-            None,
-        )?;
+        todo.push((r.clone(), q.clone()));
+    }
+    // The sequence pairs are independent: `align` runs as many at once as there are cores.
+    crate::align::align(
+        bench,
+        &todo,
+        None,
+        &relockit_align::config::AlignConfig::default(),
+        Some(&root),
+        None,
+    )?;
+    for (r, q) in &todo {
+        let dir = root.join(format!("{r}__{q}"));
         if let Some(why) = alignment_problem(&dir) {
             bail!("alignment {r}__{q} wrote an unusable folder: {why}");
         }
@@ -112,9 +114,10 @@ pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((
     Ok((
         (),
         format!(
-            "{} sequence pairs: {reused} reused, {} aligned ({redone} of them redone)",
+            "{} sequence pairs: {} reused, {} aligned ({redone} of them redone)",
             pairs.len(),
-            pairs.len() - reused
+            pairs.len() - todo.len(),
+            todo.len()
         ),
     ))
 }
