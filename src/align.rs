@@ -86,6 +86,7 @@ pub fn align(
         .map_or(1, std::num::NonZeroUsize::get)
         .min(pairs.len())
         .max(1);
+    let t0 = std::time::Instant::now();
     let next = std::sync::atomic::AtomicUsize::new(0);
     let outcomes = std::sync::Mutex::new(Vec::new());
     std::thread::scope(|scope| {
@@ -115,14 +116,25 @@ pub fn align(
                     )
                     .with_context(|| format!("aligning {q} to {r}"))
                     .map(|s| println!("{}", summary_lines(r, q, &s, &dir)));
-                    outcomes.lock().expect("no worker panics holding it").push((i, outcome));
+                    outcomes
+                        .lock()
+                        .expect("no worker panics holding it")
+                        .push((i, outcome));
                 }
             });
         }
     });
     let mut outcomes = outcomes.into_inner().expect("no worker panicked");
     outcomes.sort_by_key(|(i, _)| *i);
-    outcomes.into_iter().try_for_each(|(_, o)| o)
+    outcomes.into_iter().try_for_each(|(_, o)| o)?;
+    if pairs.len() > 1 {
+        println!(
+            "{} sequence pairs aligned in {:.1} min ({workers} at once)",
+            pairs.len(),
+            t0.elapsed().as_secs_f64() / 60.0
+        );
+    }
+    Ok(())
 }
 
 /// What `align-sequences` prints for one aligned sequence pair.
