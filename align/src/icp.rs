@@ -5,13 +5,15 @@
 //! the stage's distance), residual `r = n_q . (p' - q)`, Jacobian `[n_q^T, (p' x n_q)^T]` for the
 //! left perturbation; one Gauss-Newton step of the Huber-weighted normal equations.
 
+use std::sync::OnceLock;
+
 use nalgebra::{Isometry3, Matrix3, Matrix6, SVector, Vector3, Vector6};
 use rayon::prelude::*;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian_along};
 use serde::{Deserialize, Serialize};
 
 use crate::grid::{Grid, voxel_downsample};
-use crate::normals::estimate_normals;
+use crate::normals::normal_at;
 
 /// One resolution of the coarse-to-fine schedule.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -96,10 +98,37 @@ pub struct IcpResult {
     pub covariance: Option<Matrix6<f64>>,
 }
 
-/// A target cloud with normals and its index, at one voxel size.
-struct Target {
-    points: Vec<Vector3<f64>>,
-    normals: Vec<Option<Vector3<f64>>>,
+/// A target cloud at one voxel size with its normals, each estimated the first time a source
+/// point is matched to it (most points of a local map or window never are; the normal is the one
+/// `estimate_normals` gives, so the result does not depend on which are asked for).
+struct Target<'a> {
+    points: &'a [Vector3<f64>],
+    normal_grid: Grid<'a>,
+    normal_radius: f64,
+    normals: Vec<OnceLock<Option<Vector3<f64>>>>,
+}
+
+impl<'a> Target<'a> {
+    fn new(points: &'a [Vector3<f64>], normal_radius: f64) -> Self {
+        Target {
+            points,
+            normal_grid: Grid::new(points, normal_radius),
+            normal_radius,
+            normals: (0..points.len()).map(|_| OnceLock::new()).collect(),
+        }
+    }
+
+    fn normal(&self, j: usize) -> Option<Vector3<f64>> {
+        *self.normals[j].get_or_init(|| {
+            normal_at(
+                &self.normal_grid,
+                &self.points[j],
+                self.normal_radius,
+                30,
+                &Vector3::new(0.0, 0.0, 100.0),
+            )
+        })
+    }
 }
 
 fn prepare(points: &[Vector3<f64>], voxel: f64) -> Vec<Vector3<f64>> {
@@ -133,16 +162,8 @@ pub fn icp(
             src = src.into_iter().step_by(stride).collect();
         }
         let tgt_pts = prepare(target, stage.voxel_m);
-        let normal_radius = (2.5 * stage.voxel_m).max(0.3);
-        let tgt = {
-            let g = Grid::new(&tgt_pts, normal_radius);
-            let normals = estimate_normals(&g, normal_radius, 30, &Vector3::new(0.0, 0.0, 100.0));
-            Target {
-                points: tgt_pts.clone(),
-                normals,
-            }
-        };
-        let grid = Grid::new(&tgt.points, stage.max_correspondence_m);
+        let tgt = Target::new(&tgt_pts, (2.5 * stage.voxel_m).max(0.3));
+        let grid = Grid::new(&tgt_pts, stage.max_correspondence_m);
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
         for _ in 0..stage.iterations {
             iterations += 1;
@@ -211,7 +232,7 @@ fn build_system<const N: usize>(
         .fold(NormalEquationsN::<N>::default, |mut eq, p| {
             let pt = t * nalgebra::Point3::from(p * scale);
             if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
-                && let Some(n) = tgt.normals[j]
+                && let Some(n) = tgt.normal(j)
             {
                 let r = n.dot(&(pt.coords - tgt.points[j]));
                 let mut jac = SVector::<f64, N>::zeros();
@@ -252,7 +273,7 @@ fn evaluate(
     for p in src {
         let pt = t * nalgebra::Point3::from(p * scale);
         if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
-            && let Some(nq) = tgt.normals[j]
+            && let Some(nq) = tgt.normal(j)
         {
             let r = nq.dot(&(pt.coords - tgt.points[j]));
             se += r * r;

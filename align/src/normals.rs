@@ -19,41 +19,52 @@ pub fn estimate_normals(
     max_neighbours: usize,
     viewpoint: &Vector3<f64>,
 ) -> Vec<Option<Vector3<f64>>> {
-    let pts = grid.points();
-    pts.par_iter()
-        .map(|p| {
-            let nb = grid.within(p, radius);
-            if nb.len() < 3 {
-                return None;
-            }
-            let nb = &nb[..nb.len().min(max_neighbours)];
-            let mean = nb.iter().map(|(i, _)| pts[*i]).sum::<Vector3<f64>>() / nb.len() as f64;
-            let mut cov = Matrix3::zeros();
-            for (i, _) in nb {
-                let d = pts[*i] - mean;
-                cov += d * d.transpose();
-            }
-            let eig = SymmetricEigen::new(cov);
-            let k = eig.eigenvalues.imin();
-            // A neighbourhood along a line (one ring of a spinning lidar, one scan line) has no
-            // normal: across the line its spreads are the range noise's, whose smallest direction
-            // is the beam's geometry, not the surface's. A surface spreads in two directions.
-            let mut ev: [f64; 3] = eig.eigenvalues.into();
-            ev.sort_by(f64::total_cmp);
-            if ev[1] < SURFACE * ev[2] || ev[1] < PLANARITY * ev[0] {
-                return None;
-            }
-            let mut n: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
-            if n.norm() < 1e-12 {
-                return None;
-            }
-            n.normalize_mut();
-            if n.dot(&(viewpoint - p)) < 0.0 {
-                n = -n;
-            }
-            Some(n)
-        })
+    grid.points()
+        .par_iter()
+        .map(|p| normal_at(grid, p, radius, max_neighbours, viewpoint))
         .collect()
+}
+
+/// The normal at `p` (a point of `grid`) as `estimate_normals` gives it, for one point: ICP asks
+/// only for the target points it matches.
+pub fn normal_at(
+    grid: &Grid,
+    p: &Vector3<f64>,
+    radius: f64,
+    max_neighbours: usize,
+    viewpoint: &Vector3<f64>,
+) -> Option<Vector3<f64>> {
+    let pts = grid.points();
+    let nb = grid.within(p, radius);
+    if nb.len() < 3 {
+        return None;
+    }
+    let nb = &nb[..nb.len().min(max_neighbours)];
+    let mean = nb.iter().map(|(i, _)| pts[*i]).sum::<Vector3<f64>>() / nb.len() as f64;
+    let mut cov = Matrix3::zeros();
+    for (i, _) in nb {
+        let d = pts[*i] - mean;
+        cov += d * d.transpose();
+    }
+    let eig = SymmetricEigen::new(cov);
+    let k = eig.eigenvalues.imin();
+    // A neighbourhood along a line (one ring of a spinning lidar, one scan line) has no
+    // normal: across the line its spreads are the range noise's, whose smallest direction
+    // is the beam's geometry, not the surface's. A surface spreads in two directions.
+    let mut ev: [f64; 3] = eig.eigenvalues.into();
+    ev.sort_by(f64::total_cmp);
+    if ev[1] < SURFACE * ev[2] || ev[1] < PLANARITY * ev[0] {
+        return None;
+    }
+    let mut n: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
+    if n.norm() < 1e-12 {
+        return None;
+    }
+    n.normalize_mut();
+    if n.dot(&(viewpoint - p)) < 0.0 {
+        n = -n;
+    }
+    Some(n)
 }
 
 #[cfg(test)]
