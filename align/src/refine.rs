@@ -199,9 +199,9 @@ impl<'a> LocalMaps<'a> {
                 continue;
             }
             let r = icp(&scan, &map, &Isometry3::identity(), &self.cfg.scan_icp);
-            // A scan ICP cannot place (too little overlap, or an open square where the ground
-            // leaves the translation unconstrained) keeps its odometry placement, off by a
-            // centimetre or two over the span: dropping it left such places a single sparse
+            // A scan ICP cannot place (too little overlap, or a scan that sees mostly ground,
+            // which leaves the translation unconstrained) keeps its odometry placement, off by
+            // a centimetre or two over the span: dropping it left such places a single sparse
             // scan, whose rings the other sequence's scans do not meet within the ICP's reach.
             if judge(&r, &self.cfg.limits(), None).is_ok() {
                 map.extend(
