@@ -209,6 +209,26 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
             "a pair aligned in a shard differs from the same pair aligned alone ({off} m):\n{a:?}\n{b:?}"
         );
     }
+    // `--all` alone: both sequence pairs, as many at once as there are cores, each the same as
+    // in its shard (the pairs do not share anything).
+    let pout = dir.path().join("alignment-all");
+    let all = align(
+        &bench,
+        &["--all", "--out", pout.to_str().expect("utf-8 path")],
+    );
+    common::assert_ok(&all);
+    let printed = String::from_utf8_lossy(&all.stdout);
+    assert!(printed.contains("2 sequence pairs aligned in"), "{printed}");
+    for pair in folders() {
+        let a = alignment::read_poses(&pout.join(&pair)).expect("poses of --all");
+        let b = alignment::read_poses(&sout.join(&pair)).expect("poses of the shard");
+        let key = |r: &alignment::PoseRow| (r.ref_frame, r.query_frame, r.path, r.iterations);
+        assert_eq!(
+            a.iter().map(key).collect::<Vec<_>>(),
+            b.iter().map(key).collect::<Vec<_>>(),
+            "{pair}: --all and its shard differ"
+        );
+    }
     let lone = align(
         &bench,
         &[
