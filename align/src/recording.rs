@@ -164,6 +164,29 @@ impl AlignRecorder {
         })
     }
 
+    /// Logs `pts` moved by `t` (as they are without it), downsampled, under `name` of the pair.
+    fn log_cloud(
+        &self,
+        name: &str,
+        pts: &[Vector3<f64>],
+        t: Option<&Pose>,
+        rgb: [u8; 3],
+    ) -> Result<()> {
+        let moved: Vec<Vector3<f64>> = match t {
+            Some(t) => pts.iter().map(|p| (t * Point3::from(*p)).coords).collect(),
+            None => pts.to_vec(),
+        };
+        self.rec
+            .rec
+            .log(
+                format!("{}/{name}", self.base),
+                &Points3D::new(to_f32(&voxel_downsample(&moved, 0.3)))
+                    .with_colors([Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])])
+                    .with_radii([0.05f32]),
+            )
+            .map_err(err)
+    }
+
     pub fn log_pair(
         &mut self,
         query_frame: usize,
@@ -173,29 +196,10 @@ impl AlignRecorder {
         solution: Option<Pose>,
     ) -> Result<()> {
         viz::set_frame(&self.rec.rec, query_frame, 0.0);
-        let show = |pts: &[Vector3<f64>], t: Option<Pose>| -> Vec<[f32; 3]> {
-            let moved: Vec<Vector3<f64>> = match t {
-                Some(t) => pts.iter().map(|p| (t * Point3::from(*p)).coords).collect(),
-                None => pts.to_vec(),
-            };
-            to_f32(&voxel_downsample(&moved, 0.3))
-        };
-        let colour = |rgb: [u8; 3]| [Rgba32::from_rgb(rgb[0], rgb[1], rgb[2])];
-        let log = |name: &str, pts: Vec<[f32; 3]>, rgb: [u8; 3]| {
-            self.rec
-                .rec
-                .log(
-                    format!("{}/{name}", self.base),
-                    &Points3D::new(pts)
-                        .with_colors(colour(rgb))
-                        .with_radii([0.05f32]),
-                )
-                .map_err(err)
-        };
-        log("reference", show(reference, None), REFERENCE_RGB)?;
-        log("query_before", show(query, guess), BEFORE_RGB)?;
+        self.log_cloud("reference", reference, None, REFERENCE_RGB)?;
+        self.log_cloud("query_before", query, guess.as_ref(), BEFORE_RGB)?;
         if solution.is_some() {
-            log("query_after", show(query, solution), AFTER_RGB)?;
+            self.log_cloud("query_after", query, solution.as_ref(), AFTER_RGB)?;
         } else {
             // No solution for this pair: the previous pair's aligned cloud must not linger.
             self.rec
@@ -218,19 +222,7 @@ impl AlignRecorder {
         pose: &Pose,
     ) -> Result<()> {
         viz::set_frame(&self.rec.rec, query_frame, 0.0);
-        let moved: Vec<Vector3<f64>> = query
-            .iter()
-            .map(|p| (pose * Point3::from(*p)).coords)
-            .collect();
-        self.rec
-            .rec
-            .log(
-                format!("{}/query_after", self.base),
-                &Points3D::new(to_f32(&voxel_downsample(&moved, 0.3)))
-                    .with_colors([Rgba32::from_rgb(AFTER_RGB[0], AFTER_RGB[1], AFTER_RGB[2])])
-                    .with_radii([0.05f32]),
-            )
-            .map_err(err)
+        self.log_cloud("query_after", query, Some(pose), AFTER_RGB)
     }
 
     /// Per pair: fitness, and the vehicle-level translation error against the truth when known.
