@@ -16,19 +16,24 @@
 //! `sum_c g_c r_c`), so the cost per point does not grow with the Jacobian's size: O(D) for the
 //! sums, O(1) for the 6x6 update (two rows of the 2x2 system's Cholesky factor).
 //!
-//! Speed (DSO's `calcRes` / `calcGSSSE` split): an energy evaluation samples values only and keeps
-//! each inlier's bilinear corners, query-camera point, weight and residuals; the normal equations
-//! of an accepted state are built from that buffer (gradients sampled at the kept corners, no
-//! second projection) as rows of `sqrt(w) J` in f32 columns whose dot products (f32 lanes, f64
-//! per block of 256) give `H`. Gray, with one channel, has its own unrolled instance.
+//! Speed (DSO's `calcRes` / `calcGSSSE` split, and its float SSE): an energy evaluation projects
+//! the reference points eight at a time in f32 lanes (`wide::f32x8`; the points kept as lanes of
+//! `z K^-1 u` in the reference), samples values only, scores the eight residual norms in lanes and
+//! keeps each inlier's bilinear corners, query-camera point, weight and residuals; the normal
+//! equations of an accepted state are built from that buffer in blocks of eight (gradients sampled
+//! at the kept corners, no second projection) as rows of `sqrt(w) J` in f32 columns whose dot
+//! products (f32 lanes, f64 per block of 256) give `H`. Gray, with one channel, has its own
+//! unrolled instance.
 //!
 //! The schedule is DSO's coarse tracker (`CoarseTracker::trackNewestCoarse`): coarse to fine, per
 //! level the cutoff doubled while more than 60 % of the points in view are outliers, then LM
 //! (lambda 0.01, x0.5 on success, x4 on failure, steps lengthened below lambda 1e-3), a step
 //! accepted when it lowers the mean energy over the points in view, the level left when an
-//! increment is at most 1e-3 or after its iterations (10, 20, 50, 50, 50 fine to coarse), and the
+//! increment is at most 1e-3 in DSO's scaled units ([`dso_scaled_norm`]) or after its iterations (10, 20, 50, 50, 50 fine to coarse), and the
 //! first level that needed a relaxed cutoff tracked once more. The result converged when, at the
 //! finest level, enough points are in view and enough of those are inliers.
+
+use std::ops::{Add, Div, Mul, Neg};
 
 use nalgebra::{SVector, Vector6};
 use relockit_core::camera::PinholeCamera;
@@ -39,6 +44,7 @@ use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step};
 use crate::planes::{Corners, Planes, Sampler};
 use crate::points::{PointConfig, RefPoints, select};
 use crate::{Result, TrackError};
+use wide::f32x8;
 
 pub use crate::config::{Thresholds, TrackConfig};
 pub use crate::result::TrackResult;
@@ -110,6 +116,44 @@ impl Pyramid {
 pub struct Reference {
     pub pyramid: Pyramid,
     pub points: Vec<RefPoints>,
+    /// Each level's points in the reference camera, for [`energy`].
+    lanes: Vec<Lanes>,
+}
+
+/// One level's reference points in the reference camera (`z K^-1 u`), in f32 blocks of eight
+/// (DSO's float SSE buffers) so that the projection of a block vectorises; the lanes past the
+/// last point are NaN, which is never in view.
+struct Lanes {
+    x: Vec<[f32; 8]>,
+    y: Vec<[f32; 8]>,
+    z: Vec<[f32; 8]>,
+}
+
+impl Lanes {
+    fn new(pts: &RefPoints, cam: &PinholeCamera) -> Lanes {
+        let blocks = pts.len().div_ceil(8);
+        let mut l = Lanes {
+            x: vec![[f32::NAN; 8]; blocks],
+            y: vec![[f32::NAN; 8]; blocks],
+            z: vec![[f32::NAN; 8]; blocks],
+        };
+        for i in 0..pts.len() {
+            let z = pts.z[i];
+            let (b, k) = (i / 8, i % 8);
+            l.x[b][k] = ((pts.u[i] - cam.cx) / cam.fx * z) as f32;
+            l.y[b][k] = ((pts.v[i] - cam.cy) / cam.fy * z) as f32;
+            l.z[b][k] = z as f32;
+        }
+        l
+    }
+
+    fn of(points: &[RefPoints], cams: &[PinholeCamera]) -> Vec<Lanes> {
+        points
+            .iter()
+            .zip(cams)
+            .map(|(p, c)| Lanes::new(p, c))
+            .collect()
+    }
 }
 
 impl Reference {
@@ -130,7 +174,12 @@ impl Reference {
                 points[0].len()
             )));
         }
-        Ok(Reference { pyramid, points })
+        let lanes = Lanes::of(&points, &pyramid.cams);
+        Ok(Reference {
+            pyramid,
+            points,
+            lanes,
+        })
     }
 
     /// A reference on `pyramid` (e.g. a feature pyramid) tracking the points of `selected` (the
@@ -156,7 +205,12 @@ impl Reference {
         pyramid.planes.truncate(levels);
         pyramid.samplers.truncate(levels);
         pyramid.cams.truncate(levels);
-        Ok(Reference { pyramid, points })
+        let lanes = Lanes::of(&points, &pyramid.cams);
+        Ok(Reference {
+            pyramid,
+            points,
+            lanes,
+        })
     }
 }
 
@@ -207,32 +261,60 @@ struct Scoring {
     border: f64,
 }
 
-/// An inlier of the last energy evaluation: what its normal-equation terms need (DSO's
-/// `buf_warped_*`), so that an accepted state's system is built without projecting again.
-#[derive(Clone, Copy, Debug)]
-struct Warped {
-    /// The reference point's index.
-    point: usize,
-    corners: Corners,
-    /// The point in the query camera.
-    q: [f64; 3],
-    /// Huber weight of the residual norm.
-    w: f64,
-}
-
-/// The inliers of the last energy evaluation and their residuals (`C` per inlier).
+/// The inliers of the last energy evaluation: what their normal-equation terms need (DSO's
+/// `buf_warped_*`), so that an accepted state's system is built without projecting again; one entry
+/// per inlier in each vector (`C` residuals per inlier).
 #[derive(Default)]
 struct WarpBuffer {
-    warped: Vec<Warped>,
+    /// The reference point's index.
+    point: Vec<usize>,
+    corners: Vec<Corners>,
+    /// The point in the query camera.
+    q: [Vec<f32>; 3],
+    /// Huber weight of the residual norm.
+    w: Vec<f32>,
     residuals: Vec<f32>,
     scratch: Vec<f32>,
     /// `sqrt(w) J` per parameter, for [`system`].
     columns: [Vec<f32>; 8],
 }
 
-/// The energy of state `s` on `pts`; `buf` keeps its inliers for [`system`].
+impl WarpBuffer {
+    fn clear(&mut self) {
+        self.point.clear();
+        self.corners.clear();
+        self.q.iter_mut().for_each(Vec::clear);
+        self.w.clear();
+        self.residuals.clear();
+    }
+
+    fn len(&self) -> usize {
+        self.w.len()
+    }
+
+    /// Pads the inliers to a multiple of eight with entries of weight 0 (which add nothing), so
+    /// that [`system`] runs in whole blocks.
+    fn pad_to_blocks(&mut self, channels: usize) {
+        let Some(&corners) = self.corners.first() else {
+            return;
+        };
+        while !self.len().is_multiple_of(8) {
+            self.point.push(self.point[0]);
+            self.corners.push(corners);
+            self.q[0].push(0.0);
+            self.q[1].push(0.0);
+            self.q[2].push(1.0);
+            self.w.push(0.0);
+            self.residuals.extend(std::iter::repeat_n(0.0, channels));
+        }
+    }
+}
+
+/// The energy of state `s` on `pts` (whose reference-camera points are `lanes`); `buf` keeps its
+/// inliers for [`system`].
 fn energy(
     pts: &RefPoints,
+    lanes: &Lanes,
     cam: &PinholeCamera,
     query: &Sampler,
     s: &State,
@@ -241,16 +323,19 @@ fn energy(
 ) -> Energy {
     // Gray (one channel) gets its own instance, with the channel loops unrolled.
     if pts.channels == 1 {
-        energy_n::<1>(pts, cam, query, s, sc, buf)
+        energy_n::<1>(pts, lanes, cam, query, s, sc, buf)
     } else {
-        energy_n::<0>(pts, cam, query, s, sc, buf)
+        energy_n::<0>(pts, lanes, cam, query, s, sc, buf)
     }
 }
 
-/// [`energy`] for `N` channels (`0`: as many as `pts` has).
+/// [`energy`] for `N` channels (`0`: as many as `pts` has), eight points at a time: the
+/// projection, robust costs and weights in f32 lanes (DSO's `calcRes` is float SSE too), the
+/// image lookups per point, the inliers appended to `buf` at the end of each block.
 #[inline(always)]
 fn energy_n<const N: usize>(
     pts: &RefPoints,
+    lanes: &Lanes,
     cam: &PinholeCamera,
     query: &Sampler,
     s: &State,
@@ -258,11 +343,10 @@ fn energy_n<const N: usize>(
     buf: &mut WarpBuffer,
 ) -> Energy {
     let c = if N > 0 { N } else { pts.channels };
-    buf.warped.clear();
-    buf.residuals.clear();
-    buf.scratch.resize(3 * c, 0.0);
-    let kernel = Kernel::Huber(sc.huber);
-    let out_cost = kernel.cost(sc.cutoff);
+    buf.clear();
+    buf.scratch.resize(8 * c, 0.0);
+    let (huber, cutoff) = (sc.huber as f32, sc.cutoff as f32);
+    let out_cost = Kernel::Huber(sc.huber).cost(sc.cutoff) as f32;
     let (ea, b) = if sc.affine {
         (s.a.exp() as f32, s.b as f32)
     } else {
@@ -274,69 +358,97 @@ fn energy_n<const N: usize>(
         inliers: 0,
         inlier_sq: 0.0,
     };
-    // A rotation matrix is cheaper per point than the quaternion.
-    let r = s.t.rotation.to_rotation_matrix().into_inner();
-    let t = s.t.translation.vector;
-    let (fx, fy, cx, cy) = (cam.fx, cam.fy, cam.cx, cam.cy);
-    let (ifx, ify) = (1.0 / fx, 1.0 / fy);
-    let vals = &mut buf.scratch[..c];
-    for i in 0..pts.len() {
-        let z = pts.z[i];
-        let (x, y) = ((pts.u[i] - cx) * ifx * z, (pts.v[i] - cy) * ify * z);
-        let qx = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x;
-        let qy = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y;
-        let qz = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
-        if qz <= 1e-3 {
-            continue;
+    let r = s.t.rotation.to_rotation_matrix().into_inner().cast::<f32>();
+    let [r00, r10, r20, r01, r11, r21, r02, r12, r22]: [f32; 9] =
+        r.as_slice().try_into().expect("3x3");
+    let t = s.t.translation.vector.cast::<f32>();
+    let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+    let margin = sc.border as f32;
+    let corner0 = query.corners(margin, margin);
+    let sp = f32x8::splat;
+    let (u_hi, v_hi) = (
+        sp(query.width as f32 - 1.0 - margin),
+        sp(query.height as f32 - 1.0 - margin),
+    );
+    for (block, ((xs, ys), zs)) in lanes.x.iter().zip(&lanes.y).zip(&lanes.z).enumerate() {
+        let (x, y, z) = (f32x8::new(*xs), f32x8::new(*ys), f32x8::new(*zs));
+        let qx = sp(r00) * x + sp(r01) * y + sp(r02) * z + sp(t.x);
+        let qy = sp(r10) * x + sp(r11) * y + sp(r12) * z + sp(t.y);
+        let qz = sp(r20) * x + sp(r21) * y + sp(r22) * z + sp(t.z);
+        let iz = sp(1.0) / qz;
+        let (u, v) = (sp(fx) * qx * iz + sp(cx), sp(fy) * qy * iz + sp(cy));
+        // In front and `margin` inside the image; the padding's NaN never is.
+        let seen = qz.simd_gt(sp(1e-3))
+            & u.simd_ge(sp(margin))
+            & v.simd_ge(sp(margin))
+            & u.simd_le(u_hi)
+            & v.simd_le(v_hi);
+        let seen_bits = seen.to_bitmask();
+        let (q, uv) = (
+            [qx, qy, qz].map(f32x8::to_array),
+            [u, v].map(f32x8::to_array),
+        );
+        // The lookups: residuals into scratch, their squared norms.
+        let mut sq = [0.0f32; 8];
+        let mut corners = [corner0; 8];
+        for k in 0..8 {
+            if seen_bits & (1 << k) == 0 {
+                continue;
+            }
+            let i = block * 8 + k;
+            corners[k] = query.corners(uv[0][k], uv[1][k]);
+            let vals = &mut buf.scratch[k * c..(k + 1) * c];
+            query.values_n(&corners[k], c, vals);
+            let refv = &pts.values[i * c..(i + 1) * c];
+            for ch in 0..c {
+                vals[ch] -= ea * refv[ch] + b;
+                sq[k] += vals[ch] * vals[ch];
+            }
         }
-        let iz = 1.0 / qz;
-        let (u, v) = (fx * qx * iz + cx, fy * qy * iz + cy);
-        if !query.inside(u, v, sc.border) {
-            continue;
-        }
-        e.in_view += 1;
-        let corners = query.corners(u, v);
-        query.values_n(&corners, c, vals);
-        let refv = &pts.values[i * c..(i + 1) * c];
-        let mut sq = 0.0f32;
-        for ch in 0..c {
-            vals[ch] -= ea * refv[ch] + b;
-            sq += vals[ch] * vals[ch];
-        }
-        let sq = f64::from(sq);
-        let norm = sq.sqrt();
-        if norm > sc.cutoff {
-            e.energy += out_cost;
-            continue;
-        }
-        e.inliers += 1;
-        e.inlier_sq += sq;
-        e.energy += kernel.cost(norm);
-        buf.warped.push(Warped {
-            point: i,
-            corners,
-            q: [qx, qy, qz],
-            w: kernel.weight(norm),
-        });
-        if N == 1 {
-            buf.residuals.push(vals[0]);
-        } else {
-            buf.residuals.extend_from_slice(vals);
+        // Huber cost and weight of the residual norm; the cutoff's cost for an outlier.
+        let sqv = f32x8::new(sq);
+        let norm = sqv.sqrt();
+        let inlier = seen & norm.simd_le(sp(cutoff));
+        let quadratic = norm.simd_le(sp(huber));
+        let huber_cost = quadratic.select(sp(0.5) * sqv, sp(huber) * (norm - sp(0.5 * huber)));
+        let w = quadratic.select(sp(1.0), sp(huber) / norm).to_array();
+        let cost = inlier.select(huber_cost, seen.select(sp(out_cost), sp(0.0)));
+        let inlier_bits = inlier.to_bitmask();
+        e.energy += f64::from(cost.reduce_add());
+        e.in_view += seen_bits.count_ones() as usize;
+        for k in 0..8 {
+            if inlier_bits & (1 << k) == 0 {
+                continue;
+            }
+            e.inliers += 1;
+            e.inlier_sq += f64::from(sq[k]);
+            buf.point.push(block * 8 + k);
+            buf.corners.push(corners[k]);
+            for (d, qd) in buf.q.iter_mut().zip(&q) {
+                d.push(qd[k]);
+            }
+            buf.w.push(w[k]);
+            buf.residuals
+                .extend_from_slice(&buf.scratch[k * c..(k + 1) * c]);
         }
     }
     e
 }
 
-/// The rows of `d u' / d delta` (2x6) at the query-camera point `q`: `d pi / d P' [I | -[P']_x]`.
-#[inline]
-fn projection_rows(cam: &PinholeCamera, q: &[f64; 3]) -> ([f64; 6], [f64; 6]) {
-    let [x, y, z] = *q;
-    let iz = 1.0 / z;
+/// The rows of `d u' / d delta` (2x6) at the query-camera point `q`: `d pi / d P' [I | -[P']_x]`
+/// (for f64, or for f32 lanes).
+#[inline(always)]
+fn projection_rows<T>(fx: T, fy: T, q: [T; 3], zero: T, one: T) -> ([T; 6], [T; 6])
+where
+    T: Copy + Add<Output = T> + Mul<Output = T> + Div<Output = T> + Neg<Output = T>,
+{
+    let [x, y, z] = q;
+    let iz = one / z;
     let (xi, yi) = (x * iz, y * iz);
-    let (fx, fy) = (cam.fx * iz, cam.fy * iz);
+    let (fx, fy) = (fx * iz, fy * iz);
     (
-        [fx, 0.0, -fx * xi, -fx * xi * y, fx * (z + x * xi), -fx * y],
-        [0.0, fy, -fy * yi, -fy * (z + y * yi), fy * x * yi, fy * x],
+        [fx, zero, -fx * xi, -fx * xi * y, fx * (z + x * xi), -fx * y],
+        [zero, fy, -fy * yi, -fy * (z + y * yi), fy * x * yi, fy * x],
     )
 }
 
@@ -358,7 +470,8 @@ fn system(
     }
 }
 
-/// [`system`] for `N` channels (`0`: as many as `pts` has), with or without the affine terms.
+/// [`system`] for `N` channels (`0`: as many as `pts` has), with or without the affine terms, in
+/// blocks of eight inliers: the image terms gathered per inlier, the Jacobian rows in f32 lanes.
 #[inline(always)]
 fn system_n<const N: usize, const AFFINE: bool>(
     pts: &RefPoints,
@@ -369,58 +482,90 @@ fn system_n<const N: usize, const AFFINE: bool>(
 ) -> NormalEquationsN<8> {
     let c = if N > 0 { N } else { pts.channels };
     let n = if AFFINE { 8 } else { 6 };
+    let count = buf.len();
+    buf.pad_to_blocks(c);
     // Rows of sqrt(w) J, one column per parameter (two rows per point in feature mode: the
     // Cholesky factor of sum_c g_c g_c^T), then H = the columns' dot products.
-    let rows = if AFFINE { 1 } else { 2 } * buf.warped.len();
+    let per = if AFFINE { 1 } else { 2 };
+    let rows = per * buf.len();
     for col in buf.columns.iter_mut().take(n) {
         col.resize(rows, 0.0);
     }
     buf.scratch.resize(3 * c, 0.0);
-    let grads = &mut buf.scratch[..2 * c];
+    let (fx, fy) = (cam.fx as f32, cam.fy as f32);
+    let ea = s.a.exp() as f32;
+    let sp = f32x8::splat;
     let mut g = [0.0f64; 8];
-    let ea = s.a.exp();
-    for (k, wp) in buf.warped.iter().enumerate() {
-        query.gradients_n(&wp.corners, c, grads);
-        let (r0, r1) = projection_rows(cam, &wp.q);
-        let res = &buf.residuals[k * c..(k + 1) * c];
-        let (gx, gy) = grads.split_at(c);
+    for block in 0..buf.len() / 8 {
+        let at = block * 8;
+        // Per inlier: gray's gradient, residual and reference value, or feature mode's 2x2 system
+        // (sum_c g_c g_c^T, sum_c g_c r_c), weighted.
+        let mut terms = [[0.0f32; 8]; 5];
+        for k in 0..8 {
+            let grads = &mut buf.scratch[..2 * c];
+            query.gradients_n(&buf.corners[at + k], c, grads);
+            let res = &buf.residuals[(at + k) * c..(at + k + 1) * c];
+            let (gx, gy) = grads.split_at(c);
+            if AFFINE {
+                terms[0][k] = gx[0];
+                terms[1][k] = gy[0];
+                terms[2][k] = res[0];
+                terms[3][k] = pts.values[buf.point[at + k] * c];
+            } else {
+                let mut t = [0.0f32; 5];
+                for ch in 0..c {
+                    let (dx, dy, r) = (gx[ch], gy[ch], res[ch]);
+                    t[0] += dx * dx;
+                    t[1] += dx * dy;
+                    t[2] += dy * dy;
+                    t[3] += dx * r;
+                    t[4] += dy * r;
+                }
+                for (d, v) in terms.iter_mut().zip(t) {
+                    d[k] = v;
+                }
+            }
+        }
+        // The Jacobian rows in lanes: sqrt(w) J per parameter (gray) or the two rows L^T d u'/d
+        // delta of the 2x2 system's Cholesky factor (features), and w J^T r.
+        let lane = |v: &[f32]| f32x8::new(v[at..at + 8].try_into().expect("a block of 8"));
+        let (r0, r1) = projection_rows(
+            sp(fx),
+            sp(fy),
+            [lane(&buf.q[0]), lane(&buf.q[1]), lane(&buf.q[2])],
+            sp(0.0),
+            sp(1.0),
+        );
+        let w = lane(&buf.w);
+        let t = terms.map(f32x8::new);
         if AFFINE {
             // One channel (gray): J = [g^T d u'/d delta, -e^a I_r, -1].
-            let (dx, dy) = (f64::from(gx[0]), f64::from(gy[0]));
-            let mut j = [0.0f64; 8];
+            let (dx, dy, r) = (t[0], t[1], t[2]);
+            let mut j = [sp(0.0); 8];
             for m in 0..6 {
                 j[m] = dx * r0[m] + dy * r1[m];
             }
-            j[6] = -ea * f64::from(pts.values[wp.point * c]);
-            j[7] = -1.0;
-            let sw = wp.w.sqrt();
-            let wr = wp.w * f64::from(res[0]);
+            j[6] = sp(-ea) * t[3];
+            j[7] = sp(-1.0);
+            let (sw, wr) = (w.sqrt(), w * r);
             for m in 0..8 {
-                buf.columns[m][k] = (sw * j[m]) as f32;
-                g[m] += wr * j[m];
+                buf.columns[m][at..at + 8].copy_from_slice(&(sw * j[m]).to_array());
+                g[m] += f64::from((wr * j[m]).reduce_add());
             }
         } else {
-            let (mut axx, mut axy, mut ayy, mut bx, mut by) =
-                (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
-            for ch in 0..c {
-                let (dx, dy, r) = (gx[ch], gy[ch], res[ch]);
-                axx += dx * dx;
-                axy += dx * dy;
-                ayy += dy * dy;
-                bx += dx * r;
-                by += dy * r;
-            }
-            let w = wp.w;
-            let (axx, axy, ayy) = (w * f64::from(axx), w * f64::from(axy), w * f64::from(ayy));
-            let (bx, by) = (w * f64::from(bx), w * f64::from(by));
+            let (axx, axy, ayy) = (w * t[0], w * t[1], w * t[2]);
+            let (bx, by) = (w * t[3], w * t[4]);
             // [[axx, axy], [axy, ayy]] = L L^T.
             let l11 = axx.sqrt();
-            let l21 = if l11 > 0.0 { axy / l11 } else { 0.0 };
-            let l22 = (ayy - l21 * l21).max(0.0).sqrt();
+            let l21 = l11.simd_gt(sp(0.0)).select(axy / l11, sp(0.0));
+            let l22 = (ayy - l21 * l21).max(sp(0.0)).sqrt();
+            // Rows 2k and 2k + 1 of a point; H only needs the columns' dot products, so the
+            // block's first rows and then its second rows.
             for m in 0..6 {
-                buf.columns[m][2 * k] = (l11 * r0[m] + l21 * r1[m]) as f32;
-                buf.columns[m][2 * k + 1] = (l22 * r1[m]) as f32;
-                g[m] += bx * r0[m] + by * r1[m];
+                let col = &mut buf.columns[m][2 * at..2 * at + 16];
+                col[..8].copy_from_slice(&(l11 * r0[m] + l21 * r1[m]).to_array());
+                col[8..].copy_from_slice(&(l22 * r1[m]).to_array());
+                g[m] += f64::from((bx * r0[m] + by * r1[m]).reduce_add());
             }
         }
     }
@@ -433,26 +578,36 @@ fn system_n<const N: usize, const AFFINE: bool>(
         }
         eq.g[a] = *ga;
     }
-    eq.count = buf.warped.len();
+    eq.count = count;
     eq
 }
 
 /// `sum_k a_k b_k`: eight f32 lanes over blocks of 256, each block's sum added in f64.
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f64 {
     let mut total = 0.0f64;
     for (ba, bb) in a.chunks(256).zip(b.chunks(256)) {
-        let mut lanes = [0.0f32; 8];
         let ((ea, ra), (eb, rb)) = (ba.as_chunks::<8>(), bb.as_chunks::<8>());
-        let mut sum: f64 = ra.iter().zip(rb).map(|(x, y)| f64::from(x * y)).sum();
+        let mut lanes = f32x8::splat(0.0);
         for (x, y) in ea.iter().zip(eb) {
-            for l in 0..8 {
-                lanes[l] += x[l] * y[l];
-            }
+            lanes += f32x8::new(*x) * f32x8::new(*y);
         }
-        sum += lanes.iter().map(|&v| f64::from(v)).sum::<f64>();
-        total += sum;
+        let rest: f64 = ra.iter().zip(rb).map(|(x, y)| f64::from(x * y)).sum();
+        total += f64::from(lanes.reduce_add()) + rest;
     }
     total
+}
+
+/// The norm of an increment `[translation; rotation; a; b]` in the units DSO solves in, which its
+/// stopping test measures: DSO's `SCALE_XI_TRANS` 0.5, `SCALE_XI_ROT` 1, `SCALE_A` 10 and
+/// `SCALE_B` 1000 are the sizes of one unit (so a step of 1 gray level in `b` counts 0.001).
+fn dso_scaled_norm(inc: &SVector<f64, 8>) -> f64 {
+    const SCALES: [f64; 8] = [0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 10.0, 1000.0];
+    inc.iter()
+        .zip(SCALES)
+        .map(|(v, s)| (v / s).powi(2))
+        .sum::<f64>()
+        .sqrt()
 }
 
 /// The 6-parameter system inside an 8-parameter one (no affine terms).
@@ -495,7 +650,7 @@ pub fn track(
     let mut l = levels;
     while l > 0 {
         let lvl = l - 1;
-        let pts = &reference.points[lvl];
+        let (pts, lanes) = (&reference.points[lvl], &reference.lanes[lvl]);
         if pts.is_empty() {
             l -= 1;
             continue;
@@ -510,10 +665,18 @@ pub fn track(
         };
         // DSO: while most points in view are outliers, relax this level's cutoff.
         let mut factor = 1.0;
-        let mut e = energy(pts, cam, sampler, &s, score(base.cutoff), &mut buf);
+        let mut e = energy(pts, lanes, cam, sampler, &s, score(base.cutoff), &mut buf);
         while e.outlier_fraction() > cfg.cutoff_relax_fraction && factor < cfg.cutoff_relax_max {
             factor *= 2.0;
-            e = energy(pts, cam, sampler, &s, score(base.cutoff * factor), &mut buf);
+            e = energy(
+                pts,
+                lanes,
+                cam,
+                sampler,
+                &s,
+                score(base.cutoff * factor),
+                &mut buf,
+            );
         }
         let cutoff = base.cutoff * factor;
         let mut eq = system(pts, cam, sampler, &s, affine, &mut buf);
@@ -549,7 +712,7 @@ pub fn track(
                 a: s.a + inc[6],
                 b: s.b + inc[7],
             };
-            let new = energy(pts, cam, sampler, &trial, score(cutoff), &mut buf);
+            let new = energy(pts, lanes, cam, sampler, &trial, score(cutoff), &mut buf);
             if new.mean_energy() < e.mean_energy() {
                 s = trial;
                 e = new;
@@ -562,12 +725,12 @@ pub fn track(
                 }
             }
             // (A non-finite increment was zeroed above.)
-            if inc.norm() <= cfg.step_tolerance {
+            if dso_scaled_norm(&inc) <= cfg.step_tolerance {
                 break;
             }
         }
         if lvl == 0 && factor > 1.0 {
-            e = energy(pts, cam, sampler, &s, score(base.cutoff), &mut buf);
+            e = energy(pts, lanes, cam, sampler, &s, score(base.cutoff), &mut buf);
         }
         last = Some(e);
         if factor > 1.0 && !repeated {
@@ -621,7 +784,7 @@ mod tests {
         );
         let p = Point3::new(0.7, -0.4, 5.0);
         let q = t * p;
-        let (r0, r1) = projection_rows(&cam, &[q.x, q.y, q.z]);
+        let (r0, r1) = projection_rows(cam.fx, cam.fy, [q.x, q.y, q.z], 0.0, 1.0);
         let j = nalgebra::Matrix2x6::from_row_slice(&[r0, r1].concat());
         for i in 0..6 {
             let mut d = Vector6::zeros();

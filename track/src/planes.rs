@@ -133,22 +133,14 @@ impl Sampler {
         }
     }
 
-    /// Whether a bilinear lookup at `(u, v)` stays `margin` pixels inside the image.
-    #[inline]
-    pub fn inside(&self, u: f64, v: f64, margin: f64) -> bool {
-        u >= margin
-            && v >= margin
-            && u <= self.width as f64 - 1.0 - margin
-            && v <= self.height as f64 - 1.0 - margin
-    }
-
-    /// The bilinear corners of `(u, v)`, which must be [`inside`](Self::inside) with margin 0.
+    /// The bilinear corners of `(u, v)`, which must lie within the image (`0 <= u <= W - 1`, same
+    /// for `v`).
     #[inline(always)]
-    pub fn corners(&self, u: f64, v: f64) -> Corners {
+    pub fn corners(&self, u: f32, v: f32) -> Corners {
         // Truncation is the floor for the non-negative coordinates inside the image.
         let x0 = (u as usize).min(self.width.saturating_sub(2));
         let y0 = (v as usize).min(self.height.saturating_sub(2));
-        let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+        let (fx, fy) = (u - x0 as f32, v - y0 as f32);
         Corners {
             base: (y0 * self.width + x0) * self.channels * 3,
             w: [
@@ -229,7 +221,6 @@ mod tests {
         for (a, b) in out.iter().zip(expect) {
             assert!((a - b).abs() < 1e-5, "{out:?}");
         }
-        assert!(s.inside(0.0, 0.0, 0.0) && !s.inside(8.5, 1.0, 0.0));
     }
 
     #[test]
