@@ -599,13 +599,15 @@ fn dot(a: &[f32], b: &[f32]) -> f64 {
 }
 
 /// The norm of an increment `[translation; rotation; a; b]` in the units DSO solves in, which its
-/// stopping test measures: DSO's `SCALE_XI_TRANS` 0.5, `SCALE_XI_ROT` 1, `SCALE_A` 10 and
-/// `SCALE_B` 1000 are the sizes of one unit (so a step of 1 gray level in `b` counts 0.001).
+/// stopping test measures: `trackNewestCoarse` scales the first three (Sophus' translation) by
+/// `SCALE_XI_ROT` = 1, the next three (rotation) by `SCALE_XI_TRANS` = 0.5, `a` by `SCALE_A` = 10
+/// and `b` by `SCALE_B` = 1000, so one unit is 1 m, 0.5 rad, 10 and 1000 gray levels (a step of
+/// one gray level in `b` counts 0.001).
 fn dso_scaled_norm(inc: &SVector<f64, 8>) -> f64 {
-    const SCALES: [f64; 8] = [0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 10.0, 1000.0];
+    const UNITS: [f64; 8] = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 10.0, 1000.0];
     inc.iter()
-        .zip(SCALES)
-        .map(|(v, s)| (v / s).powi(2))
+        .zip(UNITS)
+        .map(|(v, u)| (v / u).powi(2))
         .sum::<f64>()
         .sqrt()
 }
