@@ -29,9 +29,10 @@
 //! level the cutoff doubled while more than 60 % of the points in view are outliers, then LM
 //! (lambda 0.01, x0.5 on success, x4 on failure, steps lengthened below lambda 1e-3), a step
 //! accepted when it lowers the mean energy over the points in view, the level left when an
-//! increment is at most 1e-3 in DSO's scaled units ([`dso_scaled_norm`]) or after its iterations (10, 20, 50, 50, 50 fine to coarse), and the
-//! first level that needed a relaxed cutoff tracked once more. The result converged when, at the
-//! finest level, enough points are in view and enough of those are inliers.
+//! increment is at most 1e-3 in DSO's scaled units ([`dso_scaled_norm`]) or after its iterations
+//! (10, 20, 50, 50, 50 fine to coarse), and the first level that needed a relaxed cutoff tracked
+//! once more. The result converged when, at the finest level, enough points are in view and enough
+//! of those are inliers.
 
 use std::ops::{Add, Div, Mul, Neg};
 
@@ -366,10 +367,6 @@ fn energy_n<const N: usize>(
     let margin = sc.border as f32;
     let corner0 = query.corners(margin, margin);
     let sp = f32x8::splat;
-    let (u_hi, v_hi) = (
-        sp(query.width as f32 - 1.0 - margin),
-        sp(query.height as f32 - 1.0 - margin),
-    );
     for (block, ((xs, ys), zs)) in lanes.x.iter().zip(&lanes.y).zip(&lanes.z).enumerate() {
         let (x, y, z) = (f32x8::new(*xs), f32x8::new(*ys), f32x8::new(*zs));
         let qx = sp(r00) * x + sp(r01) * y + sp(r02) * z + sp(t.x);
@@ -378,11 +375,7 @@ fn energy_n<const N: usize>(
         let iz = sp(1.0) / qz;
         let (u, v) = (sp(fx) * qx * iz + sp(cx), sp(fy) * qy * iz + sp(cy));
         // In front and `margin` inside the image; the padding's NaN never is.
-        let seen = qz.simd_gt(sp(1e-3))
-            & u.simd_ge(sp(margin))
-            & v.simd_ge(sp(margin))
-            & u.simd_le(u_hi)
-            & v.simd_le(v_hi);
+        let seen = qz.simd_gt(sp(1e-3)) & query.inside(u, v, margin);
         let seen_bits = seen.to_bitmask();
         let (q, uv) = (
             [qx, qy, qz].map(f32x8::to_array),
@@ -409,9 +402,8 @@ fn energy_n<const N: usize>(
         let sqv = f32x8::new(sq);
         let norm = sqv.sqrt();
         let inlier = seen & norm.simd_le(sp(cutoff));
-        let quadratic = norm.simd_le(sp(huber));
-        let huber_cost = quadratic.select(sp(0.5) * sqv, sp(huber) * (norm - sp(0.5 * huber)));
-        let w = quadratic.select(sp(1.0), sp(huber) / norm).to_array();
+        let (huber_cost, w) = huber_lanes(sqv, norm, huber);
+        let w = w.to_array();
         let cost = inlier.select(huber_cost, seen.select(sp(out_cost), sp(0.0)));
         let inlier_bits = inlier.to_bitmask();
         e.energy += f64::from(cost.reduce_add());
@@ -433,6 +425,17 @@ fn energy_n<const N: usize>(
         }
     }
     e
+}
+
+/// `Kernel::Huber(k)`'s cost and weight of eight residual norms (`norm` the square root of `sq`).
+#[inline(always)]
+fn huber_lanes(sq: f32x8, norm: f32x8, k: f32) -> (f32x8, f32x8) {
+    let sp = f32x8::splat;
+    let quadratic = norm.simd_le(sp(k));
+    (
+        quadratic.select(sp(0.5) * sq, sp(k) * (norm - sp(0.5 * k))),
+        quadratic.select(sp(1.0), sp(k) / norm),
+    )
 }
 
 /// The rows of `d u' / d delta` (2x6) at the query-camera point `q`: `d pi / d P' [I | -[P']_x]`
@@ -775,6 +778,23 @@ pub fn track(
 mod tests {
     use super::*;
     use nalgebra::{Isometry3, Point3, Vector3};
+
+    /// The lanes' Huber cost and weight are `Kernel::Huber`'s.
+    #[test]
+    fn huber_lanes_match_the_kernel() {
+        let norms = [0.0f32, 0.5, 2.9, 3.0, 3.1, 7.0, 20.0, 100.0];
+        let n = f32x8::new(norms);
+        let (cost, weight) = huber_lanes(n * n, n, 3.0);
+        let kernel = Kernel::Huber(3.0);
+        for (k, &r) in norms.iter().enumerate() {
+            let (c, w) = (kernel.cost(f64::from(r)), kernel.weight(f64::from(r)));
+            assert!(
+                (f64::from(cost.to_array()[k]) - c).abs() < 1e-4 * c.max(1.0),
+                "{r}"
+            );
+            assert!((f64::from(weight.to_array()[k]) - w).abs() < 1e-6, "{r}");
+        }
+    }
 
     /// d u' / d delta of `u' = pi(exp(delta) T P)` against finite differences.
     #[test]

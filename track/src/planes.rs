@@ -6,6 +6,8 @@
 //! runs.
 //! Gradients are central differences (one-sided at the border), as in DSO.
 
+use wide::f32x8;
+
 /// A `[C, H, W]` float image.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Planes {
@@ -133,8 +135,18 @@ impl Sampler {
         }
     }
 
-    /// The bilinear corners of `(u, v)`, which must lie within the image (`0 <= u <= W - 1`, same
-    /// for `v`).
+    /// Per lane, whether a bilinear lookup at `(u, v)` stays `margin` pixels inside the image
+    /// (never for NaN): a mask, all bits set where it does.
+    #[inline(always)]
+    pub fn inside(&self, u: f32x8, v: f32x8, margin: f32) -> f32x8 {
+        let sp = f32x8::splat;
+        u.simd_ge(sp(margin))
+            & v.simd_ge(sp(margin))
+            & u.simd_le(sp(self.width as f32 - 1.0 - margin))
+            & v.simd_le(sp(self.height as f32 - 1.0 - margin))
+    }
+
+    /// The bilinear corners of `(u, v)`, which must be [`inside`](Self::inside) with margin 0.
     #[inline(always)]
     pub fn corners(&self, u: f32, v: f32) -> Corners {
         // Truncation is the floor for the non-negative coordinates inside the image.
@@ -221,6 +233,9 @@ mod tests {
         for (a, b) in out.iter().zip(expect) {
             assert!((a - b).abs() < 1e-5, "{out:?}");
         }
+        let u = f32x8::new([0.0, 8.5, f32::NAN, 8.0, 0.0, 0.0, 0.0, 0.0]);
+        let v = f32x8::new([0.0, 1.0, 1.0, 6.0, 6.5, 0.0, 0.0, 0.0]);
+        assert_eq!(s.inside(u, v, 0.0).to_bitmask(), 0b1110_1001);
     }
 
     #[test]
