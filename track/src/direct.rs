@@ -42,7 +42,7 @@ use relockit_core::depth::DepthMap;
 use relockit_core::pose::Pose;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step};
 
-use crate::planes::{Corners, Planes, Sampler};
+use crate::planes::{CornerLanes, Planes, Sampler};
 use crate::points::{PointConfig, RefPoints, select};
 use crate::{Result, TrackError};
 use wide::f32x8;
@@ -128,6 +128,8 @@ struct Lanes {
     x: Vec<[f32; 8]>,
     y: Vec<[f32; 8]>,
     z: Vec<[f32; 8]>,
+    /// The first channel's reference value (gray's only one; 0 past the last point).
+    value: Vec<[f32; 8]>,
 }
 
 impl Lanes {
@@ -137,6 +139,7 @@ impl Lanes {
             x: vec![[f32::NAN; 8]; blocks],
             y: vec![[f32::NAN; 8]; blocks],
             z: vec![[f32::NAN; 8]; blocks],
+            value: vec![[0.0; 8]; blocks],
         };
         for i in 0..pts.len() {
             let z = pts.z[i];
@@ -144,6 +147,7 @@ impl Lanes {
             l.x[b][k] = ((pts.u[i] - cam.cx) / cam.fx * z) as f32;
             l.y[b][k] = ((pts.v[i] - cam.cy) / cam.fy * z) as f32;
             l.z[b][k] = z as f32;
+            l.value[b][k] = pts.values[i * pts.channels];
         }
         l
     }
@@ -262,53 +266,34 @@ struct Scoring {
     border: f64,
 }
 
-/// The inliers of the last energy evaluation: what their normal-equation terms need (DSO's
-/// `buf_warped_*`), so that an accepted state's system is built without projecting again; one entry
-/// per inlier in each vector (`C` residuals per inlier).
+/// Every point of the last energy evaluation, in its blocks of eight: what the normal-equation
+/// terms need (DSO's `buf_warped_*`), so that an accepted state's system is built without
+/// projecting again. Only the inliers have a weight; the others (outliers, points out of view,
+/// the padding) have weight 0 and finite terms, so they add nothing, and the buffer is written
+/// in whole lanes without compacting it.
 #[derive(Default)]
 struct WarpBuffer {
-    /// The reference point's index.
-    point: Vec<usize>,
-    corners: Vec<Corners>,
-    /// The point in the query camera.
-    q: [Vec<f32>; 3],
-    /// Huber weight of the residual norm.
-    w: Vec<f32>,
+    blocks: Vec<Warped>,
+    /// `C` residuals per point, eight points per block.
     residuals: Vec<f32>,
+    /// The inliers among them.
+    inliers: usize,
     scratch: Vec<f32>,
     /// `sqrt(w) J` per parameter, for [`system`].
     columns: [Vec<f32>; 8],
 }
 
-impl WarpBuffer {
-    fn clear(&mut self) {
-        self.point.clear();
-        self.corners.clear();
-        self.q.iter_mut().for_each(Vec::clear);
-        self.w.clear();
-        self.residuals.clear();
-    }
-
-    fn len(&self) -> usize {
-        self.w.len()
-    }
-
-    /// Pads the inliers to a multiple of eight with entries of weight 0 (which add nothing), so
-    /// that [`system`] runs in whole blocks.
-    fn pad_to_blocks(&mut self, channels: usize) {
-        let Some(&corners) = self.corners.first() else {
-            return;
-        };
-        while !self.len().is_multiple_of(8) {
-            self.point.push(self.point[0]);
-            self.corners.push(corners);
-            self.q[0].push(0.0);
-            self.q[1].push(0.0);
-            self.q[2].push(1.0);
-            self.w.push(0.0);
-            self.residuals.extend(std::iter::repeat_n(0.0, channels));
-        }
-    }
+/// One block of [`WarpBuffer`].
+#[derive(Clone, Copy)]
+struct Warped {
+    /// The bilinear corners in the query sampler (inside it for every lane).
+    corners: CornerLanes,
+    /// The point in the query camera (`(0, 0, 1)` for a point out of view).
+    q: [f32x8; 3],
+    /// The first channel's reference value (gray's affine column).
+    reference: f32x8,
+    /// The Huber weight of the residual norm; 0 unless an inlier.
+    w: f32x8,
 }
 
 /// The energy of state `s` on `pts` (whose reference-camera points are `lanes`); `buf` keeps its
@@ -322,7 +307,7 @@ fn energy(
     sc: Scoring,
     buf: &mut WarpBuffer,
 ) -> Energy {
-    // Gray (one channel) gets its own instance, with the channel loops unrolled.
+    // Gray (one channel) gets its own instance, all in lanes.
     if pts.channels == 1 {
         energy_n::<1>(pts, lanes, cam, query, s, sc, buf)
     } else {
@@ -331,8 +316,9 @@ fn energy(
 }
 
 /// [`energy`] for `N` channels (`0`: as many as `pts` has), eight points at a time: the
-/// projection, robust costs and weights in f32 lanes (DSO's `calcRes` is float SSE too), the
-/// image lookups per point, the inliers appended to `buf` at the end of each block.
+/// projection, the bilinear corners, robust costs and weights in f32 lanes (DSO's `calcRes` is
+/// float SSE too); gray's lookups and residuals in lanes too, feature mode's per point; every block
+/// stored in `buf` as it is.
 #[inline(always)]
 fn energy_n<const N: usize>(
     pts: &RefPoints,
@@ -344,8 +330,8 @@ fn energy_n<const N: usize>(
     buf: &mut WarpBuffer,
 ) -> Energy {
     let c = if N > 0 { N } else { pts.channels };
-    buf.clear();
-    buf.scratch.resize(8 * c, 0.0);
+    buf.blocks.clear();
+    buf.residuals.resize(lanes.x.len() * 8 * c, 0.0);
     let (huber, cutoff) = (sc.huber as f32, sc.cutoff as f32);
     let out_cost = Kernel::Huber(sc.huber).cost(sc.cutoff) as f32;
     let (ea, b) = if sc.affine {
@@ -365,7 +351,6 @@ fn energy_n<const N: usize>(
     let t = s.t.translation.vector.cast::<f32>();
     let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
     let margin = sc.border as f32;
-    let corner0 = query.corners(margin, margin);
     let sp = f32x8::splat;
     for (block, ((xs, ys), zs)) in lanes.x.iter().zip(&lanes.y).zip(&lanes.z).enumerate() {
         let (x, y, z) = (f32x8::new(*xs), f32x8::new(*ys), f32x8::new(*zs));
@@ -374,57 +359,102 @@ fn energy_n<const N: usize>(
         let qz = sp(r20) * x + sp(r21) * y + sp(r22) * z + sp(t.z);
         let iz = sp(1.0) / qz;
         let (u, v) = (sp(fx) * qx * iz + sp(cx), sp(fy) * qy * iz + sp(cy));
-        // In front and `margin` inside the image; the padding's NaN never is.
+        // In front and `margin` inside the image; the padding's NaN never is. The lanes out of
+        // view look up the first pixel inside the margin (and are never kept).
         let seen = qz.simd_gt(sp(1e-3)) & query.inside(u, v, margin);
         let seen_bits = seen.to_bitmask();
-        let (q, uv) = (
-            [qx, qy, qz].map(f32x8::to_array),
-            [u, v].map(f32x8::to_array),
-        );
-        // The lookups: residuals into scratch, their squared norms.
-        let mut sq = [0.0f32; 8];
-        let mut corners = [corner0; 8];
-        for k in 0..8 {
-            if seen_bits & (1 << k) == 0 {
-                continue;
+        let corners = query.corners(seen.select(u, sp(margin)), seen.select(v, sp(margin)));
+        let reference = f32x8::new(lanes.value[block]);
+        // The residuals (into the buffer) and their squared norms.
+        let res = &mut buf.residuals[block * 8 * c..(block + 1) * 8 * c];
+        let sqv = if N == 1 {
+            let r = query.interpolate_lanes(&corners, 0) - (sp(ea) * reference + sp(b));
+            res.copy_from_slice(r.as_array());
+            r * r
+        } else {
+            let mut sq = [0.0f32; 8];
+            for k in 0..8 {
+                let vals = &mut res[k * c..(k + 1) * c];
+                if seen_bits & (1 << k) == 0 {
+                    vals.fill(0.0);
+                    continue;
+                }
+                query.values_n(&corners.get(k), c, vals);
+                let refv = &pts.values[(block * 8 + k) * c..(block * 8 + k + 1) * c];
+                sq[k] = subtract_norm_sq(vals, refv);
             }
-            let i = block * 8 + k;
-            corners[k] = query.corners(uv[0][k], uv[1][k]);
-            let vals = &mut buf.scratch[k * c..(k + 1) * c];
-            query.values_n(&corners[k], c, vals);
-            let refv = &pts.values[i * c..(i + 1) * c];
-            for ch in 0..c {
-                vals[ch] -= ea * refv[ch] + b;
-                sq[k] += vals[ch] * vals[ch];
-            }
-        }
+            f32x8::new(sq)
+        };
         // Huber cost and weight of the residual norm; the cutoff's cost for an outlier.
-        let sqv = f32x8::new(sq);
         let norm = sqv.sqrt();
         let inlier = seen & norm.simd_le(sp(cutoff));
         let (huber_cost, w) = huber_lanes(sqv, norm, huber);
-        let w = w.to_array();
         let cost = inlier.select(huber_cost, seen.select(sp(out_cost), sp(0.0)));
         let inlier_bits = inlier.to_bitmask();
         e.energy += f64::from(cost.reduce_add());
         e.in_view += seen_bits.count_ones() as usize;
-        for k in 0..8 {
-            if inlier_bits & (1 << k) == 0 {
-                continue;
-            }
-            e.inliers += 1;
-            e.inlier_sq += f64::from(sq[k]);
-            buf.point.push(block * 8 + k);
-            buf.corners.push(corners[k]);
-            for (d, qd) in buf.q.iter_mut().zip(&q) {
-                d.push(qd[k]);
-            }
-            buf.w.push(w[k]);
-            buf.residuals
-                .extend_from_slice(&buf.scratch[k * c..(k + 1) * c]);
-        }
+        e.inliers += inlier_bits.count_ones() as usize;
+        e.inlier_sq += f64::from(inlier.select(sqv, sp(0.0)).reduce_add());
+        buf.blocks.push(Warped {
+            corners,
+            q: [
+                seen.select(qx, sp(0.0)),
+                seen.select(qy, sp(0.0)),
+                seen.select(qz, sp(1.0)),
+            ],
+            reference,
+            w: inlier.select(w, sp(0.0)),
+        });
     }
+    buf.inliers = e.inliers;
     e
+}
+
+/// `a -= b` and the squared norm of the difference, eight channels at a time (the sums of the
+/// lanes are another order of the same terms).
+#[inline(always)]
+fn subtract_norm_sq(a: &mut [f32], b: &[f32]) -> f32 {
+    let (ca, ra) = a.as_chunks_mut::<8>();
+    let (cb, rb) = b.as_chunks::<8>();
+    let mut sq = f32x8::splat(0.0);
+    for (x, y) in ca.iter_mut().zip(cb) {
+        let d = f32x8::new(*x) - f32x8::new(*y);
+        *x = d.to_array();
+        sq += d * d;
+    }
+    let mut total = sq.reduce_add();
+    for (x, y) in ra.iter_mut().zip(rb) {
+        *x -= y;
+        total += *x * *x;
+    }
+    total
+}
+
+/// Feature mode's 2x2 system terms of one point over its channels: `sum gx^2, sum gx gy,
+/// sum gy^2, sum gx r, sum gy r`, eight channels at a time.
+#[inline(always)]
+fn channel_sums(gx: &[f32], gy: &[f32], r: &[f32]) -> [f32; 5] {
+    let (cx, rx) = gx.as_chunks::<8>();
+    let (cy, ry) = gy.as_chunks::<8>();
+    let (cr, rr) = r.as_chunks::<8>();
+    let mut acc = [f32x8::splat(0.0); 5];
+    for ((x, y), r) in cx.iter().zip(cy).zip(cr) {
+        let (dx, dy, r) = (f32x8::new(*x), f32x8::new(*y), f32x8::new(*r));
+        acc[0] += dx * dx;
+        acc[1] += dx * dy;
+        acc[2] += dy * dy;
+        acc[3] += dx * r;
+        acc[4] += dy * r;
+    }
+    let mut t = acc.map(f32x8::reduce_add);
+    for ((&dx, &dy), &r) in rx.iter().zip(ry).zip(rr) {
+        t[0] += dx * dx;
+        t[1] += dx * dy;
+        t[2] += dy * dy;
+        t[3] += dx * r;
+        t[4] += dy * r;
+    }
+    t
 }
 
 /// `Kernel::Huber(k)`'s cost and weight of eight residual norms (`norm` the square root of `sq`).
@@ -474,7 +504,8 @@ fn system(
 }
 
 /// [`system`] for `N` channels (`0`: as many as `pts` has), with or without the affine terms, in
-/// blocks of eight inliers: the image terms gathered per inlier, the Jacobian rows in f32 lanes.
+/// the buffer's blocks of eight: gray's gradients in lanes, feature mode's per inlier, the Jacobian
+/// rows in f32 lanes.
 #[inline(always)]
 fn system_n<const N: usize, const AFFINE: bool>(
     pts: &RefPoints,
@@ -485,12 +516,10 @@ fn system_n<const N: usize, const AFFINE: bool>(
 ) -> NormalEquationsN<8> {
     let c = if N > 0 { N } else { pts.channels };
     let n = if AFFINE { 8 } else { 6 };
-    let count = buf.len();
-    buf.pad_to_blocks(c);
     // Rows of sqrt(w) J, one column per parameter (two rows per point in feature mode: the
     // Cholesky factor of sum_c g_c g_c^T), then H = the columns' dot products.
     let per = if AFFINE { 1 } else { 2 };
-    let rows = per * buf.len();
+    let rows = per * 8 * buf.blocks.len();
     for col in buf.columns.iter_mut().take(n) {
         col.resize(rows, 0.0);
     }
@@ -499,48 +528,40 @@ fn system_n<const N: usize, const AFFINE: bool>(
     let ea = s.a.exp() as f32;
     let sp = f32x8::splat;
     let mut g = [0.0f64; 8];
-    for block in 0..buf.len() / 8 {
+    for (block, b) in buf.blocks.iter().enumerate() {
         let at = block * 8;
-        // Per inlier: gray's gradient, residual and reference value, or feature mode's 2x2 system
-        // (sum_c g_c g_c^T, sum_c g_c r_c), weighted.
-        let mut terms = [[0.0f32; 8]; 5];
-        for k in 0..8 {
-            let grads = &mut buf.scratch[..2 * c];
-            query.gradients_n(&buf.corners[at + k], c, grads);
-            let res = &buf.residuals[(at + k) * c..(at + k + 1) * c];
-            let (gx, gy) = grads.split_at(c);
-            if AFFINE {
-                terms[0][k] = gx[0];
-                terms[1][k] = gy[0];
-                terms[2][k] = res[0];
-                terms[3][k] = pts.values[buf.point[at + k] * c];
-            } else {
-                let mut t = [0.0f32; 5];
-                for ch in 0..c {
-                    let (dx, dy, r) = (gx[ch], gy[ch], res[ch]);
-                    t[0] += dx * dx;
-                    t[1] += dx * dy;
-                    t[2] += dy * dy;
-                    t[3] += dx * r;
-                    t[4] += dy * r;
+        let corners = &b.corners;
+        // Gray's gradient, residual and reference value, or feature mode's 2x2 system
+        // (sum_c g_c g_c^T, sum_c g_c r_c), per inlier.
+        let t = if N == 1 {
+            [
+                query.interpolate_lanes(corners, 1),
+                query.interpolate_lanes(corners, 2),
+                f32x8::new(buf.residuals[at..at + 8].try_into().expect("a block of 8")),
+                b.reference,
+                sp(0.0),
+            ]
+        } else {
+            let mut terms = [[0.0f32; 8]; 5];
+            let kept = b.w.simd_gt(sp(0.0)).to_bitmask();
+            for k in 0..8 {
+                if kept & (1 << k) == 0 {
+                    continue;
                 }
-                for (d, v) in terms.iter_mut().zip(t) {
+                let grads = &mut buf.scratch[..2 * c];
+                query.gradients_n(&corners.get(k), c, grads);
+                let res = &buf.residuals[(at + k) * c..(at + k + 1) * c];
+                let (gx, gy) = grads.split_at(c);
+                for (d, v) in terms.iter_mut().zip(channel_sums(gx, gy, res)) {
                     d[k] = v;
                 }
             }
-        }
+            terms.map(f32x8::new)
+        };
         // The Jacobian rows in lanes: sqrt(w) J per parameter (gray) or the two rows L^T d u'/d
         // delta of the 2x2 system's Cholesky factor (features), and w J^T r.
-        let lane = |v: &[f32]| f32x8::new(v[at..at + 8].try_into().expect("a block of 8"));
-        let (r0, r1) = projection_rows(
-            sp(fx),
-            sp(fy),
-            [lane(&buf.q[0]), lane(&buf.q[1]), lane(&buf.q[2])],
-            sp(0.0),
-            sp(1.0),
-        );
-        let w = lane(&buf.w);
-        let t = terms.map(f32x8::new);
+        let (r0, r1) = projection_rows(sp(fx), sp(fy), b.q, sp(0.0), sp(1.0));
+        let w = b.w;
         if AFFINE {
             // One channel (gray): J = [g^T d u'/d delta, -e^a I_r, -1].
             let (dx, dy, r) = (t[0], t[1], t[2]);
@@ -556,8 +577,18 @@ fn system_n<const N: usize, const AFFINE: bool>(
                 g[m] += f64::from((wr * j[m]).reduce_add());
             }
         } else {
-            let (axx, axy, ayy) = (w * t[0], w * t[1], w * t[2]);
-            let (bx, by) = (w * t[3], w * t[4]);
+            let (axx, axy, ayy, bx, by) = if N == 1 {
+                let (dx, dy, r) = (t[0], t[1], t[2]);
+                (
+                    w * dx * dx,
+                    w * dx * dy,
+                    w * dy * dy,
+                    w * dx * r,
+                    w * dy * r,
+                )
+            } else {
+                (w * t[0], w * t[1], w * t[2], w * t[3], w * t[4])
+            };
             // [[axx, axy], [axy, ayy]] = L L^T.
             let l11 = axx.sqrt();
             let l21 = l11.simd_gt(sp(0.0)).select(axy / l11, sp(0.0));
@@ -581,7 +612,7 @@ fn system_n<const N: usize, const AFFINE: bool>(
         }
         eq.g[a] = *ga;
     }
-    eq.count = count;
+    eq.count = buf.inliers;
     eq
 }
 

@@ -6,7 +6,7 @@
 //! runs.
 //! Gradients are central differences (one-sided at the border), as in DSO.
 
-use wide::f32x8;
+use wide::{f32x8, i32x8};
 
 /// A `[C, H, W]` float image.
 #[derive(Clone, Debug, PartialEq)]
@@ -100,13 +100,32 @@ pub struct Sampler {
     data: Vec<f32>,
 }
 
-/// The four pixels around a sub-pixel position and their bilinear weights (`Sampler::corners`).
+/// The four pixels around a sub-pixel position and their bilinear weights.
 #[derive(Clone, Copy, Debug)]
 pub struct Corners {
     /// Offset of the top-left pixel's floats.
-    base: usize,
+    pub base: usize,
     /// `w00, w01, w10, w11` (top-left, top-right, bottom-left, bottom-right).
-    w: [f32; 4],
+    pub w: [f32; 4],
+}
+
+/// The corners of eight sub-pixel positions (`Sampler::corners`): per lane the top-left pixel's
+/// float offset and the four bilinear weights.
+#[derive(Clone, Copy, Debug)]
+pub struct CornerLanes {
+    pub base: [usize; 8],
+    pub w: [f32x8; 4],
+}
+
+impl CornerLanes {
+    /// Lane `k`'s corners.
+    #[inline(always)]
+    pub fn get(&self, k: usize) -> Corners {
+        Corners {
+            base: self.base[k],
+            w: self.w.map(|w| w.as_array()[k]),
+        }
+    }
 }
 
 impl Sampler {
@@ -146,22 +165,50 @@ impl Sampler {
             & v.simd_le(sp(self.height as f32 - 1.0 - margin))
     }
 
-    /// The bilinear corners of `(u, v)`, which must be [`inside`](Self::inside) with margin 0.
+    /// The bilinear corners of eight positions, which must be [`inside`](Self::inside) with
+    /// margin 0.
     #[inline(always)]
-    pub fn corners(&self, u: f32, v: f32) -> Corners {
+    pub fn corners(&self, u: f32x8, v: f32x8) -> CornerLanes {
         // Truncation is the floor for the non-negative coordinates inside the image.
-        let x0 = (u as usize).min(self.width.saturating_sub(2));
-        let y0 = (v as usize).min(self.height.saturating_sub(2));
-        let (fx, fy) = (u - x0 as f32, v - y0 as f32);
-        Corners {
-            base: (y0 * self.width + x0) * self.channels * 3,
+        let x0 = u
+            .trunc_int()
+            .min(i32x8::splat(self.width as i32 - 2))
+            .max(i32x8::splat(0));
+        let y0 = v
+            .trunc_int()
+            .min(i32x8::splat(self.height as i32 - 2))
+            .max(i32x8::splat(0));
+        let (fx, fy) = (u - f32x8::from_i32x8(x0), v - f32x8::from_i32x8(y0));
+        let one = f32x8::splat(1.0);
+        let (x0, y0) = (x0.to_array(), y0.to_array());
+        let k = self.channels * 3;
+        CornerLanes {
+            base: std::array::from_fn(|j| (y0[j] as usize * self.width + x0[j] as usize) * k),
             w: [
-                (1.0 - fx) * (1.0 - fy),
-                fx * (1.0 - fy),
-                (1.0 - fx) * fy,
+                (one - fx) * (one - fy),
+                fx * (one - fy),
+                (one - fx) * fy,
                 fx * fy,
             ],
         }
+    }
+
+    /// Per lane, the bilinear interpolation of the float `offset` floats into each corner pixel
+    /// (channel `c`'s value at `c`, its d/dx at `C + c`, its d/dy at `2 C + c`).
+    #[inline(always)]
+    pub fn interpolate_lanes(&self, c: &CornerLanes, offset: usize) -> f32x8 {
+        let k = self.channels * 3;
+        let row = self.width * k;
+        let mut px = [[0.0f32; 8]; 4];
+        for (j, &base) in c.base.iter().enumerate() {
+            let s = &self.data[base + offset..base + offset + row + k + 1];
+            px[0][j] = s[0];
+            px[1][j] = s[k];
+            px[2][j] = s[row];
+            px[3][j] = s[row + k];
+        }
+        let [a, b, e, f] = px.map(f32x8::new);
+        c.w[0] * a + c.w[1] * b + c.w[2] * e + c.w[3] * f
     }
 
     /// Bilinear interpolation of the `n` floats that start `offset` floats into each of the four
@@ -176,7 +223,15 @@ impl Sampler {
         let (e, f) = (&d[i10..i10 + n], &d[i10 + k..i10 + k + n]);
         let out = &mut out[..n];
         let [w00, w01, w10, w11] = c.w;
-        for j in 0..n {
+        // Eight floats at a time, then the rest.
+        let sp = f32x8::splat;
+        let lanes = n / 8 * 8;
+        for j in (0..lanes).step_by(8) {
+            let at = |x: &[f32]| f32x8::new(x[j..j + 8].try_into().expect("eight floats"));
+            let v = sp(w00) * at(a) + sp(w01) * at(b) + sp(w10) * at(e) + sp(w11) * at(f);
+            out[j..j + 8].copy_from_slice(v.as_array());
+        }
+        for j in lanes..n {
             out[j] = w00 * a[j] + w01 * b[j] + w10 * e[j] + w11 * f[j];
         }
     }
@@ -224,14 +279,22 @@ mod tests {
             }
         }
         let s = Sampler::new(&Planes::new(2, w, h, data));
-        let c = s.corners(3.25, 2.5);
-        let (mut values, mut grads) = ([0.0f32; 2], [0.0f32; 4]);
-        s.values_n(&c, 2, &mut values);
-        s.gradients_n(&c, 2, &mut grads);
-        let out = [values[0], values[1], grads[0], grads[1], grads[2], grads[3]];
-        let expect = [2.0 * 3.25 + 3.0 * 2.5, 5.0 - 2.5, 2.0, 0.0, 3.0, -1.0];
-        for (a, b) in out.iter().zip(expect) {
-            assert!((a - b).abs() < 1e-5, "{out:?}");
+        // Lane k looks up (3.25 + k / 2, 2.5 - k / 4); the last lane is on the last column.
+        let u = f32x8::new(std::array::from_fn(|k| 3.25 + 0.5 * k as f32));
+        let v = f32x8::new(std::array::from_fn(|k| 2.5 - 0.25 * k as f32));
+        let lanes = s.corners(u, v);
+        for k in 0..8 {
+            let (x, y) = (u.as_array()[k], v.as_array()[k]);
+            let (mut values, mut grads) = ([0.0f32; 2], [0.0f32; 4]);
+            s.values_n(&lanes.get(k), 2, &mut values);
+            s.gradients_n(&lanes.get(k), 2, &mut grads);
+            let out = [values[0], values[1], grads[0], grads[1], grads[2], grads[3]];
+            let expect = [2.0 * x + 3.0 * y, 5.0 - y, 2.0, 0.0, 3.0, -1.0];
+            for (o, (a, b)) in out.iter().zip(expect).enumerate() {
+                assert!((a - b).abs() < 1e-5, "lane {k}: {out:?}");
+                let lane = s.interpolate_lanes(&lanes, o).as_array()[k];
+                assert!((lane - a).abs() < 1e-5, "lane {k}, float {o}: {lane} {a}");
+            }
         }
         let u = f32x8::new([0.0, 8.5, f32::NAN, 8.0, 0.0, 0.0, 0.0, 0.0]);
         let v = f32x8::new([0.0, 1.0, 1.0, 6.0, 6.5, 0.0, 0.0, 0.0]);
