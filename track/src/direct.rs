@@ -278,7 +278,6 @@ struct WarpBuffer {
     residuals: Vec<f32>,
     /// The inliers among them.
     inliers: usize,
-    scratch: Vec<f32>,
     /// `sqrt(w) J` per parameter, for [`system`].
     columns: [Vec<f32>; 8],
 }
@@ -374,14 +373,13 @@ fn energy_n<const N: usize>(
         } else {
             let mut sq = [0.0f32; 8];
             for k in 0..8 {
-                let vals = &mut res[k * c..(k + 1) * c];
+                let out = &mut res[k * c..(k + 1) * c];
                 if seen_bits & (1 << k) == 0 {
-                    vals.fill(0.0);
+                    out.fill(0.0);
                     continue;
                 }
-                query.values_n(&corners.get(k), c, vals);
                 let refv = &pts.values[(block * 8 + k) * c..(block * 8 + k + 1) * c];
-                sq[k] = subtract_norm_sq(vals, refv);
+                sq[k] = query.residuals(&corners.get(k), refv, out);
             }
             f32x8::new(sq)
         };
@@ -408,53 +406,6 @@ fn energy_n<const N: usize>(
     }
     buf.inliers = e.inliers;
     e
-}
-
-/// `a -= b` and the squared norm of the difference, eight channels at a time (the sums of the
-/// lanes are another order of the same terms).
-#[inline(always)]
-fn subtract_norm_sq(a: &mut [f32], b: &[f32]) -> f32 {
-    let (ca, ra) = a.as_chunks_mut::<8>();
-    let (cb, rb) = b.as_chunks::<8>();
-    let mut sq = f32x8::splat(0.0);
-    for (x, y) in ca.iter_mut().zip(cb) {
-        let d = f32x8::new(*x) - f32x8::new(*y);
-        *x = d.to_array();
-        sq += d * d;
-    }
-    let mut total = sq.reduce_add();
-    for (x, y) in ra.iter_mut().zip(rb) {
-        *x -= y;
-        total += *x * *x;
-    }
-    total
-}
-
-/// Feature mode's 2x2 system terms of one point over its channels: `sum gx^2, sum gx gy,
-/// sum gy^2, sum gx r, sum gy r`, eight channels at a time.
-#[inline(always)]
-fn channel_sums(gx: &[f32], gy: &[f32], r: &[f32]) -> [f32; 5] {
-    let (cx, rx) = gx.as_chunks::<8>();
-    let (cy, ry) = gy.as_chunks::<8>();
-    let (cr, rr) = r.as_chunks::<8>();
-    let mut acc = [f32x8::splat(0.0); 5];
-    for ((x, y), r) in cx.iter().zip(cy).zip(cr) {
-        let (dx, dy, r) = (f32x8::new(*x), f32x8::new(*y), f32x8::new(*r));
-        acc[0] += dx * dx;
-        acc[1] += dx * dy;
-        acc[2] += dy * dy;
-        acc[3] += dx * r;
-        acc[4] += dy * r;
-    }
-    let mut t = acc.map(f32x8::reduce_add);
-    for ((&dx, &dy), &r) in rx.iter().zip(ry).zip(rr) {
-        t[0] += dx * dx;
-        t[1] += dx * dy;
-        t[2] += dy * dy;
-        t[3] += dx * r;
-        t[4] += dy * r;
-    }
-    t
 }
 
 /// `Kernel::Huber(k)`'s cost and weight of eight residual norms (`norm` the square root of `sq`).
@@ -523,7 +474,6 @@ fn system_n<const N: usize, const AFFINE: bool>(
     for col in buf.columns.iter_mut().take(n) {
         col.resize(rows, 0.0);
     }
-    buf.scratch.resize(3 * c, 0.0);
     let (fx, fy) = (cam.fx as f32, cam.fy as f32);
     let ea = s.a.exp() as f32;
     let sp = f32x8::splat;
@@ -548,11 +498,11 @@ fn system_n<const N: usize, const AFFINE: bool>(
                 if kept & (1 << k) == 0 {
                     continue;
                 }
-                let grads = &mut buf.scratch[..2 * c];
-                query.gradients_n(&corners.get(k), c, grads);
                 let res = &buf.residuals[(at + k) * c..(at + k + 1) * c];
-                let (gx, gy) = grads.split_at(c);
-                for (d, v) in terms.iter_mut().zip(channel_sums(gx, gy, res)) {
+                for (d, v) in terms
+                    .iter_mut()
+                    .zip(query.gradient_sums(&corners.get(k), res))
+                {
                     d[k] = v;
                 }
             }

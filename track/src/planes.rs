@@ -211,44 +211,75 @@ impl Sampler {
         c.w[0] * a + c.w[1] * b + c.w[2] * e + c.w[3] * f
     }
 
-    /// Bilinear interpolation of the `n` floats that start `offset` floats into each of the four
-    /// corner pixels, into `out[..n]`.
+    /// The `n` floats that start `offset` floats into each of the four corner pixels (top-left,
+    /// top-right, bottom-left, bottom-right).
     #[inline(always)]
-    fn interpolate(&self, c: &Corners, offset: usize, n: usize, out: &mut [f32]) {
+    fn corner_runs(&self, c: &Corners, offset: usize, n: usize) -> [&[f32]; 4] {
         let k = self.channels * 3;
         let i00 = c.base + offset;
         let i10 = i00 + self.width * k;
         let d = &self.data;
-        let (a, b) = (&d[i00..i00 + n], &d[i00 + k..i00 + k + n]);
-        let (e, f) = (&d[i10..i10 + n], &d[i10 + k..i10 + k + n]);
-        let out = &mut out[..n];
-        let [w00, w01, w10, w11] = c.w;
-        // Eight floats at a time, then the rest.
-        let sp = f32x8::splat;
+        [
+            &d[i00..i00 + n],
+            &d[i00 + k..i00 + k + n],
+            &d[i10..i10 + n],
+            &d[i10 + k..i10 + k + n],
+        ]
+    }
+
+    /// Feature mode's residuals at `c`: `out = F(u') - reference` over the `C` channels, and
+    /// their squared norm; eight channels at a time (the lanes' sum is another order of the same
+    /// terms), then the rest.
+    #[inline(always)]
+    pub fn residuals(&self, c: &Corners, reference: &[f32], out: &mut [f32]) -> f32 {
+        let n = self.channels;
+        let runs = self.corner_runs(c, 0, n);
+        let (reference, out) = (&reference[..n], &mut out[..n]);
+        let w = c.w.map(f32x8::splat);
+        let mut sq = f32x8::splat(0.0);
         let lanes = n / 8 * 8;
         for j in (0..lanes).step_by(8) {
-            let at = |x: &[f32]| f32x8::new(x[j..j + 8].try_into().expect("eight floats"));
-            let v = sp(w00) * at(a) + sp(w01) * at(b) + sp(w10) * at(e) + sp(w11) * at(f);
-            out[j..j + 8].copy_from_slice(v.as_array());
+            let r = bilinear8(&runs, &w, j) - lane8(reference, j);
+            out[j..j + 8].copy_from_slice(r.as_array());
+            sq += r * r;
         }
+        let mut total = sq.reduce_add();
         for j in lanes..n {
-            out[j] = w00 * a[j] + w01 * b[j] + w10 * e[j] + w11 * f[j];
+            out[j] = bilinear1(&runs, &c.w, j) - reference[j];
+            total += out[j] * out[j];
         }
+        total
     }
 
-    /// The `C` bilinear values at `c` into `out[..C]`; `C` is `channels` (a constant where the
-    /// caller knows it, so that the loop unrolls).
+    /// Feature mode's 2x2 system terms at `c` with residuals `r` (one per channel): `sum gx^2,
+    /// sum gx gy, sum gy^2, sum gx r, sum gy r` of the bilinear gradients, eight channels at a
+    /// time, then the rest.
     #[inline(always)]
-    pub fn values_n(&self, c: &Corners, channels: usize, out: &mut [f32]) {
-        debug_assert_eq!(channels, self.channels);
-        self.interpolate(c, 0, channels, out);
-    }
-
-    /// The bilinear gradients at `c` into `out[..2 C]`: the `C` d/dx, then the `C` d/dy.
-    #[inline(always)]
-    pub fn gradients_n(&self, c: &Corners, channels: usize, out: &mut [f32]) {
-        debug_assert_eq!(channels, self.channels);
-        self.interpolate(c, channels, 2 * channels, out);
+    pub fn gradient_sums(&self, c: &Corners, r: &[f32]) -> [f32; 5] {
+        let n = self.channels;
+        let (gx, gy) = (self.corner_runs(c, n, n), self.corner_runs(c, 2 * n, n));
+        let r = &r[..n];
+        let w = c.w.map(f32x8::splat);
+        let mut acc = [f32x8::splat(0.0); 5];
+        let lanes = n / 8 * 8;
+        for j in (0..lanes).step_by(8) {
+            let (dx, dy, r) = (bilinear8(&gx, &w, j), bilinear8(&gy, &w, j), lane8(r, j));
+            acc[0] += dx * dx;
+            acc[1] += dx * dy;
+            acc[2] += dy * dy;
+            acc[3] += dx * r;
+            acc[4] += dy * r;
+        }
+        let mut t = acc.map(f32x8::reduce_add);
+        for j in lanes..n {
+            let (dx, dy, r) = (bilinear1(&gx, &c.w, j), bilinear1(&gy, &c.w, j), r[j]);
+            t[0] += dx * dx;
+            t[1] += dx * dy;
+            t[2] += dy * dy;
+            t[3] += dx * r;
+            t[4] += dy * r;
+        }
+        t
     }
 
     /// The values (no gradients) of every channel at an integer pixel.
@@ -256,6 +287,27 @@ impl Sampler {
         let i = (y * self.width + x) * self.channels * 3;
         out[..self.channels].copy_from_slice(&self.data[i..i + self.channels]);
     }
+}
+
+/// Floats `j..j + 8` of `x`.
+#[inline(always)]
+fn lane8(x: &[f32], j: usize) -> f32x8 {
+    f32x8::new(x[j..j + 8].try_into().expect("eight floats"))
+}
+
+/// The bilinear mix of floats `j..j + 8` of the four corner runs with weights `w`.
+#[inline(always)]
+fn bilinear8(runs: &[&[f32]; 4], w: &[f32x8; 4], j: usize) -> f32x8 {
+    w[0] * lane8(runs[0], j)
+        + w[1] * lane8(runs[1], j)
+        + w[2] * lane8(runs[2], j)
+        + w[3] * lane8(runs[3], j)
+}
+
+/// The bilinear mix of float `j` of the four corner runs.
+#[inline(always)]
+fn bilinear1(runs: &[&[f32]; 4], w: &[f32; 4], j: usize) -> f32 {
+    w[0] * runs[0][j] + w[1] * runs[1][j] + w[2] * runs[2][j] + w[3] * runs[3][j]
 }
 
 #[cfg(test)]
@@ -285,15 +337,27 @@ mod tests {
         let lanes = s.corners(u, v);
         for k in 0..8 {
             let (x, y) = (u.as_array()[k], v.as_array()[k]);
-            let (mut values, mut grads) = ([0.0f32; 2], [0.0f32; 4]);
-            s.values_n(&lanes.get(k), 2, &mut values);
-            s.gradients_n(&lanes.get(k), 2, &mut grads);
-            let out = [values[0], values[1], grads[0], grads[1], grads[2], grads[3]];
-            let expect = [2.0 * x + 3.0 * y, 5.0 - y, 2.0, 0.0, 3.0, -1.0];
-            for (o, (a, b)) in out.iter().zip(expect).enumerate() {
-                assert!((a - b).abs() < 1e-5, "lane {k}: {out:?}");
+            let c = lanes.get(k);
+            // Residuals against (1, 2): the values less those; gradients (2, 0) and (3, -1).
+            let mut res = [0.0f32; 2];
+            let sq = s.residuals(&c, &[1.0, 2.0], &mut res);
+            let values = [2.0 * x + 3.0 * y, 5.0 - y];
+            let expect = [values[0] - 1.0, values[1] - 2.0];
+            for (a, b) in res.iter().zip(expect) {
+                assert!((a - b).abs() < 1e-5, "lane {k}: {res:?}");
+            }
+            assert!((sq - (expect[0].powi(2) + expect[1].powi(2))).abs() < 1e-3);
+            let sums = s.gradient_sums(&c, &[1.0, 2.0]);
+            for (a, b) in sums.iter().zip([4.0, 6.0, 10.0, 2.0, 1.0]) {
+                assert!((a - b).abs() < 1e-4, "lane {k}: {sums:?}");
+            }
+            let grads = [2.0, 0.0, 3.0, -1.0];
+            for (o, want) in values.iter().chain(&grads).enumerate() {
                 let lane = s.interpolate_lanes(&lanes, o).as_array()[k];
-                assert!((lane - a).abs() < 1e-5, "lane {k}, float {o}: {lane} {a}");
+                assert!(
+                    (lane - want).abs() < 1e-4,
+                    "lane {k}, float {o}: {lane} {want}"
+                );
             }
         }
         let u = f32x8::new([0.0, 8.5, f32::NAN, 8.0, 0.0, 0.0, 0.0, 0.0]);
