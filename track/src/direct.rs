@@ -18,12 +18,13 @@
 //!
 //! Speed (DSO's `calcRes` / `calcGSSSE` split, and its float SSE): an energy evaluation projects
 //! the reference points eight at a time in f32 lanes (`wide::f32x8`; the points kept as lanes of
-//! `z K^-1 u` in the reference), samples values only, scores the eight residual norms in lanes and
-//! keeps each inlier's bilinear corners, query-camera point, weight and residuals; the normal
-//! equations of an accepted state are built from that buffer in blocks of eight (gradients sampled
-//! at the kept corners, no second projection) as rows of `sqrt(w) J` in f32 columns whose dot
-//! products (f32 lanes, f64 per block of 256) give `H`. Gray, with one channel, has its own
-//! unrolled instance.
+//! `z K^-1 u` in the reference), computes their bilinear corners in lanes, samples and scores them
+//! (gray's values and gradients in lanes too, feature mode's eight channels at a time per point)
+//! and keeps, as DSO's `buf_warped_*`, every block's query-camera points, weights (0 off the
+//! inliers) and what the normal equations need from the image: gray's interpolated gradient,
+//! residual and reference value, or feature mode's 2x2 system per inlier. The normal equations of
+//! an accepted state are built from that buffer alone (no projection, no image lookup) as rows of
+//! `sqrt(w) J` in f32 columns whose dot products (f32 lanes, f64 per block of 256) give `H`.
 //!
 //! The schedule is DSO's coarse tracker (`CoarseTracker::trackNewestCoarse`): coarse to fine, per
 //! level the cutoff doubled while more than 60 % of the points in view are outliers, then LM
@@ -42,7 +43,7 @@ use relockit_core::depth::DepthMap;
 use relockit_core::pose::Pose;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step};
 
-use crate::planes::{CornerLanes, Planes, Sampler};
+use crate::planes::{Planes, Sampler};
 use crate::points::{PointConfig, RefPoints, select};
 use crate::{Result, TrackError};
 use wide::f32x8;
@@ -267,17 +268,18 @@ struct Scoring {
 }
 
 /// Every point of the last energy evaluation, in its blocks of eight: what the normal-equation
-/// terms need (DSO's `buf_warped_*`), so that an accepted state's system is built without
-/// projecting again. Only the inliers have a weight; the others (outliers, points out of view,
-/// the padding) have weight 0 and finite terms, so they add nothing, and the buffer is written
-/// in whole lanes without compacting it.
+/// terms need (DSO's `buf_warped_*`: `calcRes` keeps the interpolated gradients with the
+/// residuals), so that an accepted state's system is built without projecting or sampling again.
+/// Only the inliers have a weight; the others (outliers, points out of view, the padding) have
+/// weight 0 and finite terms, so they add nothing, and the buffer is written in whole lanes
+/// without compacting it.
 #[derive(Default)]
 struct WarpBuffer {
     blocks: Vec<Warped>,
-    /// `C` residuals per point, eight points per block.
-    residuals: Vec<f32>,
     /// The inliers among them.
     inliers: usize,
+    /// One point's residuals (feature mode).
+    scratch: Vec<f32>,
     /// `sqrt(w) J` per parameter, for [`system`].
     columns: [Vec<f32>; 8],
 }
@@ -285,12 +287,11 @@ struct WarpBuffer {
 /// One block of [`WarpBuffer`].
 #[derive(Clone, Copy)]
 struct Warped {
-    /// The bilinear corners in the query sampler (inside it for every lane).
-    corners: CornerLanes,
     /// The point in the query camera (`(0, 0, 1)` for a point out of view).
     q: [f32x8; 3],
-    /// The first channel's reference value (gray's affine column).
-    reference: f32x8,
+    /// Gray: the bilinear gradient (d/dx, d/dy), the residual and the reference value; feature
+    /// mode: the 2x2 system's terms `sum_c` (gx^2, gx gy, gy^2, gx r, gy r), 0 off the inliers.
+    terms: [f32x8; 5],
     /// The Huber weight of the residual norm; 0 unless an inlier.
     w: f32x8,
 }
@@ -330,7 +331,7 @@ fn energy_n<const N: usize>(
 ) -> Energy {
     let c = if N > 0 { N } else { pts.channels };
     buf.blocks.clear();
-    buf.residuals.resize(lanes.x.len() * 8 * c, 0.0);
+    buf.scratch.resize(c, 0.0);
     let (huber, cutoff) = (sc.huber as f32, sc.cutoff as f32);
     let out_cost = Kernel::Huber(sc.huber).cost(sc.cutoff) as f32;
     let (ea, b) = if sc.affine {
@@ -363,25 +364,34 @@ fn energy_n<const N: usize>(
         let seen = qz.simd_gt(sp(1e-3)) & query.inside(u, v, margin);
         let seen_bits = seen.to_bitmask();
         let corners = query.corners(seen.select(u, sp(margin)), seen.select(v, sp(margin)));
-        let reference = f32x8::new(lanes.value[block]);
-        // The residuals (into the buffer) and their squared norms.
-        let res = &mut buf.residuals[block * 8 * c..(block + 1) * 8 * c];
-        let sqv = if N == 1 {
+        // The residuals' squared norms and what the system needs: gray in lanes, feature mode
+        // per point (the gradient sums of its inliers only).
+        let (sqv, terms) = if N == 1 {
+            let reference = f32x8::new(lanes.value[block]);
             let r = query.interpolate_lanes(&corners, 0) - (sp(ea) * reference + sp(b));
-            res.copy_from_slice(r.as_array());
-            r * r
+            let gx = query.interpolate_lanes(&corners, 1);
+            let gy = query.interpolate_lanes(&corners, 2);
+            (r * r, [gx, gy, r, reference, sp(0.0)])
         } else {
             let mut sq = [0.0f32; 8];
+            let mut terms = [[0.0f32; 8]; 5];
             for k in 0..8 {
-                let out = &mut res[k * c..(k + 1) * c];
                 if seen_bits & (1 << k) == 0 {
-                    out.fill(0.0);
                     continue;
                 }
                 let refv = &pts.values[(block * 8 + k) * c..(block * 8 + k + 1) * c];
-                sq[k] = query.residuals(&corners.get(k), refv, out);
+                let corner = corners.get(k);
+                sq[k] = query.residuals(&corner, refv, &mut buf.scratch);
+                if sq[k].sqrt() <= cutoff {
+                    for (d, v) in terms
+                        .iter_mut()
+                        .zip(query.gradient_sums(&corner, &buf.scratch))
+                    {
+                        d[k] = v;
+                    }
+                }
             }
-            f32x8::new(sq)
+            (f32x8::new(sq), terms.map(f32x8::new))
         };
         // Huber cost and weight of the residual norm; the cutoff's cost for an outlier.
         let norm = sqv.sqrt();
@@ -394,13 +404,12 @@ fn energy_n<const N: usize>(
         e.inliers += inlier_bits.count_ones() as usize;
         e.inlier_sq += f64::from(inlier.select(sqv, sp(0.0)).reduce_add());
         buf.blocks.push(Warped {
-            corners,
             q: [
                 seen.select(qx, sp(0.0)),
                 seen.select(qy, sp(0.0)),
                 seen.select(qz, sp(1.0)),
             ],
-            reference,
+            terms,
             w: inlier.select(w, sp(0.0)),
         });
     }
@@ -439,33 +448,29 @@ where
 /// The normal equations (`sum w J^T J`, `sum w J^T r`) of the inliers the last [`energy`] call
 /// kept; `s` must be the state it evaluated.
 fn system(
-    pts: &RefPoints,
     cam: &PinholeCamera,
-    query: &Sampler,
     s: &State,
+    channels: usize,
     affine: bool,
     buf: &mut WarpBuffer,
 ) -> NormalEquationsN<8> {
-    match (pts.channels, affine) {
-        (1, true) => system_n::<1, true>(pts, cam, query, s, buf),
-        (1, false) => system_n::<1, false>(pts, cam, query, s, buf),
-        (_, true) => system_n::<0, true>(pts, cam, query, s, buf),
-        (_, false) => system_n::<0, false>(pts, cam, query, s, buf),
+    match (channels, affine) {
+        (1, true) => system_n::<true, true>(cam, s, buf),
+        (1, false) => system_n::<true, false>(cam, s, buf),
+        (_, false) => system_n::<false, false>(cam, s, buf),
+        (_, true) => panic!("the affine brightness terms are gray's, of one channel"),
     }
 }
 
-/// [`system`] for `N` channels (`0`: as many as `pts` has), with or without the affine terms, in
-/// the buffer's blocks of eight: gray's gradients in lanes, feature mode's per inlier, the Jacobian
+/// [`system`] from gray's terms (`GRAY`: gradient, residual, reference value) or feature mode's
+/// 2x2 systems, with or without the affine terms, in the buffer's blocks of eight: the Jacobian
 /// rows in f32 lanes.
 #[inline(always)]
-fn system_n<const N: usize, const AFFINE: bool>(
-    pts: &RefPoints,
+fn system_n<const GRAY: bool, const AFFINE: bool>(
     cam: &PinholeCamera,
-    query: &Sampler,
     s: &State,
     buf: &mut WarpBuffer,
 ) -> NormalEquationsN<8> {
-    let c = if N > 0 { N } else { pts.channels };
     let n = if AFFINE { 8 } else { 6 };
     // Rows of sqrt(w) J, one column per parameter (two rows per point in feature mode: the
     // Cholesky factor of sum_c g_c g_c^T), then H = the columns' dot products.
@@ -480,34 +485,7 @@ fn system_n<const N: usize, const AFFINE: bool>(
     let mut g = [0.0f64; 8];
     for (block, b) in buf.blocks.iter().enumerate() {
         let at = block * 8;
-        let corners = &b.corners;
-        // Gray's gradient, residual and reference value, or feature mode's 2x2 system
-        // (sum_c g_c g_c^T, sum_c g_c r_c), per inlier.
-        let t = if N == 1 {
-            [
-                query.interpolate_lanes(corners, 1),
-                query.interpolate_lanes(corners, 2),
-                f32x8::new(buf.residuals[at..at + 8].try_into().expect("a block of 8")),
-                b.reference,
-                sp(0.0),
-            ]
-        } else {
-            let mut terms = [[0.0f32; 8]; 5];
-            let kept = b.w.simd_gt(sp(0.0)).to_bitmask();
-            for k in 0..8 {
-                if kept & (1 << k) == 0 {
-                    continue;
-                }
-                let res = &buf.residuals[(at + k) * c..(at + k + 1) * c];
-                for (d, v) in terms
-                    .iter_mut()
-                    .zip(query.gradient_sums(&corners.get(k), res))
-                {
-                    d[k] = v;
-                }
-            }
-            terms.map(f32x8::new)
-        };
+        let t = b.terms;
         // The Jacobian rows in lanes: sqrt(w) J per parameter (gray) or the two rows L^T d u'/d
         // delta of the 2x2 system's Cholesky factor (features), and w J^T r.
         let (r0, r1) = projection_rows(sp(fx), sp(fy), b.q, sp(0.0), sp(1.0));
@@ -527,7 +505,7 @@ fn system_n<const N: usize, const AFFINE: bool>(
                 g[m] += f64::from((wr * j[m]).reduce_add());
             }
         } else {
-            let (axx, axy, ayy, bx, by) = if N == 1 {
+            let (axx, axy, ayy, bx, by) = if GRAY {
                 let (dx, dy, r) = (t[0], t[1], t[2]);
                 (
                     w * dx * dx,
@@ -665,7 +643,7 @@ pub fn track(
             );
         }
         let cutoff = base.cutoff * factor;
-        let mut eq = system(pts, cam, sampler, &s, affine, &mut buf);
+        let mut eq = system(cam, &s, pts.channels, affine, &mut buf);
         let max_it = cfg
             .iterations
             .get(lvl)
@@ -702,7 +680,7 @@ pub fn track(
             if new.mean_energy() < e.mean_energy() {
                 s = trial;
                 e = new;
-                eq = system(pts, cam, sampler, &s, affine, &mut buf);
+                eq = system(cam, &s, pts.channels, affine, &mut buf);
                 lambda *= 0.5;
             } else {
                 lambda *= 4.0;
