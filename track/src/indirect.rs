@@ -20,7 +20,7 @@ use relockit_core::pose::{Pose, is_finite, kabsch};
 use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_jacobian};
 use serde::{Deserialize, Serialize};
 
-use crate::orb::{OrbConfig, detect, match_mutual};
+use crate::orb::{Descriptor, Keypoint, OrbConfig, detect, hamming, match_mutual};
 use crate::result::TrackResult;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -42,6 +42,14 @@ pub struct IndirectConfig {
     pub inlier_px: f64,
     /// Refinement rounds on the inliers (each re-selects them).
     pub refine_rounds: usize,
+    /// After the refinement, ORB-SLAM's search by projection: every reference keypoint with a
+    /// depth is projected with the pose and matched to the query keypoint of least Hamming
+    /// distance within this radius (level-0 pixels times the query keypoint's level scale; the
+    /// ratio test and `max_hamming` among those candidates, one reference keypoint per query
+    /// keypoint), and the refinement runs again on those matches when they have more inliers; 0:
+    /// off (smoke val AUC 0.714 off, 0.759 at 3 px, 0.758 at 5, 0.760 at 8, 0.757 at 12, 0.756 at
+    /// 16; failures 2 off, 0 with it).
+    pub guided_radius_px: f64,
     /// Converged: at least this many inliers.
     pub min_inliers: usize,
     /// Reference points farther than this are not used, metres.
@@ -63,6 +71,7 @@ impl Default for IndirectConfig {
             confidence: 0.999,
             inlier_px: 3.0,
             refine_rounds: 4,
+            guided_radius_px: 8.0,
             min_inliers: 15,
             max_depth_m: 80.0,
             level_scaled_errors: false,
@@ -243,6 +252,84 @@ fn refine(cam: &PinholeCamera, init: Pose, corr: &[Corr], huber: f64) -> Pose {
     t
 }
 
+/// The correspondences whose reprojection error through `t` is below `px`.
+fn inliers(cam: &PinholeCamera, t: &Pose, corr: &[Corr], px: f64) -> Vec<usize> {
+    (0..corr.len())
+        .filter(|&i| error(cam, t, &corr[i]).is_some_and(|e| e < px))
+        .collect()
+}
+
+/// [`refine`] on the inliers `inl` of `corr`, re-selecting them after each round, for at most
+/// `refine_rounds` rounds: the last inliers and pose.
+fn refine_rounds(
+    cam: &PinholeCamera,
+    mut t: Pose,
+    corr: &[Corr],
+    mut inl: Vec<usize>,
+    cfg: &IndirectConfig,
+) -> (Vec<usize>, Pose) {
+    for _ in 0..cfg.refine_rounds.max(1) {
+        let pts: Vec<Corr> = inl.iter().map(|&i| corr[i]).collect();
+        t = refine(cam, t, &pts, cfg.inlier_px);
+        let next = inliers(cam, &t, corr, cfg.inlier_px);
+        let same = next == inl;
+        inl = next;
+        if same || inl.len() < 4 {
+            break;
+        }
+    }
+    (inl, t)
+}
+
+/// ORB-SLAM's search by projection (`SearchByProjection`): each reference point `refs` (keypoint
+/// index, point in the reference camera) projected through `t` takes, among the query keypoints
+/// within `guided_radius_px` times their level scale, the one of least Hamming distance if it
+/// passes `max_hamming` and the ratio test against the second; a query keypoint keeps only its
+/// closest reference keypoint. `(reference, query)` index pairs.
+fn search_by_projection(
+    refs: &[(usize, Point3<f64>)],
+    dr: &[Descriptor],
+    kq: &[Keypoint],
+    dq: &[Descriptor],
+    cam: &PinholeCamera,
+    t: &Pose,
+    cfg: &IndirectConfig,
+) -> Vec<(usize, usize)> {
+    let mut best_of_q: Vec<Option<(u32, usize)>> = vec![None; kq.len()];
+    for &(ri, p) in refs {
+        let Some(uv) = cam.project(&(t * p)) else {
+            continue;
+        };
+        let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, usize::MAX);
+        for (qi, q) in kq.iter().enumerate() {
+            let r = cfg.guided_radius_px * q.scale;
+            if (q.x - uv.x).powi(2) + (q.y - uv.y).powi(2) > r * r {
+                continue;
+            }
+            let d = hamming(&dr[ri], &dq[qi]);
+            if d < best {
+                (second, best, bi) = (best, d, qi);
+            } else if d < second {
+                second = d;
+            }
+        }
+        if bi == usize::MAX || best > cfg.max_hamming {
+            continue;
+        }
+        if second != u32::MAX && f64::from(best) >= cfg.ratio * f64::from(second) {
+            continue;
+        }
+        if best_of_q[bi].is_none_or(|(d, _)| best < d) {
+            best_of_q[bi] = Some((best, ri));
+        }
+    }
+    best_of_q
+        .iter()
+        .enumerate()
+        .filter_map(|(qi, b)| b.map(|(_, ri)| (ri, qi)))
+        .collect()
+}
+
 /// A pair that could not be tracked, with its reason.
 fn failed(points: usize, reason: String) -> TrackResult {
     TrackResult {
@@ -296,25 +383,32 @@ pub fn track_indirect(
     }
     let (kr, dr) = detect(&gray(ref_rgb), &cfg.orb);
     let (kq, dq) = detect(&gray(query_rgb), &cfg.orb);
+    // Reference keypoint `ri` in the reference camera, if its depth is valid and at most
+    // `max_depth_m`; and matched to query keypoint `qi`.
+    let ref_point = |ri: usize| -> Option<Point3<f64>> {
+        let r = kr[ri];
+        let (x, y) = (r.x.round() as u32, r.y.round() as u32);
+        if x >= ref_depth.width || y >= ref_depth.height {
+            return None;
+        }
+        let z = f64::from(ref_depth.at(x, y));
+        (z > 0.0 && z <= cfg.max_depth_m).then(|| ref_cam.unproject(&Point2::new(r.x, r.y), z))
+    };
+    let corr_of = |ri: usize, qi: usize| -> Option<Corr> {
+        let q = kq[qi];
+        Some(Corr {
+            p: ref_point(ri)?,
+            uv: Point2::new(q.x, q.y),
+            scale: if cfg.level_scaled_errors {
+                q.scale
+            } else {
+                1.0
+            },
+        })
+    };
     let corr: Vec<Corr> = match_mutual(&dr, &dq, cfg.ratio, cfg.max_hamming)
         .iter()
-        .filter_map(|&(ri, qi)| {
-            let (r, q) = (kr[ri], kq[qi]);
-            let (x, y) = (r.x.round() as u32, r.y.round() as u32);
-            if x >= ref_depth.width || y >= ref_depth.height {
-                return None;
-            }
-            let z = f64::from(ref_depth.at(x, y));
-            (z > 0.0 && z <= cfg.max_depth_m).then(|| Corr {
-                p: ref_cam.unproject(&Point2::new(r.x, r.y), z),
-                uv: Point2::new(q.x, q.y),
-                scale: if cfg.level_scaled_errors {
-                    q.scale
-                } else {
-                    1.0
-                },
-            })
-        })
+        .filter_map(|&(ri, qi)| corr_of(ri, qi))
         .collect();
     if corr.len() < 4 {
         return failed(
@@ -332,11 +426,7 @@ pub fn track_indirect(
         .iter()
         .map(|c| query_cam.ray(&c.uv).normalize())
         .collect();
-    let inliers_of = |t: &Pose| -> Vec<usize> {
-        (0..corr.len())
-            .filter(|&i| error(query_cam, t, &corr[i]).is_some_and(|e| e < cfg.inlier_px))
-            .collect()
-    };
+    let inliers_of = |t: &Pose| inliers(query_cam, t, &corr, cfg.inlier_px);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut best: (Vec<usize>, Pose) = (Vec::new(), Pose::identity());
 
@@ -377,15 +467,20 @@ pub fn track_indirect(
         );
         return result;
     }
-    let (mut inl, mut t) = best;
-    for _ in 0..cfg.refine_rounds.max(1) {
-        let pts: Vec<Corr> = inl.iter().map(|&i| corr[i]).collect();
-        t = refine(query_cam, t, &pts, cfg.inlier_px);
-        let next = inliers_of(&t);
-        let same = next == inl;
-        inl = next;
-        if same || inl.len() < 4 {
-            break;
+    let (mut inl, mut t) = refine_rounds(query_cam, best.1, &corr, best.0, cfg);
+    let mut corr = corr;
+    if cfg.guided_radius_px > 0.0 && inl.len() >= 4 {
+        let refs: Vec<(usize, Point3<f64>)> = (0..kr.len())
+            .filter_map(|ri| Some((ri, ref_point(ri)?)))
+            .collect();
+        let guided: Vec<Corr> = search_by_projection(&refs, &dr, &kq, &dq, query_cam, &t, cfg)
+            .into_iter()
+            .filter_map(|(ri, qi)| corr_of(ri, qi))
+            .collect();
+        let start = inliers(query_cam, &t, &guided, cfg.inlier_px);
+        if start.len() > inl.len() {
+            (inl, t) = refine_rounds(query_cam, t, &guided, start, cfg);
+            corr = guided;
         }
     }
     let sq: f64 = inl
@@ -516,5 +611,55 @@ mod tests {
         assert!(inliers.len() >= 100, "{}", inliers.len());
         let est = refine(&cam, init, &inliers, cfg.inlier_px);
         assert!((est.translation.vector - t.translation.vector).norm() < 1e-6);
+    }
+
+    /// Search by projection against known truth: each reference point's query keypoint (its
+    /// descriptor with a few bits flipped) is found from a pose 2 cm off; a keypoint beyond the
+    /// radius, one with too distant a descriptor and a second claimant of a query keypoint are not.
+    #[test]
+    fn search_by_projection_finds_the_true_keypoints() {
+        let cam = PinholeCamera::from_hfov(320, 240, 70.0);
+        let t = Isometry3::new(Vector3::new(0.1, 0.0, -0.2), Vector3::new(0.0, 0.03, 0.0));
+        let off = Isometry3::new(Vector3::new(0.12, 0.0, -0.2), Vector3::new(0.0, 0.03, 0.0));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let (mut refs, mut dr, mut kq, mut dq, mut truth) =
+            (vec![], vec![], vec![], vec![], vec![]);
+        for p in random_points(60, 3) {
+            let Some(uv) = cam.project(&(t * p)) else {
+                continue;
+            };
+            let d: Descriptor = std::array::from_fn(|_| rng.random());
+            let mut q = d;
+            q[0] ^= 0b1011; // 3 bits
+            truth.push((dr.len(), kq.len()));
+            refs.push((dr.len(), p));
+            dr.push(d);
+            kq.push(Keypoint {
+                x: uv.x,
+                y: uv.y,
+                level: 0,
+                scale: 1.0,
+                angle: 0.0,
+                score: 1.0,
+            });
+            dq.push(q);
+        }
+        let n = truth.len();
+        assert!(n > 30, "{n}");
+        // Point 0's keypoint moved 20 px away; point 1's descriptor unrelated (~128 bits off).
+        kq[0].x += 20.0;
+        dq[1] = std::array::from_fn(|_| rng.random());
+        // A second reference point at point 2's position with a worse descriptor (10 bits off).
+        let mut d2 = dq[2];
+        d2[1] ^= 0x3ff;
+        refs.push((dr.len(), refs[2].1));
+        dr.push(d2);
+        let cfg = IndirectConfig::default();
+        let found = search_by_projection(&refs, &dr, &kq, &dq, &cam, &off, &cfg);
+        let mut want: Vec<(usize, usize)> = truth[2..].to_vec();
+        want.sort();
+        let mut got = found.clone();
+        got.sort();
+        assert_eq!(got, want);
     }
 }
