@@ -15,7 +15,6 @@
 //! `H^-1` is the closed-form 2x2 inverse.
 
 use burn::prelude::*;
-use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 
 use crate::config::LossConfig;
 
@@ -55,14 +54,52 @@ impl LevelLoss {
     }
 }
 
-/// Bilinear samples of `f` (`[B, D, H, W]`) at `grid` (`[B, K, N, 2]`): `[B, D, K, N]`.
+/// Bilinear samples of `f` (`[B, D, H, W]`, `H, W >= 2`) at `grid` (`[B, K, N, 2]`, data: no
+/// gradient flows into it): `[B, D, K, N]`, as `grid_sample_2d` with `align_corners = true` and
+/// border padding (the position clamped into the image); the tests compare the two.
+///
+/// Written as four `select`s of the feature columns at the corners' flat indices, weighted:
+/// burn's `grid_sample_2d` is a reference composition of `gather`s whose indices are expanded
+/// over every channel (and its backward a `scatter_add` of that size), about a sixth of a
+/// training step on the CPU; a `select` shares one index per position across the channels.
 pub fn sample(f: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
-    f.grid_sample_2d(
-        grid,
-        GridSampleOptions::new(InterpolateMode::Bilinear)
-            .with_padding_mode(GridSamplePaddingMode::Border)
-            .with_align_corners(true),
-    )
+    let [b, d, h, w] = f.dims();
+    let [gb, k, n, _] = grid.dims();
+    assert!(
+        gb == b && h >= 2 && w >= 2,
+        "grid {:?} for maps {:?}",
+        grid.dims(),
+        f.dims()
+    );
+    let grid = grid.detach();
+    // Level-pixel coordinates clamped into the image, their top-left corner (at most the
+    // second-to-last pixel, so that the bottom-right one exists) and the fractions.
+    let coord = |c: usize, size: usize| -> Tensor<4> {
+        let max = (size - 1) as f32;
+        ((grid.clone().slice(s![.., .., .., c..c + 1]) + 1.0) * (0.5 * max)).clamp(0.0, max)
+    };
+    let (x, y) = (coord(0, w), coord(1, h));
+    let x0 = x.clone().floor().clamp_max((w - 2) as f32);
+    let y0 = y.clone().floor().clamp_max((h - 2) as f32);
+    let row = |t: Tensor<4>| t.reshape([1, b * k * n]);
+    let (fx, fy) = (row(x - x0.clone()), row(y - y0.clone()));
+    let (gx, gy) = (fx.clone().neg() + 1.0, fy.clone().neg() + 1.0);
+    // Flat index of the top-left corner in `[D, B * H * W]`.
+    let batch = Tensor::<1, Int>::arange(0..b as i64, &f.device())
+        .mul_scalar((h * w) as i64)
+        .reshape([b, 1, 1, 1]);
+    let i00 = (batch + y0.int().mul_scalar(w as i64) + x0.int()).reshape([b * k * n]);
+    let columns = f.swap_dims(0, 1).reshape([d, b * h * w]);
+    let at = |offset: usize| {
+        columns
+            .clone()
+            .select(1, i00.clone().add_scalar(offset as i64))
+    };
+    let out = at(0) * (gx.clone() * gy.clone())
+        + at(1) * (fx.clone() * gy)
+        + at(w) * (gx * fy.clone())
+        + at(w + 1) * (fx * fy);
+    out.reshape([d, b, k, n]).swap_dims(0, 1)
 }
 
 /// Channel-summed product `sum_D x * y` of `[B, D, N]` tensors: `[B, 1, N]`.
@@ -133,6 +170,72 @@ pub fn level_loss(fa: Tensor<4>, fb: Tensor<4>, t: &LevelTargets, cfg: &LossConf
 mod tests {
     use super::*;
     use crate::config::LossMode;
+
+    use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+
+    /// burn's `grid_sample_2d` with [`sample`]'s options (the tests compare the two).
+    fn reference_sample(f: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
+        f.grid_sample_2d(
+            grid,
+            GridSampleOptions::new(InterpolateMode::Bilinear)
+                .with_padding_mode(GridSamplePaddingMode::Border)
+                .with_align_corners(true),
+        )
+    }
+
+    /// `sample` equals burn's `grid_sample_2d` (bilinear, border padding, align corners) in value
+    /// and in the gradient it passes to the feature map, on two batch items with positions inside,
+    /// on the last row and column and outside the image.
+    #[test]
+    fn sample_matches_burns_grid_sample() {
+        let ad = Device::flex().autodiff();
+        let (w, h, d, n) = (9, 7, 3, 40);
+        let f0: Vec<f32> = [
+            texture(d, w, h, &ad),
+            texture(d, w, h, &ad).mul_scalar(-0.5),
+        ]
+        .into_iter()
+        .flat_map(|t| t.into_data().try_to_vec::<f32>().expect("f32"))
+        .collect();
+        let mut g = Vec::new();
+        for i in 0..2 * 2 * n {
+            // Normalised positions from -1.3 to 1.3 (outside on both sides), with exact edges.
+            let v = ((i * 37 % 101) as f32 / 100.0) * 2.6 - 1.3;
+            g.push(if i % 11 == 0 { 1.0 } else { v });
+        }
+        let grid = Tensor::<4>::from_data(TensorData::new(g, [2, 2, n / 2, 2]), &ad);
+        let weights = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..2 * d * n).map(|i| (i as f32 * 0.37).sin()).collect(),
+                [2, d, 2, n / 2],
+            ),
+            &ad,
+        );
+        let run = |sampler: fn(Tensor<4>, Tensor<4>) -> Tensor<4>| {
+            let f = Tensor::<4>::from_data(TensorData::new(f0.clone(), [2, d, h, w]), &ad)
+                .require_grad();
+            let out = sampler(f.clone(), grid.clone());
+            let grads = (out.clone() * weights.clone()).sum().backward();
+            let values: Vec<f32> = out.into_data().try_to_vec().expect("f32");
+            let grad: Vec<f32> = f
+                .grad(&grads)
+                .expect("grad")
+                .into_data()
+                .try_to_vec()
+                .expect("f32");
+            (values, grad)
+        };
+        let (ours, theirs) = (run(sample), run(reference_sample));
+        for (what, a, b) in [
+            ("values", &ours.0, &theirs.0),
+            ("gradient", &ours.1, &theirs.1),
+        ] {
+            assert_eq!(a.len(), b.len(), "{what}");
+            for (i, (x, y)) in a.iter().zip(b.iter()).enumerate() {
+                assert!((x - y).abs() < 1e-5, "{what} {i}: {x} against {y}");
+            }
+        }
+    }
 
     fn cfg(eps: f32) -> LossConfig {
         LossConfig {
