@@ -51,8 +51,9 @@ use wide::f32x8;
 pub use crate::config::{Thresholds, TrackConfig};
 pub use crate::result::TrackResult;
 
-/// What is tracked on: gray images (optionally with affine brightness) or feature maps, with the
-/// feature model's thresholds (`TrackConfig::feature_thresholds`).
+/// What is tracked on: gray images (optionally with affine brightness; one-channel pyramids such
+/// as [`Pyramid::gray`]) or feature maps, with the feature model's thresholds
+/// (`TrackConfig::feature_thresholds`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Mode {
     Gray,
