@@ -165,10 +165,9 @@ pub fn bench(
         },
     );
     println!(
-        "  median {:.3} s per step (forward {:.3} s, backward + Adam {:.3} s) -> {:.2} pairs/s",
+        "  median {:.3} s per step (forward + backward + Adam; the forward pass alone {:.3} s) -> {:.2} pairs/s",
         r.step_s,
         r.forward_s,
-        r.step_s - r.forward_s,
         cfg.data.batch_pairs as f64 / r.step_s,
     );
     for (s, t) in &inference {

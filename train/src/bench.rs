@@ -3,7 +3,6 @@
 
 use std::time::Instant;
 
-use burn::optim::GradientsParams;
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 
@@ -11,7 +10,8 @@ use crate::data::{HostBatch, HostLevel};
 use crate::model::UNet;
 use crate::{Result, TrainConfig};
 
-/// Median seconds per step and of its forward part.
+/// Median seconds per step (forward, backward and Adam, as training runs them) and of a forward
+/// pass of the whole batch timed apart.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct BenchResult {
     pub step_s: f64,
@@ -69,17 +69,22 @@ pub fn time_steps(
     let batch = synthetic_batch(cfg, size, 1);
     let (mut step_t, mut fwd_t) = (Vec::new(), Vec::new());
     for i in 0..steps + 1 {
+        // The forward pass of the whole batch alone (the step's parts overlap forward and
+        // backward on the CPU, `training::gradients`), then the step as training runs it.
         let t0 = Instant::now();
-        let terms = crate::training::forward(&model, &batch, cfg, &ad);
-        let t1 = t0.elapsed().as_secs_f64();
-        let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+        let _ = crate::training::forward(&model, &batch, cfg, &ad)
+            .total
+            .into_data();
+        let forward_s = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let (grads, _) = crate::training::gradients(&model, &batch, cfg, &ad);
         model = optim.step(1e-4, model, grads);
         // Wait for the device (a no-op on the CPU, a sync on a GPU).
         let _ = model.clone().valid().num_params();
         let _ = Tensor::<1>::zeros([1], &ad).into_data();
         if i > 0 {
-            step_t.push(t0.elapsed().as_secs_f64());
-            fwd_t.push(t1);
+            step_t.push(t1.elapsed().as_secs_f64());
+            fwd_t.push(forward_s);
         }
     }
     Ok(BenchResult {

@@ -223,6 +223,12 @@ pub fn load_any(dir: &Path, device: &Device) -> Result<(UNet, TrainConfig)> {
 /// All weights of a checkpoint's model as one vector, in module order (for comparing runs: the
 /// `.bpk` bytes also hold random parameter ids, so equal weights do not mean equal files).
 pub fn weights(dir: &Path, device: &Device) -> Result<Vec<f32>> {
+    let (model, _) = load_any(dir, device)?;
+    Ok(model_weights(&model))
+}
+
+/// All weights of `model` as one vector, in module order.
+pub fn model_weights(model: &UNet) -> Vec<f32> {
     use burn::module::{ModuleVisitor, Param};
     use burn::tensor::Tensor;
     struct Collect(Vec<f32>);
@@ -233,10 +239,9 @@ pub fn weights(dir: &Path, device: &Device) -> Result<Vec<f32>> {
             }
         }
     }
-    let (model, _) = load_any(dir, device)?;
     let mut c = Collect(Vec::new());
     model.visit(&mut c);
-    Ok(c.0)
+    c.0
 }
 
 /// Makes `<run>/best` a loadable copy of the checkpoint with the lowest validation metric among

@@ -155,6 +155,34 @@ impl HostBatch {
         (t(&self.images_a), t(&self.images_b))
     }
 
+    /// The batch of pairs `pairs` (a range of this batch's pairs), in the same layouts.
+    pub fn slice(&self, pairs: std::ops::Range<usize>) -> HostBatch {
+        let b = self.shape[0];
+        let cut = |v: &Vec<f32>| {
+            let per = v.len() / b;
+            v[pairs.start * per..pairs.end * per].to_vec()
+        };
+        HostBatch {
+            images_a: cut(&self.images_a),
+            images_b: cut(&self.images_b),
+            shape: [pairs.len(), self.shape[1], self.shape[2], self.shape[3]],
+            positives: self.positives,
+            negatives: self.negatives,
+            levels: self
+                .levels
+                .iter()
+                .map(|l| HostLevel {
+                    a_pos: cut(&l.a_pos),
+                    b_pts: cut(&l.b_pts),
+                    start_to_true: cut(&l.start_to_true),
+                    a_neg: cut(&l.a_neg),
+                    b_neg: cut(&l.b_neg),
+                })
+                .collect(),
+            pairs: self.pairs[pairs].to_vec(),
+        }
+    }
+
     pub fn targets(&self, level: usize, device: &Device) -> LevelTargets {
         let (b, n, m) = (self.shape[0], self.positives, self.negatives);
         let l = &self.levels[level];

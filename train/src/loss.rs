@@ -89,7 +89,12 @@ pub fn sample(f: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
         .mul_scalar((h * w) as i64)
         .reshape([b, 1, 1, 1]);
     let i00 = (batch + y0.int().mul_scalar(w as i64) + x0.int()).reshape([b * k * n]);
-    let columns = f.swap_dims(0, 1).reshape([d, b * h * w]);
+    // (One batch item, a training step's part on the CPU, needs no transposition.)
+    let columns = if b == 1 {
+        f.reshape([d, h * w])
+    } else {
+        f.swap_dims(0, 1).reshape([d, b * h * w])
+    };
     let at = |offset: usize| {
         columns
             .clone()
@@ -99,7 +104,11 @@ pub fn sample(f: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
         + at(1) * (fx.clone() * gy)
         + at(w) * (gx * fy.clone())
         + at(w + 1) * (fx * fy);
-    out.reshape([d, b, k, n]).swap_dims(0, 1)
+    if b == 1 {
+        out.reshape([1, d, k, n])
+    } else {
+        out.reshape([d, b, k, n]).swap_dims(0, 1)
+    }
 }
 
 /// Channel-summed product `sum_D x * y` of `[B, D, N]` tensors: `[B, 1, N]`.

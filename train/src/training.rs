@@ -108,6 +108,80 @@ pub fn forward(model: &UNet, batch: &HostBatch, cfg: &TrainConfig, device: &Devi
     }
 }
 
+/// The loss terms' values of a step (the total's tensor consumed by the backward pass).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepTerms {
+    pub total: f64,
+    pub positive: f64,
+    pub negative: f64,
+    pub gn: f64,
+    pub gn_distance: f64,
+}
+
+/// One training step's gradients and loss terms. On the CPU each pair of the batch is a part of
+/// its own, and the parts run forward and backward at once on the rayon pool (a step's burn ops
+/// are mostly single-threaded); every term is a mean over the batch's pairs, so part `k`'s loss is
+/// weighted by its share of the pairs and the parts' gradients, summed in part order, are the
+/// whole batch's (up to rounding, and the same on every machine). On other devices: one part.
+pub fn gradients(
+    model: &UNet,
+    batch: &HostBatch,
+    cfg: &TrainConfig,
+    device: &Device,
+) -> (GradientsParams, StepTerms) {
+    let b = batch.shape[0];
+    if device.clone().inner() == Device::flex() && b > 1 {
+        let parts = (0..b).map(|k| batch.slice(k..k + 1)).collect();
+        gradients_of_parts(model, parts, cfg, device, true)
+    } else {
+        gradients_of_parts(model, vec![batch.clone()], cfg, device, false)
+    }
+}
+
+/// [`gradients`] of a batch cut into `parts`, run at once on the rayon pool (`parallel`) or one
+/// after the other.
+fn gradients_of_parts(
+    model: &UNet,
+    parts: Vec<HostBatch>,
+    cfg: &TrainConfig,
+    device: &Device,
+    parallel: bool,
+) -> (GradientsParams, StepTerms) {
+    use rayon::prelude::*;
+    let b: usize = parts.iter().map(|p| p.shape[0]).sum();
+    let share = |part: &HostBatch| part.shape[0] as f64 / b as f64;
+    let run = |part: &HostBatch| {
+        let terms = forward(model, part, cfg, device);
+        let total = value(terms.total.clone().detach());
+        let grads = GradientsParams::from_grads((terms.total * share(part)).backward(), model);
+        let t = StepTerms {
+            total,
+            positive: terms.positive,
+            negative: terms.negative,
+            gn: terms.gn,
+            gn_distance: terms.gn_distance,
+        };
+        (grads, t)
+    };
+    let done: Vec<(GradientsParams, StepTerms)> = if parallel {
+        parts.par_iter().map(run).collect()
+    } else {
+        parts.iter().map(run).collect()
+    };
+    let mut sum = burn::optim::GradientsAccumulator::<UNet>::new();
+    let mut terms = StepTerms::default();
+    for ((grads, t), part) in done.into_iter().zip(&parts) {
+        let w = share(part);
+        sum.accumulate(model, grads);
+        terms.total += w * t.total;
+        terms.positive += w * t.positive;
+        terms.negative += w * t.negative;
+        terms.gn += w * t.gn;
+        terms.gn_distance += w * t.gn_distance;
+    }
+    (sum.grads(), terms)
+}
+
 /// The validation metric (and mean total loss) of `model` on the fixed validation batches.
 pub fn validate(
     model: &UNet,
@@ -400,8 +474,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             .recv()
             .map_err(|_| Error::Other("the data loader stopped".into()))??;
         let lr = cfg.optim.lr_at(step, steps);
-        let terms = forward(&model, &batch, cfg, &ad);
-        let total = value(terms.total.clone().detach());
+        let (grads, terms) = gradients(&model, &batch, cfg, &ad);
+        let total = terms.total;
         if !total.is_finite() {
             return Err(Error::Other(format!(
                 "step {step}: the loss is {total} (pairs {:?}); lower optim.lr or raise loss.gn_eps",
@@ -412,7 +486,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                     .collect::<Vec<_>>()
             )));
         }
-        let grads = GradientsParams::from_grads(terms.total.backward(), &model);
         model = optim.step(lr, model, grads);
         let dt = ts.elapsed().as_secs_f64();
         let pairs_per_s = batch.shape[0] as f64 / dt.max(1e-9);
@@ -479,4 +552,63 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         recording,
     };
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint::model_weights;
+
+    /// A step cut into parts: the parts run at once give exactly the gradients of the same parts
+    /// run one after the other (no shared state between them), every time, and the gradients of
+    /// the whole batch in one part up to rounding.
+    #[test]
+    fn a_step_in_parts_gives_the_gradients_of_the_whole_batch() {
+        let mut cfg = TrainConfig::default();
+        cfg.model.widths = vec![8, 16];
+        cfg.model.feature_dim = 4;
+        cfg.data.batch_pairs = 3;
+        cfg.data.positives = 64;
+        cfg.data.negatives = 64;
+        let batch = crate::bench::synthetic_batch(&cfg, 32, 7);
+        let ad = Device::flex().autodiff();
+        ad.seed(3);
+        let model = UNet::new(&cfg.model, &ad);
+        let stepped = |parts: Vec<HostBatch>, parallel: bool| {
+            let (grads, terms) = gradients_of_parts(&model, parts, &cfg, &ad, parallel);
+            // Plain gradient descent with rate 1: the weights move by the gradient itself.
+            let mut sgd = burn::optim::SgdConfig::new().init();
+            let next = sgd.step(1.0, model.clone(), grads);
+            (model_weights(&next), terms.total)
+        };
+        let per_pair = || (0..3).map(|k| batch.slice(k..k + 1)).collect::<Vec<_>>();
+        let (in_turn, total) = stepped(per_pair(), false);
+        let before = model_weights(&model);
+        assert!(
+            in_turn.iter().zip(&before).any(|(a, b)| a != b),
+            "the step changed nothing"
+        );
+        for _ in 0..4 {
+            assert_eq!(stepped(per_pair(), true), (in_turn.clone(), total));
+        }
+        let (whole, whole_total) = stepped(vec![batch.clone()], false);
+        assert!((whole_total - total).abs() < 1e-5 * whole_total.abs().max(1.0));
+        let grad = |w: &[f32]| {
+            w.iter()
+                .zip(&before)
+                .map(|(a, b)| a - b)
+                .collect::<Vec<_>>()
+        };
+        let (g_whole, g_parts) = (grad(&whole), grad(&in_turn));
+        let scale = g_whole.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        let worst = g_whole
+            .iter()
+            .zip(&g_parts)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            scale > 0.0 && worst < 1e-4 * scale,
+            "gradients differ by {worst} of {scale}"
+        );
+    }
 }
