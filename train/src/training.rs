@@ -151,9 +151,13 @@ fn gradients_of_parts(
     let b: usize = parts.iter().map(|p| p.shape[0]).sum();
     let share = |part: &HostBatch| part.shape[0] as f64 / b as f64;
     let run = |part: &HostBatch| {
-        let terms = forward(model, part, cfg, device);
+        // The part's own copy of the parameters (the same ids and values, fresh autodiff
+        // leaves): burn merges the graphs of tensors that meet, so parts sharing the parameters
+        // would share one tape, and one part's backward would consume the other's.
+        let local = model.valid().train();
+        let terms = forward(&local, part, cfg, device);
         let total = value(terms.total.clone().detach());
-        let grads = GradientsParams::from_grads((terms.total * share(part)).backward(), model);
+        let grads = GradientsParams::from_grads((terms.total * share(part)).backward(), &local);
         let t = StepTerms {
             total,
             positive: terms.positive,
@@ -560,8 +564,8 @@ mod tests {
     use crate::checkpoint::model_weights;
 
     /// A step cut into parts: the parts run at once give exactly the gradients of the same parts
-    /// run one after the other (no shared state between them), every time, and the gradients of
-    /// the whole batch in one part up to rounding.
+    /// run one after the other (no shared state between them), every time of 25, and the
+    /// gradients of the whole batch in one part up to rounding.
     #[test]
     fn a_step_in_parts_gives_the_gradients_of_the_whole_batch() {
         let mut cfg = TrainConfig::default();
@@ -588,7 +592,9 @@ mod tests {
             in_turn.iter().zip(&before).any(|(a, b)| a != b),
             "the step changed nothing"
         );
-        for _ in 0..4 {
+        // (Parts sharing one model's autodiff leaves failed here within a few repetitions: one
+        // part's backward consumed the merged tape of the other.)
+        for _ in 0..25 {
             assert_eq!(stepped(per_pair(), true), (in_turn.clone(), total));
         }
         let (whole, whole_total) = stepped(vec![batch.clone()], false);
