@@ -316,7 +316,7 @@ fn search_by_projection(
         if bi == usize::MAX || best > cfg.max_hamming {
             continue;
         }
-        if second != u32::MAX && f64::from(best) >= cfg.ratio * f64::from(second) {
+        if f64::from(best) >= cfg.ratio * f64::from(second) {
             continue;
         }
         if best_of_q[bi].is_none_or(|(d, _)| best < d) {

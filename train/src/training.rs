@@ -131,10 +131,10 @@ pub fn gradients(
 ) -> (GradientsParams, StepTerms) {
     let b = batch.shape[0];
     if device.clone().inner() == Device::flex() && b > 1 {
-        let parts = (0..b).map(|k| batch.slice(k..k + 1)).collect();
-        gradients_of_parts(model, parts, cfg, device, true)
+        let parts: Vec<HostBatch> = (0..b).map(|k| batch.slice(k..k + 1)).collect();
+        gradients_of_parts(model, &parts, cfg, device, true)
     } else {
-        gradients_of_parts(model, vec![batch.clone()], cfg, device, false)
+        gradients_of_parts(model, std::slice::from_ref(batch), cfg, device, false)
     }
 }
 
@@ -142,7 +142,7 @@ pub fn gradients(
 /// after the other.
 fn gradients_of_parts(
     model: &UNet,
-    parts: Vec<HostBatch>,
+    parts: &[HostBatch],
     cfg: &TrainConfig,
     device: &Device,
     parallel: bool,
@@ -174,7 +174,7 @@ fn gradients_of_parts(
     };
     let mut sum = burn::optim::GradientsAccumulator::<UNet>::new();
     let mut terms = StepTerms::default();
-    for ((grads, t), part) in done.into_iter().zip(&parts) {
+    for ((grads, t), part) in done.into_iter().zip(parts) {
         let w = share(part);
         sum.accumulate(model, grads);
         terms.total += w * t.total;
@@ -579,7 +579,7 @@ mod tests {
         ad.seed(3);
         let model = UNet::new(&cfg.model, &ad);
         let stepped = |parts: Vec<HostBatch>, parallel: bool| {
-            let (grads, terms) = gradients_of_parts(&model, parts, &cfg, &ad, parallel);
+            let (grads, terms) = gradients_of_parts(&model, &parts, &cfg, &ad, parallel);
             // Plain gradient descent with rate 1: the weights move by the gradient itself.
             let mut sgd = burn::optim::SgdConfig::new().init();
             let next = sgd.step(1.0, model.clone(), grads);
