@@ -27,13 +27,16 @@ pub enum Kind {
 }
 
 /// What a screenshot of the view must contain for the view to count as filled.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum Expect {
     /// An image: most of the view differs from its background.
     Picture,
     /// Data drawn in this colour (a trajectory, a series, a point cloud) covers at least the given
     /// fraction of the view.
     Colour([u8; 3], f64),
+    /// Data drawn in any of these colours covers at least the given fraction of the view
+    /// together (series that overlap and hide each other).
+    AnyColour(Vec<[u8; 3]>, f64),
 }
 
 #[derive(Clone, Debug)]
@@ -651,7 +654,7 @@ pub fn check_screenshot(png: &Path, layout: &Node) -> Result<Vec<ViewCheck>> {
             }
         }
         let n = pixels.len().max(1) as f64;
-        let (ok, detail) = match view.expect {
+        let (ok, detail) = match &view.expect {
             Expect::Picture => {
                 // The most common colour (quantised) is the background; a picture differs from it.
                 let mut counts = std::collections::HashMap::new();
@@ -668,25 +671,8 @@ pub fn check_screenshot(png: &Path, layout: &Node) -> Result<Vec<ViewCheck>> {
                     ),
                 )
             }
-            Expect::Colour(rgb, min) => {
-                let near = pixels
-                    .iter()
-                    .filter(|p| {
-                        p.iter()
-                            .zip(rgb)
-                            .all(|(a, b)| (i32::from(*a) - i32::from(b)).abs() <= 40)
-                    })
-                    .count() as f64
-                    / n;
-                (
-                    near >= min,
-                    format!(
-                        "{:.2} % of the view is drawn in {rgb:?} (>= {:.2} % expected)",
-                        near * 100.0,
-                        min * 100.0
-                    ),
-                )
-            }
+            Expect::Colour(rgb, min) => colour_check(&pixels, &[*rgb], *min),
+            Expect::AnyColour(rgbs, min) => colour_check(&pixels, rgbs, *min),
         };
         out.push(ViewCheck {
             name: view.name.clone(),
@@ -695,6 +681,33 @@ pub fn check_screenshot(png: &Path, layout: &Node) -> Result<Vec<ViewCheck>> {
         });
     }
     Ok(out)
+}
+
+/// The fraction of `pixels` within 40 of any of `rgbs` per channel, against `min`.
+fn colour_check(pixels: &[[u8; 3]], rgbs: &[[u8; 3]], min: f64) -> (bool, String) {
+    let near = |p: &[u8; 3], rgb: &[u8; 3]| {
+        p.iter()
+            .zip(rgb)
+            .all(|(a, b)| (i32::from(*a) - i32::from(*b)).abs() <= 40)
+    };
+    let fraction = pixels
+        .iter()
+        .filter(|p| rgbs.iter().any(|rgb| near(p, rgb)))
+        .count() as f64
+        / pixels.len().max(1) as f64;
+    let colours = rgbs
+        .iter()
+        .map(|c| format!("{c:?}"))
+        .collect::<Vec<_>>()
+        .join(" or ");
+    (
+        fraction >= min,
+        format!(
+            "{:.3} % of the view is drawn in {colours} (>= {:.3} % expected)",
+            fraction * 100.0,
+            min * 100.0
+        ),
+    )
 }
 
 #[cfg(test)]
@@ -765,7 +778,8 @@ mod tests {
 
     #[test]
     fn a_screenshot_check_tells_pictures_and_colours_from_empty_views() {
-        // Left half a noisy picture, right half empty background with a thin red line.
+        // Left half a noisy picture, right half empty background with a thin red and a thin blue
+        // line (2 of the 68 rows measured each).
         let (w, h) = (200u32, 100u32);
         let img = image::RgbImage::from_fn(w, h, |x, y| {
             if x < w / 2 {
@@ -773,6 +787,8 @@ mod tests {
                 image::Rgb([v, v, v])
             } else if y == h / 2 || y == h / 2 + 1 {
                 image::Rgb([230, 40, 40])
+            } else if y == h / 2 + 10 || y == h / 2 + 11 {
+                image::Rgb([40, 90, 230])
             } else {
                 image::Rgb([20, 20, 24])
             }
@@ -798,5 +814,15 @@ mod tests {
         )
         .expect("check");
         assert!(checks.iter().all(|c| !c.ok), "{checks:?}");
+        // Overlapping series: together the two colours cover what neither does alone.
+        let both = Expect::AnyColour(vec![[230, 40, 40], [40, 90, 230]], 0.05);
+        let checks = check_screenshot(&png, &layout(Expect::Picture, both)).expect("check");
+        assert!(checks.iter().all(|c| c.ok), "{checks:?}");
+        for alone in [[230, 40, 40], [40, 90, 230]] {
+            let checks =
+                check_screenshot(&png, &layout(Expect::Picture, Expect::Colour(alone, 0.05)))
+                    .expect("check");
+            assert!(!checks[1].ok, "{checks:?}");
+        }
     }
 }

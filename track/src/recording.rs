@@ -77,17 +77,15 @@ pub fn viewer_layout(methods: &[RecordedMethod]) -> Node {
             .iter()
             .map(|m| format!("+ eval/{}/translation_error_m", m.name))
             .collect::<Vec<_>>(),
-        // The series overlap and hide each other (the first, `identity`, lay wholly under the
-        // others on smoke), and a method that tracks well draws its line along the axis, where
-        // the others' lines cover most of it (`indirect`, the last name, covered 0.01 % of the
-        // view on smoke once it beat OpenCV): the check asks for a short stretch of the last
-        // name's colour.
-        Expect::Colour(
-            series_colour(
-                methods,
-                methods.iter().map(|m| m.name.as_str()).max().unwrap_or(""),
-            ),
-            0.00002,
+        // The series overlap and hide each other (`identity` lay wholly under the others on
+        // smoke; a method that tracks well draws along the axis, under the others' lines): the
+        // check asks for a line's worth of the series' colours together.
+        Expect::AnyColour(
+            methods
+                .iter()
+                .map(|m| series_colour(methods, &m.name))
+                .collect(),
+            0.0001,
         ),
     );
     let curves = Node::view(
