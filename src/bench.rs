@@ -7,27 +7,52 @@ use anyhow::{Context, Result};
 
 use crate::rayon_threads;
 
-/// Direct tracking of a synthetic pair: time per pair and error, by mode and channels.
-pub fn bench_track(size: u32, dims: &[usize], points: &[usize], repeats: usize) -> Result<()> {
+/// Direct tracking of a synthetic pair: time per pair and error, by mode and channels; with
+/// `runs` > 1 every case is timed once per run and the median (range) of the runs' medians shown.
+pub fn bench_track(
+    size: u32,
+    dims: &[usize],
+    points: &[usize],
+    repeats: usize,
+    runs: usize,
+) -> Result<()> {
+    let runs = runs.max(1);
     println!(
-        "direct tracking of a synthetic {size}x{size} pair (DSO's levels, known motion 0.14 m), {} threads:",
+        "direct tracking of a synthetic {size}x{size} pair (DSO's levels, known motion 0.14 m), {} threads, {runs} run(s) of {repeats} tracks per case:",
         rayon_threads()
     );
+    let all: Vec<Vec<relockit_track::bench::TrackTiming>> = (0..runs)
+        .map(|_| relockit_track::bench::run(size, dims, points, repeats))
+        .collect();
+    let range = if runs > 1 { "  runs' range [ms]" } else { "" };
     println!(
-        "  mode      D  points  all levels  levels  iterations  ms (1 core)  fastest  ms/pair (all cores)  error [m]"
+        "  mode      D  points  all levels  levels  iterations  ms (1 core)  fastest  ms/pair (all cores)  error [m]{range}"
     );
-    for t in relockit_track::bench::run(size, dims, points, repeats) {
+    for (k, t) in all[0].iter().enumerate() {
+        let mut medians: Vec<f64> = all.iter().map(|r| r[k].ms_single).collect();
+        medians.sort_by(f64::total_cmp);
+        let mut parallel: Vec<f64> = all.iter().map(|r| r[k].ms_parallel).collect();
+        parallel.sort_by(f64::total_cmp);
+        let fastest = all
+            .iter()
+            .map(|r| r[k].ms_single_min)
+            .fold(f64::INFINITY, f64::min);
+        let spread = if runs > 1 {
+            format!("  {:.2}-{:.2}", medians[0], medians[runs - 1])
+        } else {
+            String::new()
+        };
         println!(
-            "  {:<8} {:>2}  {:>6}  {:>10}  {:>6}  {:>10}  {:>11.2}  {:>7.2}  {:>19.2}  {:.5}",
+            "  {:<8} {:>2}  {:>6}  {:>10}  {:>6}  {:>10}  {:>11.2}  {:>7.2}  {:>19.2}  {:.5}{spread}",
             t.mode,
             t.channels,
             t.points,
             t.points_all_levels,
             t.levels,
             t.iterations,
-            t.ms_single,
-            t.ms_single_min,
-            t.ms_parallel,
+            medians[runs / 2],
+            fastest,
+            parallel[runs / 2],
             t.translation_error_m
         );
     }

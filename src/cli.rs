@@ -395,8 +395,14 @@ pub enum BenchCommand {
         /// Reference points at level 0 (comma-separated).
         #[arg(long, default_value = "1000,2000,4000", value_delimiter = ',')]
         points: Vec<usize>,
+        /// Tracks per case in one run (the run reports their median and fastest).
         #[arg(long, default_value_t = 5)]
         repeats: usize,
+        /// Whole runs over every case, one after the other (cases interleaved, so a slow minute
+        /// on a shared machine spreads over all of them): the median and the range of the runs'
+        /// medians are printed.
+        #[arg(long, default_value_t = 1)]
+        runs: usize,
     },
     /// Time training steps (forward + backward + Adam) on synthetic images of a preset's size.
     Train {

@@ -183,8 +183,9 @@ fn run(cli: &Cli) -> Result<()> {
                     dims,
                     points,
                     repeats,
+                    runs,
                 },
-        } => bench::bench_track(*size, dims, points, *repeats),
+        } => bench::bench_track(*size, dims, points, *repeats, *runs),
         Command::Bench {
             what:
                 BenchCommand::Train {

@@ -280,3 +280,35 @@ fn the_indirect_baseline_recovers_a_known_pose() {
         "{te} m {re} deg {r:?}"
     );
 }
+
+/// `bench track --runs 2` times every case in both runs and prints the median with the range of
+/// the runs' medians; the synthetic pair's known motion is recovered in every case.
+#[test]
+fn bench_track_reports_the_runs_range_and_recovers_the_motion() {
+    let out = common::relockit()
+        .args([
+            "bench", "track", "--size", "96", "--dims", "3", "--points", "200",
+        ])
+        .args(["--repeats", "2", "--runs", "2"])
+        .output()
+        .expect("run relockit");
+    common::assert_ok(&out);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("2 run(s) of 2 tracks"), "{text}");
+    let rows: Vec<&str> = text
+        .lines()
+        .filter(|l| l.trim_start().starts_with("gray") || l.trim_start().starts_with("features"))
+        .collect();
+    assert_eq!(rows.len(), 2, "{text}");
+    for row in rows {
+        let cols: Vec<&str> = row.split_whitespace().collect();
+        // mode, D, points, all levels, levels, iterations, ms, fastest, ms all cores, error, range
+        assert_eq!(cols.len(), 11, "{row}");
+        let error: f64 = cols[9].parse().expect("error");
+        assert!(error < 0.005, "{row}");
+        let (lo, hi) = cols[10].split_once('-').expect("range lo-hi");
+        let (lo, hi): (f64, f64) = (lo.parse().expect("lo"), hi.parse().expect("hi"));
+        let median: f64 = cols[6].parse().expect("median");
+        assert!(lo <= median && median <= hi, "{row}");
+    }
+}
