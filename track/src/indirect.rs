@@ -20,7 +20,7 @@ use relockit_core::pose::{Pose, is_finite, kabsch};
 use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_jacobian};
 use serde::{Deserialize, Serialize};
 
-use crate::orb::{Descriptor, Keypoint, OrbConfig, detect, hamming, match_mutual};
+use crate::orb::{Descriptor, Keypoint, Nearest, OrbConfig, detect, hamming, match_mutual};
 use crate::result::TrackResult;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -300,25 +300,15 @@ fn search_by_projection(
         let Some(uv) = cam.project(&(t * p)) else {
             continue;
         };
-        let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, usize::MAX);
-        for (qi, q) in kq.iter().enumerate() {
+        let near = Nearest::of(kq.iter().enumerate().filter_map(|(qi, q)| {
             let r = cfg.guided_radius_px * q.scale;
-            if (q.x - uv.x).powi(2) + (q.y - uv.y).powi(2) > r * r {
-                continue;
-            }
-            let d = hamming(&dr[ri], &dq[qi]);
-            if d < best {
-                (second, best, bi) = (best, d, qi);
-            } else if d < second {
-                second = d;
-            }
-        }
-        if bi == usize::MAX || best > cfg.max_hamming {
+            ((q.x - uv.x).powi(2) + (q.y - uv.y).powi(2) <= r * r)
+                .then(|| (qi, hamming(&dr[ri], &dq[qi])))
+        }));
+        let Some(bi) = near.accepted(cfg.ratio, cfg.max_hamming) else {
             continue;
-        }
-        if f64::from(best) >= cfg.ratio * f64::from(second) {
-            continue;
-        }
+        };
+        let best = near.best;
         if best_of_q[bi].is_none_or(|(d, _)| best < d) {
             best_of_q[bi] = Some((best, ri));
         }

@@ -301,6 +301,44 @@ pub fn detect(img: &GrayImage, cfg: &OrbConfig) -> (Vec<Keypoint>, Vec<Descripto
     (kps, descs)
 }
 
+/// The nearest and second-nearest of some candidate descriptors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Nearest {
+    pub best: u32,
+    /// `u32::MAX` with a single candidate (which then passes any ratio test).
+    pub second: u32,
+    /// The nearest candidate's index (`usize::MAX` with none).
+    pub index: usize,
+}
+
+impl Nearest {
+    /// The least and second-least of `(index, distance)` candidates.
+    pub fn of(candidates: impl Iterator<Item = (usize, u32)>) -> Nearest {
+        let mut n = Nearest {
+            best: u32::MAX,
+            second: u32::MAX,
+            index: usize::MAX,
+        };
+        for (i, d) in candidates {
+            if d < n.best {
+                (n.second, n.best, n.index) = (n.best, d, i);
+            } else if d < n.second {
+                n.second = d;
+            }
+        }
+        n
+    }
+
+    /// The nearest candidate's index if it is at most `max_hamming` away and passes Lowe's ratio
+    /// test against the second.
+    pub fn accepted(&self, ratio: f64, max_hamming: u32) -> Option<usize> {
+        (self.index != usize::MAX
+            && self.best <= max_hamming
+            && f64::from(self.best) < ratio * f64::from(self.second))
+        .then_some(self.index)
+    }
+}
+
 /// `(reference index, query index)` of the matches that are mutual nearest neighbours, at most
 /// `max_hamming` apart and pass Lowe's ratio test against the query's second-best reference.
 pub fn match_mutual(
@@ -310,37 +348,27 @@ pub fn match_mutual(
     max_hamming: u32,
 ) -> Vec<(usize, usize)> {
     let mut best_q_of_r = vec![(u32::MAX, usize::MAX); r.len()];
-    let mut out = Vec::new();
-    let mut best_r_of_q = Vec::with_capacity(q.len());
-    for (qi, qd) in q.iter().enumerate() {
-        let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, usize::MAX);
-        for (ri, rd) in r.iter().enumerate() {
-            let d = hamming(rd, qd);
-            if d < best {
-                second = best;
-                best = d;
-                bi = ri;
-            } else if d < second {
-                second = d;
-            }
-            if d < best_q_of_r[ri].0 {
-                best_q_of_r[ri] = (d, qi);
-            }
-        }
-        best_r_of_q.push((best, second, bi));
-    }
-    for (qi, &(best, second, bi)) in best_r_of_q.iter().enumerate() {
-        if bi == usize::MAX || best > max_hamming {
-            continue;
-        }
-        if f64::from(best) >= ratio * f64::from(second) {
-            continue;
-        }
-        if best_q_of_r[bi].1 == qi {
-            out.push((bi, qi));
-        }
-    }
-    out
+    let nearest_r_of_q: Vec<Nearest> = q
+        .iter()
+        .enumerate()
+        .map(|(qi, qd)| {
+            Nearest::of(r.iter().enumerate().map(|(ri, rd)| {
+                let d = hamming(rd, qd);
+                if d < best_q_of_r[ri].0 {
+                    best_q_of_r[ri] = (d, qi);
+                }
+                (ri, d)
+            }))
+        })
+        .collect();
+    nearest_r_of_q
+        .iter()
+        .enumerate()
+        .filter_map(|(qi, n)| {
+            let bi = n.accepted(ratio, max_hamming)?;
+            (best_q_of_r[bi].1 == qi).then_some((bi, qi))
+        })
+        .collect()
 }
 
 #[cfg(test)]
