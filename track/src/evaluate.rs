@@ -34,7 +34,7 @@ pub use relockit_core::outputs::evaluation::{
 };
 
 /// A feature network as the evaluation sees it: an RGB image to a pyramid, fine to coarse.
-pub type FeatureFn<'a> = dyn Fn(&image::RgbImage) -> Result<Vec<Planes>> + 'a;
+pub type FeatureFn<'a> = dyn Fn(&image::RgbImage) -> Result<Vec<Planes>> + Sync + 'a;
 
 /// One method to evaluate.
 pub enum MethodKind<'a> {
@@ -466,8 +466,11 @@ pub fn evaluate(
             _ => FeatureCache::new(&[]),
         };
         for (c, chunk) in todo.chunks(CHUNK).enumerate() {
-            // Features come from one network call at a time (each image's once, `FeatureCache`);
-            // tracking runs pairs in parallel.
+            // Each image's features once (`FeatureCache`), the chunk's new images in parallel
+            // (one network call per thread); then tracking runs pairs in parallel.
+            if let MethodKind::Features(f) = &m.kind {
+                cache.prefetch(ds, chunk.iter().map(|&i| image_keys(&pairs[i])), f);
+            }
             let prepared: Vec<(usize, Result<Prepared>)> = chunk
                 .iter()
                 .enumerate()
@@ -595,6 +598,8 @@ struct FeatureCache {
     /// The positions (in the processing order) where each image is still needed.
     uses: HashMap<ImageKey, VecDeque<usize>>,
     held: HashMap<ImageKey, Vec<Planes>>,
+    /// Computed by [`FeatureCache::prefetch`], not yet asked for.
+    pending: HashMap<ImageKey, Result<Vec<Planes>>>,
     held_bytes: usize,
     cap_bytes: usize,
     network_s: f64,
@@ -617,12 +622,43 @@ impl FeatureCache {
         FeatureCache {
             uses,
             held: HashMap::new(),
+            pending: HashMap::new(),
             held_bytes: 0,
             cap_bytes: cap_mib << 20,
             network_s: 0.0,
             computed: 0,
             reused: 0,
         }
+    }
+
+    /// Computes, in parallel, the pyramids of the images of `keys` that the cache does not hold,
+    /// for the next [`FeatureCache::get`] of each (an image that cannot be read or run becomes
+    /// that pair's error there).
+    fn prefetch(
+        &mut self,
+        ds: &Dataset,
+        keys: impl Iterator<Item = (ImageKey, ImageKey)>,
+        f: &FeatureFn,
+    ) {
+        let mut missing: Vec<ImageKey> = keys
+            .flat_map(|(r, q)| [r, q])
+            .filter(|k| !self.held.contains_key(k) && !self.pending.contains_key(k))
+            .collect();
+        missing.sort();
+        missing.dedup();
+        let t0 = Instant::now();
+        let fresh: Vec<(ImageKey, Result<Vec<Planes>>)> = missing
+            .into_par_iter()
+            .map(|k| {
+                let planes = ds
+                    .rgb(&k.0, &k.1, k.2)
+                    .map_err(TrackError::from)
+                    .and_then(|rgb| f(&rgb));
+                (k, planes)
+            })
+            .collect();
+        self.network_s += t0.elapsed().as_secs_f64();
+        self.pending.extend(fresh);
     }
 
     fn bytes(planes: &[Planes]) -> usize {
@@ -650,9 +686,15 @@ impl FeatureCache {
             self.held_bytes -= Self::bytes(planes);
             return Ok(self.held.remove(key).unwrap_or_default());
         }
-        let t0 = Instant::now();
-        let planes = compute()?;
-        self.network_s += t0.elapsed().as_secs_f64();
+        let planes = match self.pending.remove(key) {
+            Some(prefetched) => prefetched?,
+            None => {
+                let t0 = Instant::now();
+                let planes = compute()?;
+                self.network_s += t0.elapsed().as_secs_f64();
+                planes
+            }
+        };
         self.computed += 1;
         if needed_later {
             self.held_bytes += Self::bytes(&planes);
