@@ -144,7 +144,7 @@ pub fn bench(
             "step_s": r.step_s,
             "forward_s": r.forward_s,
             "pairs_per_s": cfg.data.batch_pairs as f64 / r.step_s,
-            "inference": inference.iter().map(|(s, t)| serde_json::json!({"size": s, "forward_s": t})).collect::<Vec<_>>(),
+            "inference": inference.iter().map(|(s, (t, b))| serde_json::json!({"size": s, "forward_s": t, "burn_forward_s": b})).collect::<Vec<_>>(),
             "peak_rss_mib": rss,
         });
         println!("{v}");
@@ -170,8 +170,10 @@ pub fn bench(
         r.forward_s,
         cfg.data.batch_pairs as f64 / r.step_s,
     );
-    for (s, t) in &inference {
-        println!("  inference, one {s}x{s} image: median {t:.4} s (forward only)");
+    for (s, (t, b)) in &inference {
+        println!(
+            "  inference, one {s}x{s} image: median {t:.4} s (forward only, as `features` and the tracker run it; burn's forward {b:.4} s)"
+        );
     }
     println!(
         "  peak RSS {}",

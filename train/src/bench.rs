@@ -98,14 +98,15 @@ fn median(mut v: Vec<f64>) -> f64 {
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
-/// Median seconds of the network's forward pass on one random `size` x `size` image (no autodiff,
-/// as in `relockit features` and the tracker's feature methods), after one warm-up pass.
+/// Median seconds of the network's forward pass on one random `size` x `size` image as
+/// inference runs it (`FeatureNet::pyramid`: on the CPU the path of `cpu_forward.rs`, else burn's
+/// forward; no autodiff), after one warm-up pass; and burn's forward pass timed the same way.
 pub fn time_inference(
     cfg: &TrainConfig,
     size: u32,
     repeats: usize,
     device: &Device,
-) -> Result<f64> {
+) -> Result<(f64, f64)> {
     crate::model::check_input_size(size, size, cfg.model.levels()).map_err(crate::Error::Data)?;
     device.seed(cfg.run.seed);
     let model = UNet::new(&cfg.model, device);
@@ -115,15 +116,35 @@ pub fn time_inference(
         burn::tensor::Distribution::Default,
         device,
     );
-    let mut times = Vec::new();
+    let mut burn_times = Vec::new();
     for i in 0..repeats.max(1) + 1 {
         let t0 = Instant::now();
         let out = model.forward(image.clone());
         // Reading the coarsest level back waits for the device.
         let _ = out.last().map(|t| t.clone().into_data());
         if i > 0 {
+            burn_times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    let values = image.into_data().try_to_vec::<f32>().unwrap_or_default();
+    let rgb = image::RgbImage::from_fn(size, size, |x, y| {
+        let px = |c: usize| {
+            let v = values
+                .get((c * s + y as usize) * s + x as usize)
+                .copied()
+                .unwrap_or(0.0);
+            (v * 255.0).round().clamp(0.0, 255.0) as u8
+        };
+        image::Rgb([px(0), px(1), px(2)])
+    });
+    let net = crate::inference::FeatureNet::new(model, cfg.clone(), device);
+    let mut times = Vec::new();
+    for i in 0..repeats.max(1) + 1 {
+        let t0 = Instant::now();
+        let _ = net.pyramid(&rgb)?;
+        if i > 0 {
             times.push(t0.elapsed().as_secs_f64());
         }
     }
-    Ok(median(times))
+    Ok((median(times), median(burn_times)))
 }

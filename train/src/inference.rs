@@ -12,6 +12,8 @@ pub struct FeatureNet {
     pub model: UNet,
     pub config: TrainConfig,
     pub device: Device,
+    /// On the CPU, the network for [`crate::cpu_forward`] (burn's forward elsewhere).
+    cpu: Option<crate::cpu_forward::CpuNet>,
 }
 
 /// One pyramid level on the host: `[D, H, W]`, C order.
@@ -27,11 +29,22 @@ impl FeatureNet {
     /// Loads `checkpoint` (a `checkpoints/step-N` or `best` folder) with its own config.
     pub fn load(checkpoint: &Path, device: &Device) -> Result<FeatureNet> {
         let (model, config) = crate::checkpoint::load_any(checkpoint, device)?;
-        Ok(FeatureNet {
+        Ok(FeatureNet::new(model, config, device))
+    }
+
+    /// `model` for inference on `device`.
+    pub fn new(model: UNet, config: TrainConfig, device: &Device) -> FeatureNet {
+        let cpu = if device.clone().inner() == Device::flex() && !crate::model::backend_conv() {
+            model.cpu_net()
+        } else {
+            None
+        };
+        FeatureNet {
             model,
             config,
             device: device.clone(),
-        })
+            cpu,
+        }
     }
 
     /// The pyramid of an RGB image, fine to coarse.
@@ -40,6 +53,18 @@ impl FeatureNet {
         check_input_size(w, h, self.config.model.levels()).map_err(Error::Data)?;
         let c = self.config.model.in_channels;
         let x = crate::data::image_to_chw(rgb, c);
+        if let Some(cpu) = &self.cpu {
+            return Ok(cpu
+                .forward(&x, c, h as usize, w as usize)
+                .into_iter()
+                .map(|(channels, width, height, data)| HostLevel {
+                    data,
+                    channels,
+                    width,
+                    height,
+                })
+                .collect());
+        }
         let input = Tensor::<4>::from_data(
             TensorData::new(x, [1, c, h as usize, w as usize]),
             &self.device,

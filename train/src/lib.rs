@@ -18,6 +18,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+mod cpu_forward;
 pub mod data;
 pub mod feature_stats;
 pub mod inference;

@@ -186,6 +186,32 @@ impl UNet {
     }
 }
 
+impl UNet {
+    /// The network's parameters for the CPU inference path of [`crate::cpu_forward`], or `None`
+    /// when a layer is not one it computes (see [`plain`]).
+    pub(crate) fn cpu_net(&self) -> Option<crate::cpu_forward::CpuNet> {
+        use crate::cpu_forward::Conv as CpuConv;
+        let layer = |l: &Conv2d| -> Option<CpuConv> {
+            if !plain(l) {
+                return None;
+            }
+            let [o, c, k, _] = l.weight.dims();
+            let weight = l.weight.val().into_data().try_to_vec::<f32>().ok()?;
+            let bias = match &l.bias {
+                Some(b) => Some(b.val().into_data().try_to_vec::<f32>().ok()?),
+                None => None,
+            };
+            Some(CpuConv::new(&weight, bias.as_deref(), o, c, k))
+        };
+        let block = |b: &ConvBlock| Some([layer(&b.first)?, layer(&b.second)?]);
+        Some(crate::cpu_forward::CpuNet {
+            encoder: self.encoder.iter().map(block).collect::<Option<_>>()?,
+            decoder: self.decoder.iter().map(block).collect::<Option<_>>()?,
+            heads: self.heads.iter().map(layer).collect::<Option<_>>()?,
+        })
+    }
+}
+
 /// Checks that an image of `width` x `height` fits a network with `levels` levels.
 pub fn check_input_size(width: u32, height: u32, levels: usize) -> Result<(), String> {
     let m = 1u32 << (levels.saturating_sub(1));
@@ -231,6 +257,42 @@ mod tests {
                 .expect_err("must be refused")
                 .contains("divisible by 4")
         );
+    }
+
+    /// The CPU inference path gives burn's forward pass up to rounding, on every level, for
+    /// widths that are not multiples of its blocks and levels narrower than a block.
+    #[test]
+    fn the_cpu_inference_path_gives_the_burn_forward() {
+        let device = Device::flex();
+        device.seed(3);
+        let cfg = ModelConfig {
+            in_channels: 3,
+            widths: vec![5, 12, 9],
+            feature_dim: 11,
+            feature_dims: vec![11, 6],
+        };
+        let net = UNet::new(&cfg, &device);
+        let cpu = net.cpu_net().expect("plain layers");
+        for (h, w) in [(16, 24), (36, 20)] {
+            let x = Tensor::<4>::random([1, 3, h, w], burn::tensor::Distribution::Default, &device);
+            let values = x.clone().into_data().try_to_vec::<f32>().expect("values");
+            let ours = cpu.forward(&values, 3, h, w);
+            let burns = net.forward(x);
+            assert_eq!(ours.len(), burns.len());
+            for ((d, wl, hl, data), b) in ours.into_iter().zip(burns) {
+                assert_eq!([1, d, hl, wl], b.dims());
+                let b = b.into_data().try_to_vec::<f32>().expect("values");
+                let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let diff = data
+                    .iter()
+                    .zip(&b)
+                    .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    scale > 0.0 && diff < 1e-5 * scale.max(1.0),
+                    "{h}x{w}: {diff} of {scale}"
+                );
+            }
+        }
     }
 
     #[test]
