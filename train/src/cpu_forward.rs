@@ -7,7 +7,8 @@
 //! by row with the channels of a row together and a zero border ([`Act`]), so one output row
 //! depends on three input rows that sit next to each other, and rows run on all cores. The kernel
 //! keeps eight output channels of eight neighbouring pixels in registers and adds every input
-//! channel's 3x3 taps to them (one load of eight pixels, eight multiply-adds per tap), compiled
+//! channel's 3x3 taps to them (one load of eight pixels, eight broadcast weights and eight
+//! multiply-adds per tap), compiled
 //! for AVX2 + FMA when the CPU has them (`pulp`'s V3, detected at run time; plain arrays
 //! elsewhere). The result is burn's forward up to rounding (`model.rs` tests compare them);
 //! training still runs through burn (autodiff).
@@ -74,11 +75,13 @@ impl Act {
     }
 }
 
-/// A 3x3 ("same" padding) or 1x1 convolution's parameters for [`conv`]: output channels in blocks
-/// of [`LANES`] (the last block zero-padded), `weights[((block * c + ci) * k * k + tap) * 8 + j]`.
+/// A 3x3 ("same" padding) or 1x1 convolution's parameters for [`conv`]: for each input channel
+/// and tap the weights of every output channel together, their count padded with zeros to a
+/// multiple of [`LANES`]: `weights[(ci * k * k + tap) * o_pad + oc]`.
 #[derive(Clone, Debug)]
 pub(crate) struct Conv {
     o: usize,
+    o_pad: usize,
     c: usize,
     k: usize,
     weights: Vec<f32>,
@@ -88,24 +91,23 @@ pub(crate) struct Conv {
 impl Conv {
     /// From burn's `[O, C, K, K]` weight and `[O]` bias.
     pub(crate) fn new(weight: &[f32], bias: Option<&[f32]>, o: usize, c: usize, k: usize) -> Conv {
-        let blocks = o.div_ceil(LANES);
+        let o_pad = o.div_ceil(LANES) * LANES;
         let taps = k * k;
-        let mut weights = vec![0.0; blocks * c * taps * LANES];
+        let mut weights = vec![0.0; c * taps * o_pad];
         for oc in 0..o {
-            let (b, j) = (oc / LANES, oc % LANES);
             for ci in 0..c {
                 for t in 0..taps {
-                    weights[((b * c + ci) * taps + t) * LANES + j] =
-                        weight[(oc * c + ci) * taps + t];
+                    weights[(ci * taps + t) * o_pad + oc] = weight[(oc * c + ci) * taps + t];
                 }
             }
         }
-        let mut b = vec![0.0; blocks * LANES];
+        let mut b = vec![0.0; o_pad];
         if let Some(bias) = bias {
             b[..o].copy_from_slice(&bias[..o]);
         }
         Conv {
             o,
+            o_pad,
             c,
             k,
             weights,
@@ -239,7 +241,10 @@ impl pulp::NullaryFnOnce for RowV3<'_> {
 }
 
 /// Output row `y` of [`conv`] into `dst` (that row's channels, border columns included), for a
-/// `K` x `K` layer (the taps' loops unrolled).
+/// `K` x `K` layer: blocks of 8 pixels x 8 output channels, and one pixel at a time on rows
+/// narrower than 8. A row's last block overlaps the one before it (the same values written
+/// twice). (16 pixels x 4 channels, 6 loads per 8 multiply-adds instead of 9, took as long in
+/// `perf record` of `relockit features` at 512x512; 24 x 4 ran out of registers.)
 #[inline(always)]
 fn conv_row<L: Lanes, const K: usize>(
     lanes: L,
@@ -249,63 +254,91 @@ fn conv_row<L: Lanes, const K: usize>(
     dst: &mut [f32],
     relu: bool,
 ) {
-    let (c, w, k) = (x.c, x.w, K);
-    let wp = w + 2;
-    let taps = k * k;
-    let r = k / 2;
+    let w = x.w;
+    if w < LANES {
+        conv_row_narrow::<K>(x, l, y, dst, relu);
+        return;
+    }
+    let mut x0 = 0;
+    while x0 < w {
+        block::<L, K, 1, 8>(lanes, x, l, y, dst, relu, x0.min(w - LANES));
+        x0 += LANES;
+    }
+}
+
+/// Pixels `xs..xs + P * 8` of output row `y`, every output channel in blocks of `OB`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn block<L: Lanes, const K: usize, const P: usize, const OB: usize>(
+    lanes: L,
+    x: &Act,
+    l: &Conv,
+    y: usize,
+    dst: &mut [f32],
+    relu: bool,
+    xs: usize,
+) {
+    let (c, wp, r) = (x.c, x.w + 2, K / 2);
     let row_in = x.row_len();
-    let act = |v: f32| if relu { v.max(0.0) } else { v };
-    for b in 0..l.o.div_ceil(LANES) {
-        let wb = &l.weights[b * c * taps * LANES..(b + 1) * c * taps * LANES];
-        let bias = &l.bias[b * LANES..(b + 1) * LANES];
-        let outputs = (l.o - b * LANES).min(LANES);
-        if w < LANES {
-            // A level narrower than one block (tiny images): one pixel at a time.
-            for xo in 0..w {
-                for (j, &bj) in bias.iter().enumerate().take(outputs) {
-                    let mut s = bj;
-                    for ci in 0..c {
-                        for ky in 0..k {
-                            let base = (y + ky + 1 - r) * row_in + ci * wp + xo + 1 - r;
-                            for kx in 0..k {
-                                let wt = wb[((ci * taps) + ky * k + kx) * LANES + j];
-                                s += x.data[base + kx] * wt;
-                            }
+    let span = P * LANES + K - 1;
+    for ob in (0..l.o).step_by(OB) {
+        let bias = l.bias[ob..]
+            .first_chunk::<OB>()
+            .expect("bias padded to blocks");
+        let mut acc: [[L::V; P]; OB] = std::array::from_fn(|j| [lanes.splat(bias[j]); P]);
+        for ci in 0..c {
+            for ky in 0..K {
+                let base = (y + ky + 1 - r) * row_in + ci * wp + xs + 1 - r;
+                let row = &x.data[base..base + span];
+                for kx in 0..K {
+                    let v: [L::V; P] = std::array::from_fn(|p| {
+                        lanes.load(
+                            row[kx + p * LANES..]
+                                .first_chunk::<LANES>()
+                                .expect("within the row"),
+                        )
+                    });
+                    let t = (ci * K * K + ky * K + kx) * l.o_pad + ob;
+                    let wt = l.weights[t..]
+                        .first_chunk::<OB>()
+                        .expect("weights padded to blocks");
+                    for (a, &wj) in acc.iter_mut().zip(wt) {
+                        let wj = lanes.splat(wj);
+                        for (ap, &vp) in a.iter_mut().zip(&v) {
+                            *ap = lanes.madd(vp, wj, *ap);
                         }
                     }
-                    dst[(b * LANES + j) * wp + xo + 1] = act(s);
                 }
             }
-            continue;
         }
-        let mut x0 = 0;
-        while x0 < w {
-            // The last block overlaps the one before it (same values written twice).
-            let xs = x0.min(w - LANES);
-            let mut acc: [L::V; LANES] = std::array::from_fn(|j| lanes.splat(bias[j]));
-            for (ci, wc) in wb.chunks_exact(taps * LANES).enumerate().take(c) {
+        for (j, a) in acc.iter().enumerate().take(l.o - ob) {
+            for (p, &ap) in a.iter().enumerate() {
+                let d = &mut dst[(ob + j) * wp + xs + 1 + p * LANES..][..LANES];
+                for (dl, al) in d.iter_mut().zip(lanes.store(ap)) {
+                    *dl = if relu { al.max(0.0) } else { al };
+                }
+            }
+        }
+    }
+}
+
+/// [`conv_row`] on a row narrower than [`LANES`], one pixel at a time.
+fn conv_row_narrow<const K: usize>(x: &Act, l: &Conv, y: usize, dst: &mut [f32], relu: bool) {
+    let (c, wp, r) = (x.c, x.w + 2, K / 2);
+    let row_in = x.row_len();
+    for xo in 0..x.w {
+        for oc in 0..l.o {
+            let mut s = l.bias[oc];
+            for ci in 0..c {
                 for ky in 0..K {
-                    let base = (y + ky + 1 - r) * row_in + ci * wp + xs + 1 - r;
-                    let row = &x.data[base..base + LANES + K - 1];
+                    let base = (y + ky + 1 - r) * row_in + ci * wp + xo + 1 - r;
                     for kx in 0..K {
-                        let v = row[kx..].first_chunk::<LANES>().expect("within the row");
-                        let v = lanes.load(v);
-                        let wt = wc[(ky * K + kx) * LANES..]
-                            .first_chunk::<LANES>()
-                            .expect("within the block");
-                        for (a, &wj) in acc.iter_mut().zip(wt) {
-                            *a = lanes.madd(v, lanes.splat(wj), *a);
-                        }
+                        s += x.data[base + kx]
+                            * l.weights[(ci * K * K + ky * K + kx) * l.o_pad + oc];
                     }
                 }
             }
-            for (j, a) in acc.into_iter().enumerate().take(outputs) {
-                let d = &mut dst[(b * LANES + j) * wp + xs + 1..][..LANES];
-                for (dl, al) in d.iter_mut().zip(lanes.store(a)) {
-                    *dl = act(al);
-                }
-            }
-            x0 += LANES;
+            dst[oc * wp + xo + 1] = if relu { s.max(0.0) } else { s };
         }
     }
 }
@@ -399,7 +432,8 @@ mod tests {
     use super::*;
 
     /// Both kernels (V3 where the CPU has it, and plain arrays) against a direct sum, for 3x3 and
-    /// 1x1 layers, output channels that do not fill a block, and rows narrower than a block.
+    /// 1x1 layers, output channels that do not fill a block, rows narrower than a block, rows
+    /// of both block shapes.
     #[test]
     fn convolutions_match_a_direct_sum() {
         let mut seed = 7u32;
@@ -407,7 +441,13 @@ mod tests {
             seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
             (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
         };
-        for (c, o, k, h, w) in [(3, 11, 3, 5, 13), (4, 8, 1, 3, 9), (2, 3, 3, 4, 5)] {
+        for (c, o, k, h, w) in [
+            (3, 11, 3, 5, 13),
+            (4, 8, 1, 3, 9),
+            (2, 3, 3, 4, 5),
+            (5, 6, 3, 3, 37),
+            (3, 9, 1, 2, 16),
+        ] {
             let input: Vec<f32> = (0..c * h * w).map(|_| next()).collect();
             let weight: Vec<f32> = (0..o * c * k * k).map(|_| next()).collect();
             let bias: Vec<f32> = (0..o).map(|_| next()).collect();
