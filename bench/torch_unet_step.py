@@ -164,7 +164,9 @@ def main():
             s = inf["size"]
             img = torch.rand(1, c, s, s)
             t = median_time(lambda: net(img), a.steps)
-            print(f"inference, one {s}x{s} image: relockit {inf['forward_s']:.4f} s   torch {t:.4f} s   "
+            burn = inf.get("burn_forward_s")
+            burn = f" (burn's forward {burn:.4f} s)" if burn is not None else ""
+            print(f"inference, one {s}x{s} image: relockit {inf['forward_s']:.4f} s{burn}   torch {t:.4f} s   "
                   f"relockit / torch = {inf['forward_s'] / t:.2f}")
 
 
