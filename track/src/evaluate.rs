@@ -131,13 +131,38 @@ enum Prepared {
     Identity,
 }
 
+/// A pair's reference and query feature pyramids.
+type PairFeatures = (Result<Vec<Planes>>, Result<Vec<Planes>>);
+
+/// The feature pyramids of the pair at `position` from `cache` (computed when missing); `None`
+/// for a method without features.
+fn pair_features(
+    ds: &Dataset,
+    p: &Pair,
+    kind: &MethodKind,
+    cache: &mut FeatureCache,
+    position: usize,
+) -> Option<PairFeatures> {
+    let MethodKind::Features(f) = kind else {
+        return None;
+    };
+    let (ref_key, query_key) = image_keys(p);
+    let fr = cache.get(&ref_key, position, || {
+        f(&ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?)
+    });
+    let fq = cache.get(&query_key, position, || {
+        f(&ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?)
+    });
+    Some((fr, fq))
+}
+
+/// A pair's inputs for its method (`features` from [`pair_features`] for a feature method).
 fn prepare(
     ds: &Dataset,
     p: &Pair,
     kind: &MethodKind,
     cfg: &TrackConfig,
-    cache: &mut FeatureCache,
-    position: usize,
+    features: Option<PairFeatures>,
 ) -> Result<Prepared> {
     let rig = ds.manifest.rig();
     let no_camera = |c: &str| TrackError::Pairs(format!("no camera '{c}' in the rig"));
@@ -170,13 +195,12 @@ fn prepare(
         &cfg.points,
     )?;
     let (reference, query) = match kind {
-        MethodKind::Features(f) => {
-            let (ref_key, query_key) = image_keys(p);
-            let fr = cache.get(&ref_key, position, || f(&rgb_r))?;
-            let fq = cache.get(&query_key, position, || f(&rgb_q()?))?;
+        MethodKind::Features(_) => {
+            let (fr, fq) =
+                features.ok_or_else(|| TrackError::Features("no feature pyramids".into()))?;
             (
-                Reference::with_points_of(Pyramid::new(fr, &rc.intrinsics)?, &gray)?,
-                Pyramid::new(fq, &qc.intrinsics)?,
+                Reference::with_points_of(Pyramid::new(fr?, &rc.intrinsics)?, &gray)?,
+                Pyramid::new(fq?, &qc.intrinsics)?,
             )
         }
         _ => (
@@ -449,7 +473,8 @@ pub fn evaluate(
         if let Some(&i) = done.keys().next_back()
             && matches!(m.kind, MethodKind::Gray | MethodKind::Features(_))
         {
-            let prep = prepare(ds, &pairs[i], &m.kind, cfg, &mut FeatureCache::new(&[]), 0);
+            let feats = pair_features(ds, &pairs[i], &m.kind, &mut FeatureCache::new(&[]), 0);
+            let prep = prepare(ds, &pairs[i], &m.kind, cfg, feats);
             if let ((_, Some((t, truth))), Ok(Prepared::Direct { reference, .. })) =
                 (run_pair(ds, &pairs[i], i, &prep, mode, cfg), &prep)
             {
@@ -471,16 +496,17 @@ pub fn evaluate(
             if let MethodKind::Features(f) = &m.kind {
                 cache.prefetch(ds, chunk.iter().map(|&i| image_keys(&pairs[i])), f);
             }
-            let prepared: Vec<(usize, Result<Prepared>)> = chunk
+            // The cache in the pairs' order (it keeps what later pairs need), then the rest of
+            // each pair's preparation (images, depth, DSO's points, pyramids) in parallel.
+            let features: Vec<Option<PairFeatures>> = chunk
                 .iter()
                 .enumerate()
-                .map(|(k, &i)| {
-                    let position = c * CHUNK + k;
-                    (
-                        i,
-                        prepare(ds, &pairs[i], &m.kind, cfg, &mut cache, position),
-                    )
-                })
+                .map(|(k, &i)| pair_features(ds, &pairs[i], &m.kind, &mut cache, c * CHUNK + k))
+                .collect();
+            let prepared: Vec<(usize, Result<Prepared>)> = chunk
+                .par_iter()
+                .zip(features)
+                .map(|(&i, feats)| (i, prepare(ds, &pairs[i], &m.kind, cfg, feats)))
                 .collect();
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
@@ -775,7 +801,8 @@ pub fn track_pair(
     cfg: &TrackConfig,
 ) -> Result<SinglePair> {
     let cfg = &method.config(cfg);
-    let prep = prepare(ds, p, &method.kind, cfg, &mut FeatureCache::new(&[]), 0)?;
+    let feats = pair_features(ds, p, &method.kind, &mut FeatureCache::new(&[]), 0);
+    let prep = prepare(ds, p, &method.kind, cfg, feats)?;
     let t0 = Instant::now();
     let result = run_prepared(&prep, method.mode(cfg)?, cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;
