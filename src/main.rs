@@ -176,6 +176,12 @@ fn run(cli: &Cli) -> Result<()> {
             out,
             device,
         } => train::features(checkpoint, image, out, device),
+        Command::Keypoints {
+            image,
+            out,
+            weights,
+            config,
+        } => track::keypoints(image, out, weights.as_deref(), config.as_deref()),
         Command::Bench {
             what:
                 BenchCommand::Track {

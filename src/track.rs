@@ -6,6 +6,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use relockit_core::dataset::Dataset;
 use relockit_track::direct::TrackConfig;
 use relockit_track::evaluate::{Method, MethodKind, Subset};
+use relockit_track::indirect::KeypointSet;
 use relockit_track::planes::Planes;
 
 /// The tracker config: defaults, or a TOML file that overrides them.
@@ -53,9 +54,9 @@ fn split_levels(spec: &str) -> Result<(&str, Option<usize>)> {
     }
 }
 
-/// Parses `gray`, `indirect`, `identity`, `features:<checkpoint>` (each optionally `@L`: at most L pyramid
-/// levels) into methods (networks are loaded here, once).
-pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
+/// Parses `gray`, `indirect`, `identity`, `xfeat` (or `xfeat:<xfeat.pt>`), `features:<checkpoint>`
+/// (each optionally `@L`: at most L pyramid levels) into methods (networks are loaded here, once).
+pub fn methods<'a>(specs: &[String], device: &str, cfg: &TrackConfig) -> Result<Vec<Method<'a>>> {
     let mut out = Vec::new();
     for spec in specs {
         let (s, max_levels) = split_levels(spec)?;
@@ -68,6 +69,32 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
                     _ => MethodKind::Identity,
                 },
                 model: None,
+                max_levels,
+                feature_scale: None,
+            });
+        } else if s == "xfeat" || s.starts_with("xfeat:") {
+            let weights = match s.strip_prefix("xfeat:") {
+                Some(p) => PathBuf::from(p),
+                None => relockit_gen::render::pyenv::xfeat_weights(&|m| eprintln!("{m}"))
+                    .context("getting XFeat's weights for --method xfeat")?,
+            };
+            let net = relockit_train::xfeat::XFeat::load(&weights)
+                .with_context(|| format!("loading XFeat for --method {spec}"))?;
+            let xs = cfg.indirect.xfeat.clone();
+            let detect_cfg = relockit_train::xfeat::XFeatConfig {
+                top_k: xs.top_k,
+                detection_threshold: xs.detection_threshold,
+            };
+            let f = move |rgb: &image::RgbImage| -> relockit_track::Result<KeypointSet> {
+                let d = net
+                    .detect(rgb, &detect_cfg)
+                    .map_err(|e| relockit_track::TrackError::Features(e.to_string()))?;
+                Ok(xfeat_keypoints(d))
+            };
+            out.push(Method {
+                name: "xfeat".into(),
+                kind: MethodKind::Keypoints(Box::new(f), xs.matching()),
+                model: Some(relockit_core::hash::file_fingerprint(&weights)?),
                 max_levels,
                 feature_scale: None,
             });
@@ -99,7 +126,7 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
             });
         } else {
             bail!(
-                "--method {spec:?}: use gray, indirect, identity (no tracking) or features:<checkpoint folder>, optionally with @L (at most L pyramid levels)"
+                "--method {spec:?}: use gray, indirect, xfeat, identity (no tracking) or features:<checkpoint folder>, optionally with @L (at most L pyramid levels)"
             );
         }
     }
@@ -110,6 +137,16 @@ pub fn methods<'a>(specs: &[String], device: &str) -> Result<Vec<Method<'a>>> {
         bail!("two methods have the same name; give checkpoints of differently named runs");
     }
     Ok(out)
+}
+
+/// XFeat's detections as the PnP's keypoint set.
+fn xfeat_keypoints(d: relockit_train::xfeat::Detections) -> KeypointSet {
+    KeypointSet::unit(
+        &d.xy,
+        &d.scores,
+        relockit_train::xfeat::DESCRIPTOR_DIM,
+        d.descriptors,
+    )
 }
 
 pub fn evaluate(
@@ -124,7 +161,7 @@ pub fn evaluate(
     let ds =
         Dataset::open(benchmark).with_context(|| format!("opening {}", benchmark.display()))?;
     let cfg = track_config(config)?;
-    let methods = methods(specs, device)?;
+    let methods = methods(specs, device, &cfg)?;
     let out = out.map_or_else(
         || benchmark.join("evaluation").join(split),
         Path::to_path_buf,
@@ -171,12 +208,58 @@ pub fn track_one(
     let ds =
         Dataset::open(benchmark).with_context(|| format!("opening {}", benchmark.display()))?;
     let cfg = track_config(config)?;
-    let methods = methods(&[spec.to_string()], device)?;
+    let methods = methods(&[spec.to_string()], device, &cfg)?;
     let pairs = relockit_track::evaluate::load_pairs(&ds, split)?;
     if index >= pairs.len() {
         bail!("--pair {index}: split '{split}' has {} pairs", pairs.len());
     }
     let r = relockit_track::evaluate::track_pair(&ds, &pairs[index], &methods[0], &cfg)?;
     println!("{}", serde_json::to_string_pretty(&r)?);
+    Ok(())
+}
+
+/// `relockit keypoints`: XFeat's detections of one image as .npy files.
+pub fn keypoints(
+    image: &Path,
+    out: &Path,
+    weights: Option<&Path>,
+    config: Option<&Path>,
+) -> Result<()> {
+    let cfg = track_config(config)?;
+    let weights = match weights {
+        Some(w) => w.to_path_buf(),
+        None => relockit_gen::render::pyenv::xfeat_weights(&|m| eprintln!("{m}"))?,
+    };
+    let net = relockit_train::xfeat::XFeat::load(&weights)?;
+    let rgb = relockit_core::image_io::read_rgb_png(image, None)?;
+    let xs = &cfg.indirect.xfeat;
+    let started = std::time::Instant::now();
+    let d = net.detect(
+        &rgb,
+        &relockit_train::xfeat::XFeatConfig {
+            top_k: xs.top_k,
+            detection_threshold: xs.detection_threshold,
+        },
+    )?;
+    let secs = started.elapsed().as_secs_f64();
+    std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
+    let rows: Vec<[f32; 3]> =
+        d.xy.iter()
+            .zip(&d.scores)
+            .map(|(&[x, y], &s)| [x as f32, y as f32, s])
+            .collect();
+    relockit_core::npy::write_npy_f32(&out.join("keypoints.npy"), &rows)?;
+    relockit_core::npy::write_npy_f32_array(
+        &out.join("descriptors.npy"),
+        &[rows.len(), relockit_train::xfeat::DESCRIPTOR_DIM],
+        &d.descriptors,
+    )?;
+    println!(
+        "{} keypoints in {secs:.3} s ({}x{}); {}/keypoints.npy, descriptors.npy",
+        rows.len(),
+        rgb.width(),
+        rgb.height(),
+        out.display()
+    );
     Ok(())
 }

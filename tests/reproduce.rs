@@ -85,7 +85,8 @@ fn check_report(out: &Path) {
             "features-gn",
             "gray",
             "identity",
-            "indirect"
+            "indirect",
+            "xfeat"
         ]
     );
     let test_dir = out.join("benchmark/evaluation/test");
@@ -363,6 +364,7 @@ fn check_layouts_in_the_viewer(bench: &Path) {
     let methods: Vec<relockit_track::recording::RecordedMethod> = [
         "identity",
         "indirect",
+        "xfeat",
         "gray",
         "features-gn",
         "features-contrastive",
@@ -379,7 +381,7 @@ fn check_layouts_in_the_viewer(bench: &Path) {
         );
         relockit_track::recording::RecordedMethod {
             name: (*m).to_owned(),
-            direct: !matches!(*m, "identity" | "indirect"),
+            direct: !matches!(*m, "identity" | "indirect" | "xfeat"),
         }
     })
     .collect();

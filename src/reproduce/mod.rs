@@ -8,7 +8,7 @@
 //! OUT/benchmark/evaluation/val-select/<run>-step-N/  select: every checkpoint on a fixed spread
 //!                                    subset of validation pairs; each run's best AUC is chosen
 //!                                    (selection.json: the choice, for the jobs after it)
-//! OUT/benchmark/evaluation/test/     evaluate: identity (no tracking), indirect, gray, both
+//! OUT/benchmark/evaluation/test/     evaluate: identity (no tracking), indirect, xfeat, gray, both
 //!                                    models' chosen checkpoints; every statistic of the report
 //!                                    (shards/I-of-N/: an evaluation job's slice of the pairs)
 //! OUT/stages.json                    per stage: seconds (summed over runs), runs, done

@@ -25,6 +25,7 @@ pub use relockit_core::shard::Shard;
 use serde::Serialize;
 
 use crate::direct::{Mode, Pyramid, Reference, TrackConfig, TrackResult, track};
+use crate::indirect::{KeypointSet, Matching};
 use crate::planes::Planes;
 use crate::{Result, TrackError};
 
@@ -36,12 +37,19 @@ pub use relockit_core::outputs::evaluation::{
 /// A feature network as the evaluation sees it: an RGB image to a pyramid, fine to coarse.
 pub type FeatureFn<'a> = dyn Fn(&image::RgbImage) -> Result<Vec<Planes>> + Sync + 'a;
 
+/// A learned keypoint detector as the evaluation sees it: an RGB image to keypoints and
+/// descriptors (XFeat, `relockit_train::xfeat`).
+pub type KeypointFn<'a> = dyn Fn(&image::RgbImage) -> Result<KeypointSet> + Sync + 'a;
+
 /// One method to evaluate.
 pub enum MethodKind<'a> {
     Gray,
     Features(Box<FeatureFn<'a>>),
     /// ORB + P3P RANSAC + LM (`orb.rs`, `indirect.rs`).
     Indirect,
+    /// A learned detector's keypoints with the same P3P RANSAC + LM (`indirect.rs`), matched as
+    /// `matching` says.
+    Keypoints(Box<KeypointFn<'a>>, Matching),
     /// No tracking: the start (identity) is the answer, so its error is the start distance.
     Identity,
 }
@@ -128,6 +136,14 @@ enum Prepared {
         query_rgb: image::RgbImage,
         query_cam: relockit_core::camera::PinholeCamera,
     },
+    Keypoints {
+        reference: KeypointSet,
+        depth: relockit_core::depth::DepthMap,
+        ref_cam: relockit_core::camera::PinholeCamera,
+        query: KeypointSet,
+        query_cam: relockit_core::camera::PinholeCamera,
+        matching: Matching,
+    },
     Identity,
 }
 
@@ -178,6 +194,16 @@ fn prepare(
     let rgb_r = ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
     let depth = ds.depth(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
     let rgb_q = || ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame);
+    if let MethodKind::Keypoints(detect, matching) = kind {
+        return Ok(Prepared::Keypoints {
+            reference: detect(&rgb_r)?,
+            depth,
+            ref_cam: rc.intrinsics,
+            query: detect(&rgb_q()?)?,
+            query_cam: qc.intrinsics,
+            matching: *matching,
+        });
+    }
     if matches!(kind, MethodKind::Indirect) {
         return Ok(Prepared::Indirect {
             ref_rgb: rgb_r,
@@ -244,6 +270,22 @@ fn run_prepared(prep: &Prepared, mode: Mode, cfg: &TrackConfig) -> TrackResult {
             ref_cam,
             query_rgb,
             query_cam,
+            &cfg.indirect,
+        ),
+        Prepared::Keypoints {
+            reference,
+            depth,
+            ref_cam,
+            query,
+            query_cam,
+            matching,
+        } => crate::indirect::track_keypoints(
+            reference,
+            depth,
+            ref_cam,
+            query,
+            query_cam,
+            *matching,
             &cfg.indirect,
         ),
     }

@@ -21,6 +21,91 @@ use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_
 use serde::{Deserialize, Serialize};
 
 use crate::orb::{Descriptor, Keypoint, Nearest, OrbConfig, detect, hamming, match_mutual};
+
+/// One image's keypoints (level-0 pixels) and their descriptors, from ORB or a learned detector.
+#[derive(Clone, Debug, Default)]
+pub struct KeypointSet {
+    pub keypoints: Vec<Keypoint>,
+    pub descriptors: Descriptors,
+}
+
+impl KeypointSet {
+    /// A learned detector's keypoints (level 0, no orientation) with unit descriptors of `dim`
+    /// values each, in the keypoints' order.
+    pub fn unit(xy: &[[f64; 2]], scores: &[f32], dim: usize, values: Vec<f32>) -> KeypointSet {
+        KeypointSet {
+            keypoints: xy
+                .iter()
+                .zip(scores)
+                .map(|(&[x, y], &score)| Keypoint {
+                    x,
+                    y,
+                    level: 0,
+                    scale: 1.0,
+                    angle: 0.0,
+                    score,
+                })
+                .collect(),
+            descriptors: Descriptors::Unit { dim, values },
+        }
+    }
+}
+
+/// Descriptors of a [`KeypointSet`], one per keypoint.
+#[derive(Clone, Debug)]
+pub enum Descriptors {
+    /// 256-bit binary (ORB): Hamming distance.
+    Binary(Vec<Descriptor>),
+    /// Unit vectors of `dim` values (XFeat): distance `1e6 (1 - cos)`, an integer in
+    /// [0, 2e6] so that the matching code is the same.
+    Unit { dim: usize, values: Vec<f32> },
+}
+
+impl Default for Descriptors {
+    fn default() -> Self {
+        Descriptors::Binary(Vec::new())
+    }
+}
+
+impl Descriptors {
+    pub fn len(&self) -> usize {
+        match self {
+            Descriptors::Binary(d) => d.len(),
+            Descriptors::Unit { dim, values } => values.len() / dim.max(&1),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The distance of descriptor `i` of `self` to descriptor `j` of `other` (of the same kind;
+    /// `u32::MAX` between kinds).
+    pub fn distance(&self, i: usize, other: &Descriptors, j: usize) -> u32 {
+        match (self, other) {
+            (Descriptors::Binary(a), Descriptors::Binary(b)) => hamming(&a[i], &b[j]),
+            (Descriptors::Unit { dim, values: a }, Descriptors::Unit { dim: d2, values: b })
+                if dim == d2 =>
+            {
+                let dot: f32 = a[i * dim..(i + 1) * dim]
+                    .iter()
+                    .zip(&b[j * dim..(j + 1) * dim])
+                    .map(|(x, y)| x * y)
+                    .sum();
+                ((1.0 - f64::from(dot)).max(0.0) * 1e6).round() as u32
+            }
+            _ => u32::MAX,
+        }
+    }
+}
+
+/// How two [`KeypointSet`]s are matched: mutual nearest neighbours at most `max_dist` apart that
+/// pass Lowe's `ratio` (also in the search by projection).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Matching {
+    pub ratio: f64,
+    pub max_dist: u32,
+}
 use crate::result::TrackResult;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -59,6 +144,46 @@ pub struct IndirectConfig {
     /// val AUC 0.593 at 3 px against 0.588 level-scaled at 2 px).
     pub level_scaled_errors: bool,
     pub seed: u64,
+    /// The learned baseline's detector and matching (`--method xfeat`); the PnP settings above
+    /// are shared with ORB.
+    pub xfeat: XFeatSettings,
+}
+
+/// XFeat's detection and matching settings (`[indirect.xfeat]`).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct XFeatSettings {
+    /// At most this many keypoints per image, best first (XFeat's default 4096).
+    pub top_k: usize,
+    /// Minimum keypoint probability (XFeat's default 0.05).
+    pub detection_threshold: f32,
+    /// Matches need at least this cosine similarity; -1: none (XFeat's `match_xfeat` default;
+    /// its `match` uses 0.82).
+    pub min_cossim: f64,
+    /// Lowe's ratio on `1 - cos`; 1: only a strictly nearest neighbour (XFeat's matcher has no
+    /// ratio test).
+    pub ratio: f64,
+}
+
+impl Default for XFeatSettings {
+    fn default() -> Self {
+        XFeatSettings {
+            top_k: 4096,
+            detection_threshold: 0.05,
+            min_cossim: -1.0,
+            ratio: 1.0,
+        }
+    }
+}
+
+impl XFeatSettings {
+    /// The [`Matching`] of unit descriptors these settings ask for.
+    pub fn matching(&self) -> Matching {
+        Matching {
+            ratio: self.ratio,
+            max_dist: ((1.0 - self.min_cossim.clamp(-1.0, 1.0)) * 1e6).round() as u32,
+        }
+    }
 }
 
 impl Default for IndirectConfig {
@@ -76,6 +201,7 @@ impl Default for IndirectConfig {
             max_depth_m: 80.0,
             level_scaled_errors: false,
             seed: 0,
+            xfeat: XFeatSettings::default(),
         }
     }
 }
@@ -288,24 +414,25 @@ fn refine_rounds(
 /// closest reference keypoint. `(reference, query)` index pairs.
 fn search_by_projection(
     refs: &[(usize, Point3<f64>)],
-    dr: &[Descriptor],
-    kq: &[Keypoint],
-    dq: &[Descriptor],
+    r: &KeypointSet,
+    q: &KeypointSet,
     cam: &PinholeCamera,
     t: &Pose,
+    matching: Matching,
     cfg: &IndirectConfig,
 ) -> Vec<(usize, usize)> {
+    let kq = &q.keypoints;
     let mut best_of_q: Vec<Option<(u32, usize)>> = vec![None; kq.len()];
     for &(ri, p) in refs {
         let Some(uv) = cam.project(&(t * p)) else {
             continue;
         };
-        let near = Nearest::of(kq.iter().enumerate().filter_map(|(qi, q)| {
-            let r = cfg.guided_radius_px * q.scale;
-            ((q.x - uv.x).powi(2) + (q.y - uv.y).powi(2) <= r * r)
-                .then(|| (qi, hamming(&dr[ri], &dq[qi])))
+        let near = Nearest::of(kq.iter().enumerate().filter_map(|(qi, k)| {
+            let radius = cfg.guided_radius_px * k.scale;
+            ((k.x - uv.x).powi(2) + (k.y - uv.y).powi(2) <= radius * radius)
+                .then(|| (qi, r.descriptors.distance(ri, &q.descriptors, qi)))
         }));
-        let Some(bi) = near.accepted(cfg.ratio, cfg.max_hamming) else {
+        let Some(bi) = near.accepted(matching.ratio, matching.max_dist) else {
             continue;
         };
         let best = near.best;
@@ -339,6 +466,29 @@ fn gray(rgb: &image::RgbImage) -> GrayImage {
     image::DynamicImage::ImageRgb8(rgb.clone()).to_luma8()
 }
 
+/// The sizes of a pair's inputs against their cameras: the first that disagrees.
+fn size_mismatch(inputs: [(&str, (u32, u32), &PinholeCamera); 3]) -> Option<String> {
+    let dims = |w: u32, h: u32| format!("{w}x{h}");
+    inputs.iter().find_map(|&(what, (w, h), cam)| {
+        ((w, h) != (cam.width, cam.height)).then(|| {
+            format!(
+                "the {what} is {}, its camera {}",
+                dims(w, h),
+                dims(cam.width, cam.height)
+            )
+        })
+    })
+}
+
+/// ORB's keypoints and descriptors of an RGB image.
+pub fn orb_keypoints(rgb: &image::RgbImage, cfg: &OrbConfig) -> KeypointSet {
+    let (keypoints, d) = detect(&gray(rgb), cfg);
+    KeypointSet {
+        keypoints,
+        descriptors: Descriptors::Binary(d),
+    }
+}
+
 /// Tracks the query image against the reference image and depth: ORB matches, P3P RANSAC, LM.
 /// Bad input (sizes that disagree with the cameras, too few matches) is a failed result with its
 /// reason.
@@ -350,8 +500,7 @@ pub fn track_indirect(
     query_cam: &PinholeCamera,
     cfg: &IndirectConfig,
 ) -> TrackResult {
-    let dims = |w: u32, h: u32| format!("{w}x{h}");
-    for (what, (w, h), cam) in [
+    if let Some(reason) = size_mismatch([
         ("reference image", ref_rgb.dimensions(), ref_cam),
         (
             "reference depth",
@@ -359,29 +508,60 @@ pub fn track_indirect(
             ref_cam,
         ),
         ("query image", query_rgb.dimensions(), query_cam),
-    ] {
-        if (w, h) != (cam.width, cam.height) {
-            return failed(
-                0,
-                format!(
-                    "the {what} is {}, its camera {}",
-                    dims(w, h),
-                    dims(cam.width, cam.height)
-                ),
-            );
-        }
+    ]) {
+        return failed(0, reason);
     }
-    let (kr, dr) = detect(&gray(ref_rgb), &cfg.orb);
-    let (kq, dq) = detect(&gray(query_rgb), &cfg.orb);
+    let matching = Matching {
+        ratio: cfg.ratio,
+        max_dist: cfg.max_hamming,
+    };
+    track_keypoints(
+        &orb_keypoints(ref_rgb, &cfg.orb),
+        ref_depth,
+        ref_cam,
+        &orb_keypoints(query_rgb, &cfg.orb),
+        query_cam,
+        matching,
+        cfg,
+    )
+}
+
+/// The PnP half of [`track_indirect`] on keypoints from any detector (reference keypoints in
+/// `ref_cam`'s pixels, with `ref_depth`; query keypoints in `query_cam`'s): mutual matching,
+/// P3P RANSAC, LM on the inliers, the search by projection. Too few matches or inliers, or a
+/// depth that disagrees with its camera, is a failed result with its reason.
+pub fn track_keypoints(
+    r: &KeypointSet,
+    ref_depth: &DepthMap,
+    ref_cam: &PinholeCamera,
+    q: &KeypointSet,
+    query_cam: &PinholeCamera,
+    matching: Matching,
+    cfg: &IndirectConfig,
+) -> TrackResult {
+    if (ref_depth.width, ref_depth.height) != (ref_cam.width, ref_cam.height) {
+        return failed(
+            0,
+            format!(
+                "the reference depth is {}x{}, its camera {}x{}",
+                ref_depth.width, ref_depth.height, ref_cam.width, ref_cam.height
+            ),
+        );
+    }
+    let (kr, kq) = (&r.keypoints, &q.keypoints);
+    if r.descriptors.len() != kr.len() || q.descriptors.len() != kq.len() {
+        return failed(0, "keypoints and descriptors differ in number".into());
+    }
     // Reference keypoint `ri` in the reference camera, if its depth is valid and at most
     // `max_depth_m`; and matched to query keypoint `qi`.
     let ref_point = |ri: usize| -> Option<Point3<f64>> {
         let r = kr[ri];
-        let (x, y) = (r.x.round() as u32, r.y.round() as u32);
-        if x >= ref_depth.width || y >= ref_depth.height {
+        let (x, y) = (r.x.round(), r.y.round());
+        if x < 0.0 || y < 0.0 || x >= f64::from(ref_depth.width) || y >= f64::from(ref_depth.height)
+        {
             return None;
         }
-        let z = f64::from(ref_depth.at(x, y));
+        let z = f64::from(ref_depth.at(x as u32, y as u32));
         (z > 0.0 && z <= cfg.max_depth_m).then(|| ref_cam.unproject(&Point2::new(r.x, r.y), z))
     };
     let corr_of = |ri: usize, qi: usize| -> Option<Corr> {
@@ -396,7 +576,8 @@ pub fn track_indirect(
             },
         })
     };
-    let corr: Vec<Corr> = match_mutual(&dr, &dq, cfg.ratio, cfg.max_hamming)
+    let dist = |ri: usize, qi: usize| r.descriptors.distance(ri, &q.descriptors, qi);
+    let corr: Vec<Corr> = match_mutual(kr.len(), kq.len(), dist, matching.ratio, matching.max_dist)
         .iter()
         .filter_map(|&(ri, qi)| corr_of(ri, qi))
         .collect();
@@ -463,7 +644,7 @@ pub fn track_indirect(
         let refs: Vec<(usize, Point3<f64>)> = (0..kr.len())
             .filter_map(|ri| Some((ri, ref_point(ri)?)))
             .collect();
-        let guided: Vec<Corr> = search_by_projection(&refs, &dr, &kq, &dq, query_cam, &t, cfg)
+        let guided: Vec<Corr> = search_by_projection(&refs, r, q, query_cam, &t, matching, cfg)
             .into_iter()
             .filter_map(|(ri, qi)| corr_of(ri, qi))
             .collect();
@@ -645,7 +826,16 @@ mod tests {
         refs.push((dr.len(), refs[2].1));
         dr.push(d2);
         let cfg = IndirectConfig::default();
-        let found = search_by_projection(&refs, &dr, &kq, &dq, &cam, &off, &cfg);
+        let set = |keypoints: Vec<Keypoint>, d: Vec<Descriptor>| KeypointSet {
+            keypoints,
+            descriptors: Descriptors::Binary(d),
+        };
+        let matching = Matching {
+            ratio: cfg.ratio,
+            max_dist: cfg.max_hamming,
+        };
+        let (r, q) = (set(vec![Keypoint::default(); dr.len()], dr), set(kq, dq));
+        let found = search_by_projection(&refs, &r, &q, &cam, &off, matching, &cfg);
         let mut want: Vec<(usize, usize)> = truth[2..].to_vec();
         want.sort();
         let mut got = found.clone();

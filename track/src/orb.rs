@@ -67,7 +67,7 @@ impl OrbConfig {
 }
 
 /// A keypoint in level-0 pixels, its level, orientation (radians) and FAST score.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Keypoint {
     pub x: f64,
     pub y: f64,
@@ -329,31 +329,32 @@ impl Nearest {
         n
     }
 
-    /// The nearest candidate's index if it is at most `max_hamming` away and passes Lowe's ratio
+    /// The nearest candidate's index if it is at most `max_dist` away and passes Lowe's ratio
     /// test against the second.
-    pub fn accepted(&self, ratio: f64, max_hamming: u32) -> Option<usize> {
+    pub fn accepted(&self, ratio: f64, max_dist: u32) -> Option<usize> {
         (self.index != usize::MAX
-            && self.best <= max_hamming
+            && self.best <= max_dist
             && f64::from(self.best) < ratio * f64::from(self.second))
         .then_some(self.index)
     }
 }
 
-/// `(reference index, query index)` of the matches that are mutual nearest neighbours, at most
-/// `max_hamming` apart and pass Lowe's ratio test against the query's second-best reference.
+/// `(reference index, query index)` of the matches among `nr` reference and `nq` query
+/// descriptors (`dist(r, q)` apart: Hamming bits, or another integer distance) that are mutual
+/// nearest neighbours, at most `max_dist` apart and pass Lowe's ratio test against the query's
+/// second-best reference.
 pub fn match_mutual(
-    r: &[Descriptor],
-    q: &[Descriptor],
+    nr: usize,
+    nq: usize,
+    dist: impl Fn(usize, usize) -> u32,
     ratio: f64,
-    max_hamming: u32,
+    max_dist: u32,
 ) -> Vec<(usize, usize)> {
-    let mut best_q_of_r = vec![(u32::MAX, usize::MAX); r.len()];
-    let nearest_r_of_q: Vec<Nearest> = q
-        .iter()
-        .enumerate()
-        .map(|(qi, qd)| {
-            Nearest::of(r.iter().enumerate().map(|(ri, rd)| {
-                let d = hamming(rd, qd);
+    let mut best_q_of_r = vec![(u32::MAX, usize::MAX); nr];
+    let nearest_r_of_q: Vec<Nearest> = (0..nq)
+        .map(|qi| {
+            Nearest::of((0..nr).map(|ri| {
+                let d = dist(ri, qi);
                 if d < best_q_of_r[ri].0 {
                     best_q_of_r[ri] = (d, qi);
                 }
@@ -365,7 +366,7 @@ pub fn match_mutual(
         .iter()
         .enumerate()
         .filter_map(|(qi, n)| {
-            let bi = n.accepted(ratio, max_hamming)?;
+            let bi = n.accepted(ratio, max_dist)?;
             (best_q_of_r[bi].1 == qi).then_some((bi, qi))
         })
         .collect()
@@ -442,12 +443,12 @@ mod tests {
     #[test]
     fn mutual_matching_keeps_only_consistent_distinct_matches() {
         let d = |v: u64| [v, !v, v.rotate_left(7), v ^ 0x5555];
-        let r = vec![d(0), d(u64::MAX), d(0xF0F0_F0F0_F0F0_F0F0)];
+        let r = [d(0), d(u64::MAX), d(0xF0F0_F0F0_F0F0_F0F0)];
         // q0 = r1 exactly; q1 = r2 with one bit flipped; q2 sits between r0 and nothing close.
         let mut q1 = d(0xF0F0_F0F0_F0F0_F0F0);
         q1[0] ^= 1;
-        let q = vec![d(u64::MAX), q1, d(0x0000_0000_FFFF_FFFF)];
-        let m = match_mutual(&r, &q, 0.8, 64);
+        let q = [d(u64::MAX), q1, d(0x0000_0000_FFFF_FFFF)];
+        let m = match_mutual(r.len(), q.len(), |a, b| hamming(&r[a], &q[b]), 0.8, 64);
         assert_eq!(m, vec![(1, 0), (2, 1)]);
     }
 }

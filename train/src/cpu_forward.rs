@@ -48,7 +48,7 @@ impl Act {
     }
 
     /// From `[C, H, W]` values plus `offset`.
-    fn from_chw(chw: &[f32], c: usize, h: usize, w: usize, offset: f32) -> Act {
+    pub(crate) fn from_chw(chw: &[f32], c: usize, h: usize, w: usize, offset: f32) -> Act {
         let mut a = Act::zeros(c, h, w);
         for ch in 0..c {
             for y in 0..h {
@@ -63,7 +63,7 @@ impl Act {
     }
 
     /// `[C, H, W]`, C order.
-    fn to_chw(&self) -> Vec<f32> {
+    pub(crate) fn to_chw(&self) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.c * self.h * self.w);
         for ch in 0..self.c {
             for y in 0..self.h {

@@ -14,6 +14,8 @@
 //! | `pca.rs` | features to RGB for looking at them |
 //! | `inference.rs` | a checkpoint applied to an image (`relockit features`) |
 //! | `recording.rs` | the Rerun recording of a run |
+//! | `torch_pt.rs` | the tensors of a `torch.save` state dict, without Python |
+//! | `xfeat.rs` | the pretrained XFeat keypoint network of the learned indirect baseline |
 
 pub mod bench;
 pub mod checkpoint;
@@ -26,7 +28,9 @@ pub mod loss;
 pub mod model;
 pub mod pca;
 pub mod recording;
+pub mod torch_pt;
 pub mod training;
+pub mod xfeat;
 
 pub use config::TrainConfig;
 
