@@ -735,6 +735,55 @@ mod tests {
         }
     }
 
+    /// Keypoints from any detector: too few, a depth of the wrong size, or descriptors that do
+    /// not match the keypoints in number are failed results with their reasons, not panics.
+    #[test]
+    fn bad_keypoint_input_is_a_failed_pair_with_its_reason() {
+        let cam = PinholeCamera::from_hfov(64, 48, 70.0);
+        let depth = DepthMap {
+            width: 64,
+            height: 48,
+            data: vec![5.0; 64 * 48],
+        };
+        let cfg = IndirectConfig::default();
+        let m = cfg.xfeat.matching();
+        let two = KeypointSet::unit(
+            &[[3.0, 4.0], [10.0, 20.0]],
+            &[1.0, 1.0],
+            2,
+            vec![1.0, 0.0, 0.0, 1.0],
+        );
+        let r = track_keypoints(&two, &depth, &cam, &two, &cam, m, &cfg);
+        assert!(
+            !r.converged && r.reason.contains("2 matches with depth"),
+            "{}",
+            r.reason
+        );
+        let small = DepthMap {
+            width: 32,
+            height: 48,
+            data: vec![5.0; 32 * 48],
+        };
+        let r = track_keypoints(&two, &small, &cam, &two, &cam, m, &cfg);
+        assert!(!r.converged && r.reason.contains("32x48"), "{}", r.reason);
+        let mut odd = two.clone();
+        odd.keypoints.pop();
+        let r = track_keypoints(&odd, &depth, &cam, &two, &cam, m, &cfg);
+        assert!(
+            !r.converged && r.reason.contains("differ in number"),
+            "{}",
+            r.reason
+        );
+        // Unit descriptors: distance 1e6 (1 - cos); min_cossim 0.82 allows at most 180000.
+        assert_eq!(two.descriptors.distance(0, &two.descriptors, 1), 1_000_000);
+        assert_eq!(two.descriptors.distance(1, &two.descriptors, 1), 0);
+        let strict = XFeatSettings {
+            min_cossim: 0.82,
+            ..XFeatSettings::default()
+        };
+        assert_eq!(strict.matching().max_dist, 180_000);
+    }
+
     /// RANSAC + refinement on exact correspondences with 40 % gross outliers.
     #[test]
     fn ransac_and_refinement_reject_outliers() {
