@@ -84,6 +84,7 @@ pub fn methods<'a>(specs: &[String], device: &str, cfg: &TrackConfig) -> Result<
             let detect_cfg = relockit_train::xfeat::XFeatConfig {
                 top_k: xs.top_k,
                 detection_threshold: xs.detection_threshold,
+                min_side: xs.min_side,
             };
             let f = move |rgb: &image::RgbImage| -> relockit_track::Result<KeypointSet> {
                 let d = net
@@ -239,6 +240,7 @@ pub fn keypoints(
         &relockit_train::xfeat::XFeatConfig {
             top_k: xs.top_k,
             detection_threshold: xs.detection_threshold,
+            min_side: xs.min_side,
         },
     )?;
     let secs = started.elapsed().as_secs_f64();

@@ -303,6 +303,7 @@ fn the_xfeat_baseline_recovers_a_known_pose() {
     let detect_cfg = relockit_train::xfeat::XFeatConfig {
         top_k: cfg.xfeat.top_k,
         detection_threshold: cfg.xfeat.detection_threshold,
+        min_side: cfg.xfeat.min_side,
     };
     let detect = |f: usize| {
         let d = net

@@ -157,11 +157,16 @@ pub struct XFeatSettings {
     pub top_k: usize,
     /// Minimum keypoint probability (XFeat's default 0.05).
     pub detection_threshold: f32,
+    /// Upsample images whose shorter side is below this many pixels before detection (0: never;
+    /// XFeat was trained on images of about 640 x 480). Chosen on the smoke benchmark's val split
+    /// (264 pairs of 128 x 128, AUC): as is 0.553, 256 px 0.785, 384 px 0.847, 480 px 0.856, 640
+    /// px 0.883 (209 ms per pair against 4 ms as is).
+    pub min_side: usize,
     /// Matches need at least this cosine similarity; -1: none (XFeat's `match_xfeat` default;
-    /// its `match` uses 0.82).
+    /// its `match` uses 0.82; smoke val AUC as is 0.553, 0.555 with 0.82).
     pub min_cossim: f64,
     /// Lowe's ratio on `1 - cos`; 1: only a strictly nearest neighbour (XFeat's matcher has no
-    /// ratio test).
+    /// ratio test; smoke val AUC as is 0.575 with 0.9).
     pub ratio: f64,
 }
 
@@ -170,6 +175,7 @@ impl Default for XFeatSettings {
         XFeatSettings {
             top_k: 4096,
             detection_threshold: 0.05,
+            min_side: 640,
             min_cossim: -1.0,
             ratio: 1.0,
         }

@@ -36,6 +36,9 @@ pub struct XFeatConfig {
     pub top_k: usize,
     /// Minimum keypoint probability of a cell position (before the reliability).
     pub detection_threshold: f32,
+    /// Resize (bilinear) so that the shorter side has at least this many pixels before detection
+    /// (XFeat was trained on images of about 640 x 480; 0: as is); keypoints are scaled back.
+    pub min_side: usize,
 }
 
 impl Default for XFeatConfig {
@@ -43,6 +46,7 @@ impl Default for XFeatConfig {
         XFeatConfig {
             top_k: 4096,
             detection_threshold: 0.05,
+            min_side: 0,
         }
     }
 }
@@ -496,11 +500,15 @@ impl XFeat {
         }
     }
 
-    /// XFeat's sparse keypoints and descriptors of an RGB image (`detectAndCompute`); an error for
-    /// an image smaller than 32 x 32 pixels.
+    /// XFeat's sparse keypoints and descriptors of an RGB image (`detectAndCompute`), after
+    /// `min_side`'s resize; an error for an image smaller than 32 x 32 pixels.
     pub fn detect(&self, rgb: &image::RgbImage, cfg: &XFeatConfig) -> Result<Detections> {
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        let (w32, h32) = (w / 32 * 32, h / 32 * 32);
+        let up = (cfg.min_side as f64 / w.min(h).max(1) as f64).max(1.0);
+        let (w32, h32) = (
+            (w as f64 * up).round() as usize / 32 * 32,
+            (h as f64 * up).round() as usize / 32 * 32,
+        );
         if w32 == 0 || h32 == 0 {
             return Err(Error::Data(format!(
                 "XFeat needs an image of at least 32 x 32 pixels, this one is {w} x {h}"
