@@ -127,7 +127,8 @@ fn check_report(out: &Path) {
         .map(|s| s["pairs"].as_u64().expect("pairs"))
         .sum();
     assert_eq!(in_bins, pairs as u64, "distance bins cover all pairs");
-    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 10);
+    // Every pair of the six methods.
+    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 15);
     assert!(t["start_distance"]["median"].as_f64().expect("median") > 0.0);
     for (m, by) in scores {
         let all = &by["all"];

@@ -87,16 +87,32 @@ impl Descriptors {
             (Descriptors::Unit { dim, values: a }, Descriptors::Unit { dim: d2, values: b })
                 if dim == d2 =>
             {
-                let dot: f32 = a[i * dim..(i + 1) * dim]
-                    .iter()
-                    .zip(&b[j * dim..(j + 1) * dim])
-                    .map(|(x, y)| x * y)
-                    .sum();
+                let dot = dot_f32(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
                 ((1.0 - f64::from(dot)).max(0.0) * 1e6).round() as u32
             }
             _ => u32::MAX,
         }
     }
+}
+
+/// `a . b` with eight partial sums, so that the compiler vectorises it (a plain sum of products
+/// is one dependent chain of f32 additions; it was a fifth of `relockit track --method xfeat`'s
+/// samples in `perf record`).
+fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// How two [`KeypointSet`]s are matched: mutual nearest neighbours at most `max_dist` apart that
@@ -738,6 +754,16 @@ mod tests {
                 })
                 .fold(f64::INFINITY, f64::min);
             assert!(best < 1e-6, "seed {seed}: {best}");
+        }
+    }
+
+    #[test]
+    fn the_lane_dot_product_is_the_plain_one() {
+        for n in [64usize, 13, 8, 3] {
+            let a: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let plain: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            assert!((dot_f32(&a, &b) - plain).abs() < 1e-5, "{n}");
         }
     }
 

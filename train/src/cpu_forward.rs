@@ -118,18 +118,26 @@ impl Conv {
 
 /// `layer` applied to `x` (then ReLU if `relu`), rows in parallel.
 pub(crate) fn conv(x: &Act, layer: &Conv, relu: bool) -> Act {
-    conv_with(x, layer, relu, false)
+    conv_with(x, layer, relu, false, 1)
 }
 
-/// [`conv`], on plain arrays even where the CPU has V3 when `portable`.
-fn conv_with(x: &Act, layer: &Conv, relu: bool, portable: bool) -> Act {
+/// [`conv`] at every `row_stride`-th row only (rows 0, s, 2s, ...; every column): a strided
+/// convolution's rows, without computing the rows it skips.
+pub(crate) fn conv_rows(x: &Act, layer: &Conv, relu: bool, row_stride: usize) -> Act {
+    conv_with(x, layer, relu, false, row_stride)
+}
+
+/// [`conv`] at every `row_stride`-th row, on plain arrays even where the CPU has V3 when
+/// `portable`.
+fn conv_with(x: &Act, layer: &Conv, relu: bool, portable: bool, row_stride: usize) -> Act {
     assert_eq!(x.c, layer.c, "input channels");
-    let mut out = Act::zeros(layer.o, x.h, x.w);
+    let mut out = Act::zeros(layer.o, x.h.div_ceil(row_stride), x.w);
     let row = out.row_len();
-    out.data[row..row * (x.h + 1)]
+    out.data[row..row * (out.h + 1)]
         .par_chunks_mut(row)
         .enumerate()
-        .for_each(|(y, dst)| {
+        .for_each(|(yo, dst)| {
+            let y = yo * row_stride;
             #[cfg(target_arch = "x86_64")]
             if let Some(simd) = pulp::x86::V3::try_new().filter(|_| !portable) {
                 simd.vectorize(RowV3 {
@@ -477,7 +485,7 @@ mod tests {
                 }
             }
             for portable in [false, true] {
-                let got = conv_with(&x, &layer, true, portable).to_chw();
+                let got = conv_with(&x, &layer, true, portable, 1).to_chw();
                 let diff = got
                     .iter()
                     .zip(&want)
@@ -486,6 +494,21 @@ mod tests {
                     diff < 1e-5,
                     "c {c} o {o} k {k} {h}x{w} portable {portable}: {diff}"
                 );
+                // Every second row only: those rows of the full result.
+                let got = conv_with(&x, &layer, true, portable, 2).to_chw();
+                let hs = h.div_ceil(2);
+                assert_eq!(got.len(), o * hs * w);
+                for oc in 0..o {
+                    for yo in 0..hs {
+                        let g = &got[(oc * hs + yo) * w..][..w];
+                        let f = &want[(oc * h + 2 * yo) * w..][..w];
+                        let d = g
+                            .iter()
+                            .zip(f)
+                            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+                        assert!(d < 1e-5, "rows: c {c} o {o} k {k} {h}x{w}: {d}");
+                    }
+                }
             }
         }
     }

@@ -9,7 +9,7 @@
 //!   of three scales into 64-dimensional descriptors and a reliability heatmap, and a keypoint head
 //!   on the image's 8x8 cells (65 logits: 64 positions and "none"). Its batch normalisations (eval
 //!   mode, no affine terms) are folded into the convolutions before them; stride-2 convolutions are
-//!   the stride-1 convolution sampled at every other pixel (the same values).
+//!   the stride-1 convolution's even rows (only those are computed) at every other column.
 //! - Detection is XFeat's sparse mode: softmax over the cell logits, 5x5 non-maximum suppression
 //!   above `detection_threshold`, score = keypoint probability x bilinear reliability, the
 //!   `top_k` best, descriptors sampled bicubically from the L2-normalised descriptor map and
@@ -24,7 +24,7 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::cpu_forward::{Act, Conv, conv};
+use crate::cpu_forward::{Act, Conv, conv, conv_rows};
 use crate::torch_pt::{Tensor, read_state_dict};
 use crate::{Error, Result};
 
@@ -96,26 +96,23 @@ struct Layer {
 
 impl Layer {
     fn apply(&self, x: &Chw) -> Chw {
-        let y = conv(
-            &Act::from_chw(&x.data, x.c, x.h, x.w, 0.0),
-            &self.conv,
-            self.relu,
-        )
-        .to_chw();
+        let a = Act::from_chw(&x.data, x.c, x.h, x.w, 0.0);
         if self.stride == 1 {
             return Chw {
                 c: self.out,
                 h: x.h,
                 w: x.w,
-                data: y,
+                data: conv(&a, &self.conv, self.relu).to_chw(),
             };
         }
-        // Padding 1, kernel 3, stride 2: output (i, j) is the stride-1 output at (2i, 2j).
+        // Padding 1, kernel 3, stride 2: output (i, j) is the stride-1 output at (2i, 2j); the
+        // odd rows are not computed, the odd columns are dropped.
+        let y = conv_rows(&a, &self.conv, self.relu, 2).to_chw();
         let (h, w) = (x.h.div_ceil(2), x.w.div_ceil(2));
         let mut data = Vec::with_capacity(self.out * h * w);
         for ch in 0..self.out {
             for yy in 0..h {
-                let row = &y[(ch * x.h + 2 * yy) * x.w..][..x.w];
+                let row = &y[(ch * h + yy) * x.w..][..x.w];
                 data.extend(row.iter().step_by(2));
             }
         }
