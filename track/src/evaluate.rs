@@ -150,13 +150,38 @@ enum Prepared {
 /// A pair's reference and query feature pyramids.
 type PairFeatures = (Result<Vec<Planes>>, Result<Vec<Planes>>);
 
+/// A pair's reference and query keypoints (a learned detector's).
+type PairKeypoints = (Result<KeypointSet>, Result<KeypointSet>);
+
+/// The keypoints of the pair at `position` from `cache` (detected when missing); `None` for a
+/// method without a detector.
+fn pair_keypoints(
+    ds: &Dataset,
+    p: &Pair,
+    kind: &MethodKind,
+    cache: &mut FeatureCache<KeypointSet>,
+    position: usize,
+) -> Option<PairKeypoints> {
+    let MethodKind::Keypoints(f, _) = kind else {
+        return None;
+    };
+    let (ref_key, query_key) = image_keys(p);
+    let kr = cache.get(&ref_key, position, || {
+        f(&ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?)
+    });
+    let kq = cache.get(&query_key, position, || {
+        f(&ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?)
+    });
+    Some((kr, kq))
+}
+
 /// The feature pyramids of the pair at `position` from `cache` (computed when missing); `None`
 /// for a method without features.
 fn pair_features(
     ds: &Dataset,
     p: &Pair,
     kind: &MethodKind,
-    cache: &mut FeatureCache,
+    cache: &mut FeatureCache<Vec<Planes>>,
     position: usize,
 ) -> Option<PairFeatures> {
     let MethodKind::Features(f) = kind else {
@@ -172,13 +197,15 @@ fn pair_features(
     Some((fr, fq))
 }
 
-/// A pair's inputs for its method (`features` from [`pair_features`] for a feature method).
+/// A pair's inputs for its method (`features` from [`pair_features`] for a feature method,
+/// `keypoints` from [`pair_keypoints`] for a detector; detected here when `None`).
 fn prepare(
     ds: &Dataset,
     p: &Pair,
     kind: &MethodKind,
     cfg: &TrackConfig,
     features: Option<PairFeatures>,
+    keypoints: Option<PairKeypoints>,
 ) -> Result<Prepared> {
     let rig = ds.manifest.rig();
     let no_camera = |c: &str| TrackError::Pairs(format!("no camera '{c}' in the rig"));
@@ -195,11 +222,15 @@ fn prepare(
     let depth = ds.depth(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
     let rgb_q = || ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame);
     if let MethodKind::Keypoints(detect, matching) = kind {
+        let (reference, query) = match keypoints {
+            Some((r, q)) => (r?, q?),
+            None => (detect(&rgb_r)?, detect(&rgb_q()?)?),
+        };
         return Ok(Prepared::Keypoints {
-            reference: detect(&rgb_r)?,
+            reference,
             depth,
             ref_cam: rc.intrinsics,
-            query: detect(&rgb_q()?)?,
+            query,
             query_cam: qc.intrinsics,
             matching: *matching,
         });
@@ -516,7 +547,7 @@ pub fn evaluate(
             && matches!(m.kind, MethodKind::Gray | MethodKind::Features(_))
         {
             let feats = pair_features(ds, &pairs[i], &m.kind, &mut FeatureCache::new(&[]), 0);
-            let prep = prepare(ds, &pairs[i], &m.kind, cfg, feats);
+            let prep = prepare(ds, &pairs[i], &m.kind, cfg, feats, None);
             if let ((_, Some((t, truth))), Ok(Prepared::Direct { reference, .. })) =
                 (run_pair(ds, &pairs[i], i, &prep, mode, cfg), &prep)
             {
@@ -525,30 +556,41 @@ pub fn evaluate(
         }
         let started = Instant::now();
         let mut tracking_s = 0.0;
-        let mut cache = match m.kind {
-            MethodKind::Features(_) => {
-                let keys: Vec<_> = todo.iter().map(|&i| image_keys(&pairs[i])).collect();
-                FeatureCache::new(&keys)
-            }
-            _ => FeatureCache::new(&[]),
-        };
+        let keys: Vec<_> = todo.iter().map(|&i| image_keys(&pairs[i])).collect();
+        let mut cache = FeatureCache::<Vec<Planes>>::new(match m.kind {
+            MethodKind::Features(_) => &keys,
+            _ => &[],
+        });
+        let mut kcache = FeatureCache::<KeypointSet>::new(match m.kind {
+            MethodKind::Keypoints(..) => &keys,
+            _ => &[],
+        });
         for (c, chunk) in todo.chunks(CHUNK).enumerate() {
             // Each image's features once (`FeatureCache`), the chunk's new images in parallel
             // (one network call per thread); then tracking runs pairs in parallel.
-            if let MethodKind::Features(f) = &m.kind {
-                cache.prefetch(ds, chunk.iter().map(|&i| image_keys(&pairs[i])), f);
+            let chunk_keys = || chunk.iter().map(|&i| image_keys(&pairs[i]));
+            match &m.kind {
+                MethodKind::Features(f) => cache.prefetch(ds, chunk_keys(), f.as_ref()),
+                MethodKind::Keypoints(f, _) => kcache.prefetch(ds, chunk_keys(), f.as_ref()),
+                _ => {}
             }
             // The cache in the pairs' order (it keeps what later pairs need), then the rest of
             // each pair's preparation (images, depth, DSO's points, pyramids) in parallel.
-            let features: Vec<Option<PairFeatures>> = chunk
+            let features: Vec<(Option<PairFeatures>, Option<PairKeypoints>)> = chunk
                 .iter()
                 .enumerate()
-                .map(|(k, &i)| pair_features(ds, &pairs[i], &m.kind, &mut cache, c * CHUNK + k))
+                .map(|(k, &i)| {
+                    let at = c * CHUNK + k;
+                    (
+                        pair_features(ds, &pairs[i], &m.kind, &mut cache, at),
+                        pair_keypoints(ds, &pairs[i], &m.kind, &mut kcache, at),
+                    )
+                })
                 .collect();
             let prepared: Vec<(usize, Result<Prepared>)> = chunk
                 .par_iter()
                 .zip(features)
-                .map(|(&i, feats)| (i, prepare(ds, &pairs[i], &m.kind, cfg, feats)))
+                .map(|(&i, (feats, kps))| (i, prepare(ds, &pairs[i], &m.kind, cfg, feats, kps)))
                 .collect();
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
@@ -568,13 +610,15 @@ pub fn evaluate(
         }
         progress.finish();
         if !todo.is_empty() {
-            let network = if cache.computed > 0 {
+            let (network_s, computed, reused) = (
+                cache.network_s + kcache.network_s,
+                cache.computed + kcache.computed,
+                cache.reused + kcache.reused,
+            );
+            let network = if computed > 0 {
                 format!(
-                    "network {:.1} s for {} images ({:.3} s each, {} reuses), ",
-                    cache.network_s,
-                    cache.computed,
-                    cache.network_s / cache.computed as f64,
-                    cache.reused
+                    "network {network_s:.1} s for {computed} images ({:.3} s each, {reused} reuses), ",
+                    network_s / computed as f64,
                 )
             } else {
                 String::new()
@@ -662,12 +706,12 @@ fn image_keys(p: &Pair) -> (ImageKey, ImageKey) {
 /// image needed farthest ahead is dropped (the order of the pairs is known, so this is the
 /// fewest recomputations). A reference frame is shared by every query weather, a query frame by
 /// every reference weather: the network runs once per image instead of twice per pair.
-struct FeatureCache {
+struct FeatureCache<T> {
     /// The positions (in the processing order) where each image is still needed.
     uses: HashMap<ImageKey, VecDeque<usize>>,
-    held: HashMap<ImageKey, Vec<Planes>>,
+    held: HashMap<ImageKey, T>,
     /// Computed by [`FeatureCache::prefetch`], not yet asked for.
-    pending: HashMap<ImageKey, Result<Vec<Planes>>>,
+    pending: HashMap<ImageKey, Result<T>>,
     held_bytes: usize,
     cap_bytes: usize,
     network_s: f64,
@@ -675,9 +719,30 @@ struct FeatureCache {
     reused: usize,
 }
 
-impl FeatureCache {
+/// What [`FeatureCache`] holds per image: a feature pyramid or a detector's keypoints.
+trait Cached: Clone + Default + Send {
+    fn bytes(&self) -> usize;
+}
+
+impl Cached for Vec<Planes> {
+    fn bytes(&self) -> usize {
+        self.iter().map(|p| p.data.len() * 4).sum()
+    }
+}
+
+impl Cached for KeypointSet {
+    fn bytes(&self) -> usize {
+        let d = match &self.descriptors {
+            crate::indirect::Descriptors::Binary(d) => d.len() * 32,
+            crate::indirect::Descriptors::Unit { values, .. } => values.len() * 4,
+        };
+        self.keypoints.len() * std::mem::size_of::<crate::orb::Keypoint>() + d
+    }
+}
+
+impl<T: Cached> FeatureCache<T> {
     /// `keys[k]`: the reference and query image of the k-th pair processed.
-    fn new(keys: &[(ImageKey, ImageKey)]) -> FeatureCache {
+    fn new(keys: &[(ImageKey, ImageKey)]) -> FeatureCache<T> {
         let mut uses: HashMap<ImageKey, VecDeque<usize>> = HashMap::new();
         for (k, (r, q)) in keys.iter().enumerate() {
             uses.entry(r.clone()).or_default().push_back(k);
@@ -702,11 +767,11 @@ impl FeatureCache {
     /// Computes, in parallel, the pyramids of the images of `keys` that the cache does not hold,
     /// for the next [`FeatureCache::get`] of each (an image that cannot be read or run becomes
     /// that pair's error there).
-    fn prefetch(
+    fn prefetch<F: Fn(&image::RgbImage) -> Result<T> + Sync + ?Sized>(
         &mut self,
         ds: &Dataset,
         keys: impl Iterator<Item = (ImageKey, ImageKey)>,
-        f: &FeatureFn,
+        f: &F,
     ) {
         let mut missing: Vec<ImageKey> = keys
             .flat_map(|(r, q)| [r, q])
@@ -715,7 +780,7 @@ impl FeatureCache {
         missing.sort();
         missing.dedup();
         let t0 = Instant::now();
-        let fresh: Vec<(ImageKey, Result<Vec<Planes>>)> = missing
+        let fresh: Vec<(ImageKey, Result<T>)> = missing
             .into_par_iter()
             .map(|k| {
                 let planes = ds
@@ -729,17 +794,13 @@ impl FeatureCache {
         self.pending.extend(fresh);
     }
 
-    fn bytes(planes: &[Planes]) -> usize {
-        planes.iter().map(|p| p.data.len() * 4).sum()
-    }
-
     /// The pyramid of `key` for the pair at `position`: from the cache, else from `compute`.
     fn get(
         &mut self,
         key: &ImageKey,
         position: usize,
-        compute: impl FnOnce() -> Result<Vec<Planes>>,
-    ) -> Result<Vec<Planes>> {
+        compute: impl FnOnce() -> Result<T>,
+    ) -> Result<T> {
         let needed_later = self.uses.get_mut(key).is_some_and(|q| {
             while q.front().is_some_and(|&u| u <= position) {
                 q.pop_front();
@@ -751,7 +812,7 @@ impl FeatureCache {
             if needed_later {
                 return Ok(planes.clone());
             }
-            self.held_bytes -= Self::bytes(planes);
+            self.held_bytes -= planes.bytes();
             return Ok(self.held.remove(key).unwrap_or_default());
         }
         let planes = match self.pending.remove(key) {
@@ -765,7 +826,7 @@ impl FeatureCache {
         };
         self.computed += 1;
         if needed_later {
-            self.held_bytes += Self::bytes(&planes);
+            self.held_bytes += planes.bytes();
             self.held.insert(key.clone(), planes.clone());
             while self.held_bytes > self.cap_bytes {
                 let next_use = |k: &ImageKey| {
@@ -778,7 +839,7 @@ impl FeatureCache {
                     break;
                 };
                 if let Some(p) = self.held.remove(&farthest) {
-                    self.held_bytes -= Self::bytes(&p);
+                    self.held_bytes -= p.bytes();
                 }
             }
         }
@@ -844,7 +905,7 @@ pub fn track_pair(
 ) -> Result<SinglePair> {
     let cfg = &method.config(cfg);
     let feats = pair_features(ds, p, &method.kind, &mut FeatureCache::new(&[]), 0);
-    let prep = prepare(ds, p, &method.kind, cfg, feats)?;
+    let prep = prepare(ds, p, &method.kind, cfg, feats, None)?;
     let t0 = Instant::now();
     let result = run_prepared(&prep, method.mode(cfg)?, cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;
