@@ -245,8 +245,9 @@ fn bad_input_is_refused() {
     assert!(e.to_string().contains("usable points"), "{e}");
 }
 
-#[test]
-fn the_indirect_baseline_recovers_a_known_pose() {
+/// The fixture's `left_up` frames 0 and 2 of one drive: the dataset, the sequence, the camera and
+/// the true pose of frame 2 in frame 0's camera.
+fn left_up_pair() -> (Dataset, &'static str, relockit_core::rig::RigCamera, Pose) {
     let ds = Dataset::open(fixture()).expect("open");
     let seq = "r__clear_noon";
     let cam = ds
@@ -258,6 +259,12 @@ fn the_indirect_baseline_recovers_a_known_pose() {
     let poses = ds.poses(seq).expect("poses");
     let world_from_cam = |f: usize| poses[f].pose * cam.vehicle_from_cam;
     let truth = world_from_cam(0).inverse() * world_from_cam(2);
+    (ds, seq, cam, truth)
+}
+
+#[test]
+fn the_indirect_baseline_recovers_a_known_pose() {
+    let (ds, seq, cam, truth) = left_up_pair();
     let r = relockit_track::indirect::track_indirect(
         &ds.rgb(seq, "left_up", 0).expect("rgb"),
         &ds.depth(seq, "left_up", 0).expect("depth"),
@@ -285,17 +292,7 @@ fn the_indirect_baseline_recovers_a_known_pose() {
 /// `--method xfeat` does) and the shared P3P RANSAC + LM recover the same known pose.
 #[test]
 fn the_xfeat_baseline_recovers_a_known_pose() {
-    let ds = Dataset::open(fixture()).expect("open");
-    let seq = "r__clear_noon";
-    let cam = ds
-        .manifest
-        .rig()
-        .camera("left_up")
-        .expect("left_up")
-        .clone();
-    let poses = ds.poses(seq).expect("poses");
-    let world_from_cam = |f: usize| poses[f].pose * cam.vehicle_from_cam;
-    let truth = world_from_cam(0).inverse() * world_from_cam(2);
+    let (ds, seq, cam, truth) = left_up_pair();
     let weights =
         relockit_gen::render::pyenv::xfeat_weights(&|m| eprintln!("{m}")).expect("XFeat's weights");
     let net = relockit_train::xfeat::XFeat::load(&weights).expect("load");

@@ -153,6 +153,25 @@ type PairFeatures = (Result<Vec<Planes>>, Result<Vec<Planes>>);
 /// A pair's reference and query keypoints (a learned detector's).
 type PairKeypoints = (Result<KeypointSet>, Result<KeypointSet>);
 
+/// The reference and query image's values of `p` (pair number `position`) from `cache`, made by
+/// `f` when missing.
+fn pair_cached<T: Cached, F: Fn(&image::RgbImage) -> Result<T> + ?Sized>(
+    ds: &Dataset,
+    p: &Pair,
+    f: &F,
+    cache: &mut FeatureCache<T>,
+    position: usize,
+) -> (Result<T>, Result<T>) {
+    let (ref_key, query_key) = image_keys(p);
+    let r = cache.get(&ref_key, position, || {
+        f(&ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?)
+    });
+    let q = cache.get(&query_key, position, || {
+        f(&ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?)
+    });
+    (r, q)
+}
+
 /// The keypoints of the pair at `position` from `cache` (detected when missing); `None` for a
 /// method without a detector.
 fn pair_keypoints(
@@ -165,14 +184,7 @@ fn pair_keypoints(
     let MethodKind::Keypoints(f, _) = kind else {
         return None;
     };
-    let (ref_key, query_key) = image_keys(p);
-    let kr = cache.get(&ref_key, position, || {
-        f(&ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?)
-    });
-    let kq = cache.get(&query_key, position, || {
-        f(&ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?)
-    });
-    Some((kr, kq))
+    Some(pair_cached(ds, p, f.as_ref(), cache, position))
 }
 
 /// The feature pyramids of the pair at `position` from `cache` (computed when missing); `None`
@@ -187,14 +199,7 @@ fn pair_features(
     let MethodKind::Features(f) = kind else {
         return None;
     };
-    let (ref_key, query_key) = image_keys(p);
-    let fr = cache.get(&ref_key, position, || {
-        f(&ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?)
-    });
-    let fq = cache.get(&query_key, position, || {
-        f(&ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame)?)
-    });
-    Some((fr, fq))
+    Some(pair_cached(ds, p, f.as_ref(), cache, position))
 }
 
 /// A pair's inputs for its method (`features` from [`pair_features`] for a feature method,
