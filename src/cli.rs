@@ -205,8 +205,8 @@ pub enum Command {
         benchmark: PathBuf,
         #[arg(long, default_value = "test")]
         split: String,
-        /// gray, indirect, features:<checkpoint folder> (repeat the flag for several methods); a
-        /// suffix @L tracks on at most L pyramid levels (e.g. gray@2).
+        /// gray, indirect, xfeat, identity, features:<checkpoint folder> (repeat the flag for
+        /// several methods); a suffix @L tracks on at most L pyramid levels (e.g. gray@2).
         #[arg(long = "method", default_values_t = vec!["gray".to_string()])]
         methods: Vec<String>,
         #[arg(long)]
@@ -229,8 +229,8 @@ pub enum Command {
         device: String,
     },
     /// The whole experiment for a preset (smoke, medium, paper): generate, align, train GN-Net and
-    /// the contrastive-only ablation, evaluate gray, both models and the indirect baseline on the
-    /// test split, and write a report (tables, plots, alignment accuracy, timings, configs).
+    /// the contrastive-only ablation, evaluate gray, both models and the indirect baselines (ORB,
+    /// XFeat) on the test split, and write a report (tables, plots, alignment accuracy, timings, configs).
     ///
     /// Re-running continues where a killed run stopped; damaged intermediate files are named and redone.
     Reproduce {
