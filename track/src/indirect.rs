@@ -79,6 +79,44 @@ impl Descriptors {
         self.len() == 0
     }
 
+    /// Every distance of `self`'s descriptors to `other`'s, query-major (`[j * self.len() + i]`),
+    /// for unit descriptors of the same length: the dot products as a matrix product (the
+    /// reference descriptors transposed, each query's row accumulated over the dimensions, which
+    /// vectorises along the references), as [`Descriptors::distance`] would give them up to
+    /// rounding. `None` for binary descriptors (Hamming distances are cheap one at a time).
+    pub fn distance_table(&self, other: &Descriptors) -> Option<Vec<u32>> {
+        let (Descriptors::Unit { dim, values: a }, Descriptors::Unit { dim: d2, values: b }) =
+            (self, other)
+        else {
+            return None;
+        };
+        if dim != d2 || *dim == 0 {
+            return None;
+        }
+        let (nr, nq) = (a.len() / dim, b.len() / dim);
+        let mut at = vec![0.0f32; dim * nr];
+        for i in 0..nr {
+            for d in 0..*dim {
+                at[d * nr + i] = a[i * dim + d];
+            }
+        }
+        let mut out = vec![0u32; nq * nr];
+        let mut acc = vec![0.0f32; nr];
+        for (j, row) in out.chunks_exact_mut(nr.max(1)).enumerate().take(nq) {
+            acc.fill(0.0);
+            for (d, col) in at.chunks_exact(nr.max(1)).enumerate() {
+                let v = b[j * dim + d];
+                for (s, &x) in acc.iter_mut().zip(col) {
+                    *s += v * x;
+                }
+            }
+            for (o, &dot) in row.iter_mut().zip(&acc) {
+                *o = unit_distance(dot);
+            }
+        }
+        Some(out)
+    }
+
     /// The distance of descriptor `i` of `self` to descriptor `j` of `other` (of the same kind;
     /// `u32::MAX` between kinds).
     pub fn distance(&self, i: usize, other: &Descriptors, j: usize) -> u32 {
@@ -87,12 +125,19 @@ impl Descriptors {
             (Descriptors::Unit { dim, values: a }, Descriptors::Unit { dim: d2, values: b })
                 if dim == d2 =>
             {
-                let dot = dot_f32(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
-                ((1.0 - f64::from(dot)).max(0.0) * 1e6).round() as u32
+                unit_distance(dot_f32(
+                    &a[i * dim..(i + 1) * dim],
+                    &b[j * dim..(j + 1) * dim],
+                ))
             }
             _ => u32::MAX,
         }
     }
+}
+
+/// The integer distance of two unit descriptors whose dot product is `dot`: `1e6 (1 - dot)`.
+fn unit_distance(dot: f32) -> u32 {
+    ((1.0 - f64::from(dot)).max(0.0) * 1e6).round() as u32
 }
 
 /// `a . b` with eight partial sums, so that the compiler vectorises it (a plain sum of products
@@ -598,8 +643,17 @@ pub fn track_keypoints(
             },
         })
     };
-    let dist = |ri: usize, qi: usize| r.descriptors.distance(ri, &q.descriptors, qi);
-    let corr: Vec<Corr> = match_mutual(kr.len(), kq.len(), dist, matching.ratio, matching.max_dist)
+    let matches = match r.descriptors.distance_table(&q.descriptors) {
+        Some(table) => {
+            let dist = |ri: usize, qi: usize| table[qi * kr.len() + ri];
+            match_mutual(kr.len(), kq.len(), dist, matching.ratio, matching.max_dist)
+        }
+        None => {
+            let dist = |ri: usize, qi: usize| r.descriptors.distance(ri, &q.descriptors, qi);
+            match_mutual(kr.len(), kq.len(), dist, matching.ratio, matching.max_dist)
+        }
+    };
+    let corr: Vec<Corr> = matches
         .iter()
         .filter_map(|&(ri, qi)| corr_of(ri, qi))
         .collect();
@@ -755,6 +809,33 @@ mod tests {
                 .fold(f64::INFINITY, f64::min);
             assert!(best < 1e-6, "seed {seed}: {best}");
         }
+    }
+
+    #[test]
+    fn the_distance_table_is_the_pairwise_distance() {
+        let unit = |n: usize, seed: u64| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut v: Vec<f32> = (0..n * 64).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for d in v.chunks_exact_mut(64) {
+                let norm = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+                d.iter_mut().for_each(|x| *x /= norm);
+            }
+            Descriptors::Unit { dim: 64, values: v }
+        };
+        let (r, q) = (unit(37, 1), unit(11, 2));
+        let table = r.distance_table(&q).expect("unit descriptors");
+        assert_eq!(table.len(), 37 * 11);
+        for j in 0..11 {
+            for i in 0..37 {
+                let d = i64::from(table[j * 37 + i]) - i64::from(r.distance(i, &q, j));
+                assert!(d.abs() <= 2, "{i} {j}: {d}");
+            }
+        }
+        assert!(
+            Descriptors::Binary(vec![[0; 4]])
+                .distance_table(&Descriptors::Binary(vec![[0; 4]]))
+                .is_none()
+        );
     }
 
     #[test]
