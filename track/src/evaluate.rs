@@ -203,7 +203,7 @@ fn pair_features(
 }
 
 /// A pair's inputs for its method (`features` from [`pair_features`] for a feature method,
-/// `keypoints` from [`pair_keypoints`] for a detector; detected here when `None`).
+/// `keypoints` from [`pair_keypoints`] for a detector).
 fn prepare(
     ds: &Dataset,
     p: &Pair,
@@ -223,23 +223,24 @@ fn prepare(
     if matches!(kind, MethodKind::Identity) {
         return Ok(Prepared::Identity);
     }
-    let rgb_r = ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
-    let depth = ds.depth(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
-    let rgb_q = || ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame);
-    if let MethodKind::Keypoints(detect, matching) = kind {
-        let (reference, query) = match keypoints {
-            Some((r, q)) => (r?, q?),
-            None => (detect(&rgb_r)?, detect(&rgb_q()?)?),
-        };
+    let depth = || ds.depth(&p.ref_sequence, &p.ref_camera, p.ref_frame);
+    if let MethodKind::Keypoints(_, matching) = kind {
+        // The detector's keypoints come from the cache: the images themselves are not needed.
+        let (r, q) = keypoints.ok_or_else(|| TrackError::Features("no keypoints".into()))?;
+        let reference = r?;
+        let depth = depth()?;
         return Ok(Prepared::Keypoints {
             reference,
             depth,
             ref_cam: rc.intrinsics,
-            query,
+            query: q?,
             query_cam: qc.intrinsics,
             matching: *matching,
         });
     }
+    let rgb_r = ds.rgb(&p.ref_sequence, &p.ref_camera, p.ref_frame)?;
+    let depth = depth()?;
+    let rgb_q = || ds.rgb(&p.query_sequence, &p.query_camera, p.query_frame);
     if matches!(kind, MethodKind::Indirect) {
         return Ok(Prepared::Indirect {
             ref_rgb: rgb_r,
@@ -910,7 +911,8 @@ pub fn track_pair(
 ) -> Result<SinglePair> {
     let cfg = &method.config(cfg);
     let feats = pair_features(ds, p, &method.kind, &mut FeatureCache::new(&[]), 0);
-    let prep = prepare(ds, p, &method.kind, cfg, feats, None)?;
+    let kps = pair_keypoints(ds, p, &method.kind, &mut FeatureCache::new(&[]), 0);
+    let prep = prepare(ds, p, &method.kind, cfg, feats, kps)?;
     let t0 = Instant::now();
     let result = run_prepared(&prep, method.mode(cfg)?, cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;

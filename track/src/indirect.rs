@@ -21,6 +21,7 @@ use relockit_core::solver::{Kernel, NormalEquations, apply_left, lm_step, point_
 use serde::{Deserialize, Serialize};
 
 use crate::orb::{Descriptor, Keypoint, Nearest, OrbConfig, detect, hamming, match_mutual};
+use crate::result::TrackResult;
 
 /// One image's keypoints (level-0 pixels) and their descriptors, from ORB or a learned detector.
 #[derive(Clone, Debug, Default)]
@@ -167,7 +168,6 @@ pub struct Matching {
     pub ratio: f64,
     pub max_dist: u32,
 }
-use crate::result::TrackResult;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -534,7 +534,7 @@ fn gray(rgb: &image::RgbImage) -> GrayImage {
 }
 
 /// The sizes of a pair's inputs against their cameras: the first that disagrees.
-fn size_mismatch(inputs: [(&str, (u32, u32), &PinholeCamera); 3]) -> Option<String> {
+fn size_mismatch(inputs: &[(&str, (u32, u32), &PinholeCamera)]) -> Option<String> {
     let dims = |w: u32, h: u32| format!("{w}x{h}");
     inputs.iter().find_map(|&(what, (w, h), cam)| {
         ((w, h) != (cam.width, cam.height)).then(|| {
@@ -567,7 +567,7 @@ pub fn track_indirect(
     query_cam: &PinholeCamera,
     cfg: &IndirectConfig,
 ) -> TrackResult {
-    if let Some(reason) = size_mismatch([
+    if let Some(reason) = size_mismatch(&[
         ("reference image", ref_rgb.dimensions(), ref_cam),
         (
             "reference depth",
@@ -606,14 +606,9 @@ pub fn track_keypoints(
     matching: Matching,
     cfg: &IndirectConfig,
 ) -> TrackResult {
-    if (ref_depth.width, ref_depth.height) != (ref_cam.width, ref_cam.height) {
-        return failed(
-            0,
-            format!(
-                "the reference depth is {}x{}, its camera {}x{}",
-                ref_depth.width, ref_depth.height, ref_cam.width, ref_cam.height
-            ),
-        );
+    let depth_size = (ref_depth.width, ref_depth.height);
+    if let Some(reason) = size_mismatch(&[("reference depth", depth_size, ref_cam)]) {
+        return failed(0, reason);
     }
     let (kr, kq) = (&r.keypoints, &q.keypoints);
     if r.descriptors.len() != kr.len() || q.descriptors.len() != kq.len() {

@@ -90,6 +90,17 @@ fn run(cmd: &mut Command, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// The cache's `setup.lock`, held (exclusively) until the returned file is dropped: concurrent
+/// relockit processes set up the cache's environments one at a time.
+fn setup_lock(cache: &Path) -> Result<std::fs::File> {
+    let lock_path = cache.join("setup.lock");
+    let lock = std::fs::File::create(&lock_path)
+        .map_err(|e| GenError::Worker(format!("{}: {e}", lock_path.display())))?;
+    lock.lock()
+        .map_err(|e| GenError::Worker(format!("{}: cannot lock: {e}", lock_path.display())))?;
+    Ok(lock)
+}
+
 /// Creates `<cache>/mitsuba-<ver>-drjit-<ver>` with pip once; later calls reuse it. A lock file
 /// keeps concurrent relockit processes from building it twice; a `.complete` marker is written only
 /// after pip succeeded, so an interrupted setup is redone.
@@ -104,11 +115,7 @@ fn ensure_venv(cache: &Path, progress: &dyn Fn(&str)) -> Result<PathBuf> {
     }
     std::fs::create_dir_all(cache)
         .map_err(|e| GenError::Worker(format!("{}: {e}", cache.display())))?;
-    let lock_path = cache.join("setup.lock");
-    let lock = std::fs::File::create(&lock_path)
-        .map_err(|e| GenError::Worker(format!("{}: {e}", lock_path.display())))?;
-    lock.lock()
-        .map_err(|e| GenError::Worker(format!("{}: cannot lock: {e}", lock_path.display())))?;
+    let _lock = setup_lock(cache)?;
     if complete() && python.is_file() {
         return Ok(python);
     }
@@ -168,9 +175,7 @@ pub fn xfeat_weights(progress: &dyn Fn(&str)) -> Result<PathBuf> {
     }
     let io = |p: &Path, e: std::io::Error| GenError::Worker(format!("{}: {e}", p.display()));
     std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
-    let lock_path = cache.join("setup.lock");
-    let lock = std::fs::File::create(&lock_path).map_err(|e| io(&lock_path, e))?;
-    lock.lock().map_err(|e| io(&lock_path, e))?;
+    let _lock = setup_lock(&cache)?;
     if weights.is_file() {
         return Ok(weights);
     }
