@@ -446,6 +446,10 @@ pub enum BenchCommand {
         /// formulation (to measure the difference).
         #[arg(long)]
         backend_conv: bool,
+        /// Train through burn's autodiff on the CPU instead of relockit's own forward and
+        /// backward passes (`cpu_backward.rs`), to measure the difference.
+        #[arg(long)]
+        burn_autodiff: bool,
     },
     /// Time each registration stage on a fixed synthetic street pair with a known transform; the
     /// clouds are written as PLY for `bench/open3d_align.py`.

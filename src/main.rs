@@ -203,9 +203,11 @@ fn run(cli: &Cli) -> Result<()> {
                     inference_sizes,
                     json,
                     backend_conv,
+                    burn_autodiff,
                 },
         } => {
             relockit_train::model::use_backend_conv(*backend_conv);
+            relockit_train::model::use_burn_autodiff(*burn_autodiff);
             let cfg = train::resolve_config(preset, config.as_deref(), None, None, None)?;
             let size = size.unwrap_or(if preset == "paper" { 512 } else { 128 });
             train::bench(&cfg, size, *steps, device, inference_sizes, *json)

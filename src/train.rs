@@ -140,6 +140,7 @@ pub fn bench(
             "device": device,
             "threads": threads,
             "backend_conv": relockit_train::model::backend_conv(),
+            "burn_autodiff": relockit_train::model::burn_autodiff(),
             "steps": steps,
             "step_s": r.step_s,
             "forward_s": r.forward_s,
@@ -151,18 +152,14 @@ pub fn bench(
         return Ok(());
     }
     println!(
-        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {threads} threads, {} convolution):",
+        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {threads} threads, {}):",
         cfg.data.batch_pairs,
         cfg.model.widths,
         cfg.model.feature_dim,
         cfg.model.feature_dims,
         cfg.data.positives,
         cfg.data.negatives,
-        if relockit_train::model::backend_conv() {
-            "the backend's"
-        } else {
-            "relockit's"
-        },
+        relockit_train::model::training_pass(&dev),
     );
     println!(
         "  median {:.3} s per step (forward + backward + Adam; the forward pass alone {:.3} s) -> {:.2} pairs/s",

@@ -16,20 +16,20 @@
 use rayon::prelude::*;
 
 /// Output channels per kernel block, and pixels per block.
-const LANES: usize = 8;
+pub(crate) const LANES: usize = 8;
 
 /// `c` channels of `h` x `w` values with a zero border of one pixel, stored row by row with a
 /// row's channels together: interior `(ch, y, x)` is `data[((y + 1) * c + ch) * (w + 2) + x + 1]`.
 #[derive(Clone, Debug)]
 pub(crate) struct Act {
-    c: usize,
-    h: usize,
-    w: usize,
-    data: Vec<f32>,
+    pub(crate) c: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) data: Vec<f32>,
 }
 
 impl Act {
-    fn zeros(c: usize, h: usize, w: usize) -> Act {
+    pub(crate) fn zeros(c: usize, h: usize, w: usize) -> Act {
         Act {
             c,
             h,
@@ -39,11 +39,11 @@ impl Act {
     }
 
     /// Floats per stored row (all channels of one row, with the border columns).
-    fn row_len(&self) -> usize {
+    pub(crate) fn row_len(&self) -> usize {
         self.c * (self.w + 2)
     }
 
-    fn index(&self, ch: usize, y: usize, x: usize) -> usize {
+    pub(crate) fn index(&self, ch: usize, y: usize, x: usize) -> usize {
         ((y + 1) * self.c + ch) * (self.w + 2) + x + 1
     }
 
@@ -80,10 +80,10 @@ impl Act {
 /// multiple of [`LANES`]: `weights[(ci * k * k + tap) * o_pad + oc]`.
 #[derive(Clone, Debug)]
 pub(crate) struct Conv {
-    o: usize,
+    pub(crate) o: usize,
     o_pad: usize,
-    c: usize,
-    k: usize,
+    pub(crate) c: usize,
+    pub(crate) k: usize,
     weights: Vec<f32>,
     bias: Vec<f32>,
 }
@@ -113,6 +113,24 @@ impl Conv {
             weights,
             bias: b,
         }
+    }
+
+    /// The layer whose output is the gradient of this layer's input for a gradient of its
+    /// output (the "transposed convolution" for stride 1 and "same" padding): input and output
+    /// channels swapped, taps mirrored, no bias.
+    pub(crate) fn transposed(&self) -> Conv {
+        let taps = self.k * self.k;
+        // `[C][O][tap]`: the new layer's output channel is this one's input channel.
+        let mut weight = vec![0.0; self.c * self.o * taps];
+        for ci in 0..self.c {
+            for oc in 0..self.o {
+                for t in 0..taps {
+                    weight[(ci * self.o + oc) * taps + t] =
+                        self.weights[(ci * taps + (taps - 1 - t)) * self.o_pad + oc];
+                }
+            }
+        }
+        Conv::new(&weight, None, self.c, self.o, self.k)
     }
 }
 
@@ -159,7 +177,7 @@ fn conv_with(x: &Act, layer: &Conv, relu: bool, portable: bool, row_stride: usiz
 }
 
 /// Eight lanes of f32 and the operations [`conv_row`] needs.
-trait Lanes: Copy {
+pub(crate) trait Lanes: Copy {
     type V: Copy;
     fn splat(self, v: f32) -> Self::V;
     fn load(self, s: &[f32; LANES]) -> Self::V;
@@ -171,7 +189,7 @@ trait Lanes: Copy {
 /// Plain arrays: what the compiler makes of them for the build's target (no fused multiply-add,
 /// which would be a library call without the CPU feature).
 #[derive(Clone, Copy)]
-struct Portable;
+pub(crate) struct Portable;
 
 impl Lanes for Portable {
     type V = [f32; LANES];

@@ -155,6 +155,17 @@ impl HostBatch {
         (t(&self.images_a), t(&self.images_b))
     }
 
+    /// Image `i` of the `2B` (`[C, H, W]`): the first images of the pairs, then the second.
+    pub fn image(&self, i: usize) -> &[f32] {
+        let [b, c, h, w] = self.shape;
+        let (all, k) = if i < b {
+            (&self.images_a, i)
+        } else {
+            (&self.images_b, i - b)
+        };
+        &all[k * c * h * w..(k + 1) * c * h * w]
+    }
+
     /// The batch of pairs `pairs` (a range of this batch's pairs), in the same layouts.
     pub fn slice(&self, pairs: std::ops::Range<usize>) -> HostBatch {
         let b = self.shape[0];

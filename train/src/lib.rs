@@ -20,6 +20,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+mod cpu_backward;
 mod cpu_forward;
 pub mod data;
 pub mod feature_stats;

@@ -53,6 +53,38 @@ pub fn use_backend_conv(yes: bool) {
     BACKEND_CONV.store(yes, Ordering::Relaxed);
 }
 
+/// Train through burn's autodiff on the CPU too (`relockit bench train --burn-autodiff`: the
+/// comparison behind `cpu_backward.rs`).
+static BURN_AUTODIFF: AtomicBool = AtomicBool::new(false);
+
+/// Makes every later training step on the CPU run the network through burn's autodiff (`true`)
+/// or through `cpu_backward.rs` (`false`, the default). [`use_backend_conv`] implies it.
+pub fn use_burn_autodiff(yes: bool) {
+    BURN_AUTODIFF.store(yes, Ordering::Relaxed);
+}
+
+/// Whether a CPU training step runs the network through burn's autodiff.
+pub fn burn_autodiff() -> bool {
+    BURN_AUTODIFF.load(Ordering::Relaxed) || backend_conv()
+}
+
+/// Whether training on `device` runs the network's forward and backward passes outside burn
+/// (`cpu_backward.rs`; on the CPU, unless [`use_burn_autodiff`] or [`use_backend_conv`]).
+pub fn cpu_training(device: &Device) -> bool {
+    device.clone().inner() == Device::flex() && !burn_autodiff()
+}
+
+/// What a training step on `device` runs the network through, in words (`relockit bench train`).
+pub fn training_pass(device: &Device) -> &'static str {
+    if device.clone().inner() != Device::flex() || backend_conv() {
+        "the network through burn's autodiff with the backend's convolution"
+    } else if burn_autodiff() {
+        "the network through burn's autodiff with relockit's matrix-product convolution"
+    } else {
+        "the network's forward and backward passes of cpu_backward.rs, the loss in burn"
+    }
+}
+
 /// The largest unfolded input [`conv`] makes (autodiff keeps it for the backward pass); a larger
 /// layer (the paper preset's 8 pairs of 512x512 on the CPU) uses the backend's convolution, which
 /// keeps only its input.
@@ -209,6 +241,38 @@ impl UNet {
             decoder: self.decoder.iter().map(block).collect::<Option<_>>()?,
             heads: self.heads.iter().map(layer).collect::<Option<_>>()?,
         })
+    }
+}
+
+impl UNet {
+    /// The gradients `g` of [`Self::cpu_net`]'s layers as burn's gradients of this network's
+    /// parameters, as tensors on `device` (the autodiff device's inner one, where burn's
+    /// backward pass leaves them).
+    pub(crate) fn cpu_gradients(
+        &self,
+        g: crate::cpu_backward::NetGrad,
+        device: &Device,
+    ) -> burn::optim::GradientsParams {
+        use crate::cpu_backward::LayerGrad;
+        let mut out = burn::optim::GradientsParams::new();
+        let mut put = |l: &Conv2d, grad: LayerGrad| {
+            let dims = l.weight.dims();
+            let weight = Tensor::<4>::from_data(TensorData::new(grad.weight, dims), device);
+            out.register(l.weight.id, weight);
+            if let Some(b) = &l.bias {
+                let bias = Tensor::<1>::from_data(TensorData::new(grad.bias, [dims[0]]), device);
+                out.register(b.id, bias);
+            }
+        };
+        let blocks = self.encoder.iter().zip(g.encoder);
+        for (block, [first, second]) in blocks.chain(self.decoder.iter().zip(g.decoder)) {
+            put(&block.first, first);
+            put(&block.second, second);
+        }
+        for (head, grad) in self.heads.iter().zip(g.heads) {
+            put(head, grad);
+        }
+        out
     }
 }
 

@@ -19,6 +19,7 @@ use relockit_core::progress::Progress;
 
 use crate::checkpoint::{self, CheckpointState};
 use crate::config::TrainConfig;
+use crate::cpu_backward::{LevelMap, NetGrad, Tape, TrainNet};
 use crate::data::{self, BatchSpec, HostBatch};
 use crate::loss::level_loss;
 use crate::model::UNet;
@@ -76,9 +77,44 @@ fn value(t: Tensor<1>) -> f64 {
 
 /// Forward pass of both images of every pair (one network call) and the loss of every level.
 pub fn forward(model: &UNet, batch: &HostBatch, cfg: &TrainConfig, device: &Device) -> Terms {
-    let b = batch.shape[0];
+    if crate::model::cpu_training(device)
+        && let Some(net) = model.cpu_net()
+    {
+        // The images on the rayon pool through the CPU inference path (as a training step's).
+        use rayon::prelude::*;
+        let [b, c, h, w] = batch.shape;
+        let maps: Vec<_> = (0..2 * b)
+            .into_par_iter()
+            .map(|i| net.forward(batch.image(i), c, h, w))
+            .collect();
+        let pyramid = (0..maps.first().map_or(0, Vec::len))
+            .map(|l| {
+                let (d, wl, hl, _) = maps[0][l];
+                let values = maps.iter().flat_map(|m| m[l].3.iter().copied()).collect();
+                Tensor::<4>::from_data(TensorData::new(values, [2 * b, d, hl, wl]), device)
+            })
+            .collect();
+        return pyramid_loss(pyramid, batch, cfg, device);
+    }
+    burn_forward(model, batch, cfg, device)
+}
+
+/// [`forward`] through burn's forward pass (on an autodiff device: differentiable).
+fn burn_forward(model: &UNet, batch: &HostBatch, cfg: &TrainConfig, device: &Device) -> Terms {
     let (ia, ib) = batch.images(device);
     let pyramid = model.forward(Tensor::cat(vec![ia, ib], 0));
+    pyramid_loss(pyramid, batch, cfg, device)
+}
+
+/// The loss of every level of `pyramid` (`pyramid[l]`: `[2B, D, H_l, W_l]`, the batch's first
+/// images then its second images).
+fn pyramid_loss(
+    pyramid: Vec<Tensor<4>>,
+    batch: &HostBatch,
+    cfg: &TrainConfig,
+    device: &Device,
+) -> Terms {
+    let b = batch.shape[0];
     let mut total: Option<Tensor<1>> = None;
     let (mut pos, mut neg, mut gn, mut dist) = (0.0, 0.0, 0.0, 0.0);
     let levels = pyramid.len();
@@ -130,12 +166,95 @@ pub fn gradients(
     device: &Device,
 ) -> (GradientsParams, StepTerms) {
     let b = batch.shape[0];
+    if crate::model::cpu_training(device)
+        && let Some(net) = model.cpu_net()
+    {
+        return gradients_on_cpu(model, &TrainNet::new(net), batch, cfg, device);
+    }
     if device.clone().inner() == Device::flex() && b > 1 {
         let parts: Vec<HostBatch> = (0..b).map(|k| batch.slice(k..k + 1)).collect();
         gradients_of_parts(model, &parts, cfg, device, true)
     } else {
         gradients_of_parts(model, std::slice::from_ref(batch), cfg, device, false)
     }
+}
+
+/// [`gradients`] with the network's forward and backward passes outside burn
+/// (`cpu_backward.rs`): every image's pass on the rayon pool, each pair's loss in burn at once
+/// (the levels' maps as autodiff leaves, for their gradients), then every image's backward pass;
+/// the images' gradients are summed in image order (the same on every machine).
+fn gradients_on_cpu(
+    model: &UNet,
+    net: &TrainNet,
+    batch: &HostBatch,
+    cfg: &TrainConfig,
+    device: &Device,
+) -> (GradientsParams, StepTerms) {
+    use rayon::prelude::*;
+    let [b, c, h, w] = batch.shape;
+    let passes: Vec<(Vec<LevelMap>, Tape)> = (0..2 * b)
+        .into_par_iter()
+        .map(|i| net.forward(batch.image(i), c, h, w))
+        .collect();
+    let share = 1.0 / b as f64;
+    // Per pair: the gradients of its two images' levels, and its loss terms.
+    let losses: Vec<([Vec<Vec<f32>>; 2], StepTerms)> = (0..b)
+        .into_par_iter()
+        .map(|k| {
+            let part = batch.slice(k..k + 1);
+            let leaves: Vec<Tensor<4>> = passes[k]
+                .0
+                .iter()
+                .zip(&passes[b + k].0)
+                .map(|(fa, fb)| {
+                    let values = [fa.values.as_slice(), fb.values.as_slice()].concat();
+                    Tensor::<4>::from_data(TensorData::new(values, [2, fa.d, fa.h, fa.w]), device)
+                        .require_grad()
+                })
+                .collect();
+            let terms = pyramid_loss(leaves.clone(), &part, cfg, device);
+            let total = value(terms.total.clone().detach());
+            let grads = (terms.total * share).backward();
+            let mut d = [Vec::new(), Vec::new()];
+            for (leaf, fa) in leaves.iter().zip(&passes[k].0) {
+                let n = fa.values.len();
+                let mut g = leaf
+                    .grad(&grads)
+                    .and_then(|g| g.into_data().try_to_vec::<f32>().ok())
+                    .filter(|g| g.len() == 2 * n)
+                    .unwrap_or_else(|| vec![0.0; 2 * n]);
+                d[1].push(g.split_off(n));
+                d[0].push(g);
+            }
+            let t = StepTerms {
+                total,
+                positive: terms.positive,
+                negative: terms.negative,
+                gn: terms.gn,
+                gn_distance: terms.gn_distance,
+            };
+            (d, t)
+        })
+        .collect();
+    let image_grads: Vec<NetGrad> = passes
+        .par_iter()
+        .enumerate()
+        .map(|(i, (_, tape))| net.backward(tape, &losses[i % b].0[i / b]))
+        .collect();
+    let mut images = image_grads.into_iter();
+    let mut sum = images.next().expect("at least one image");
+    for g in images {
+        sum.add(&g);
+    }
+    let mut terms = StepTerms::default();
+    for (_, t) in &losses {
+        terms.total += share * t.total;
+        terms.positive += share * t.positive;
+        terms.negative += share * t.negative;
+        terms.gn += share * t.gn;
+        terms.gn_distance += share * t.gn_distance;
+    }
+    (model.cpu_gradients(sum, &device.clone().inner()), terms)
 }
 
 /// [`gradients`] of a batch cut into `parts`, run at once on the rayon pool (`parallel`) or one
@@ -155,7 +274,7 @@ fn gradients_of_parts(
         // leaves): burn merges the graphs of tensors that meet, so parts sharing the parameters
         // would share one tape, and one part's backward would consume the other's.
         let local = model.valid().train();
-        let terms = forward(&local, part, cfg, device);
+        let terms = burn_forward(&local, part, cfg, device);
         let total = value(terms.total.clone().detach());
         let grads = GradientsParams::from_grads((terms.total * share(part)).backward(), &local);
         let t = StepTerms {
@@ -562,6 +681,67 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
 mod tests {
     use super::*;
     use crate::checkpoint::model_weights;
+
+    /// The network's training pass outside burn (`cpu_backward.rs`) gives burn autodiff's
+    /// gradients and loss terms up to rounding, on a net whose widths and feature sizes fill no
+    /// kernel block, an image whose rows have a tail past the last block, and two pairs.
+    #[test]
+    fn the_cpu_training_pass_gives_burns_gradients() {
+        let mut cfg = TrainConfig::default();
+        cfg.model.widths = vec![5, 12, 9];
+        cfg.model.feature_dim = 6;
+        cfg.model.feature_dims = vec![6, 3];
+        cfg.data.batch_pairs = 2;
+        cfg.data.positives = 48;
+        cfg.data.negatives = 48;
+        let mut batch = crate::bench::synthetic_batch(&cfg, 36, 5);
+        // 36 x 20: level 0 rows of 20 pixels (two blocks and a tail), level 2 of 5.
+        let [b, c, _, _] = batch.shape;
+        let crop =
+            |v: &[f32]| -> Vec<f32> { v.chunks(36).flat_map(|r| r[..20].to_vec()).collect() };
+        batch.images_a = crop(&batch.images_a);
+        batch.images_b = crop(&batch.images_b);
+        batch.shape = [b, c, 36, 20];
+        let ad = Device::flex().autodiff();
+        ad.seed(4);
+        let model = UNet::new(&cfg.model, &ad);
+        let net = TrainNet::new(model.cpu_net().expect("plain layers"));
+        let stepped = |grads: GradientsParams| {
+            let mut sgd = burn::optim::SgdConfig::new().init();
+            let next = sgd.step(1.0, model.clone(), grads);
+            model_weights(&next)
+        };
+        let (ours, our_terms) = gradients_on_cpu(&model, &net, &batch, &cfg, &ad);
+        let (burns, burn_terms) =
+            gradients_of_parts(&model, std::slice::from_ref(&batch), &cfg, &ad, false);
+        let before = model_weights(&model);
+        let grad = |w: Vec<f32>| {
+            w.iter()
+                .zip(&before)
+                .map(|(a, b)| a - b)
+                .collect::<Vec<_>>()
+        };
+        let (ours, burns) = (grad(stepped(ours)), grad(stepped(burns)));
+        assert_eq!(ours.len(), burns.len());
+        let scale = burns.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        let worst = ours
+            .iter()
+            .zip(&burns)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            scale > 0.0 && worst < 1e-4 * scale,
+            "gradients differ by {worst} of {scale}"
+        );
+        for (a, b) in [
+            (our_terms.total, burn_terms.total),
+            (our_terms.positive, burn_terms.positive),
+            (our_terms.gn, burn_terms.gn),
+            (our_terms.gn_distance, burn_terms.gn_distance),
+        ] {
+            assert!((a - b).abs() < 1e-4 * b.abs().max(1.0), "{a} against {b}");
+        }
+    }
 
     /// A step cut into parts: the parts run at once give exactly the gradients of the same parts
     /// run one after the other (no shared state between them), every time of 25, and the
