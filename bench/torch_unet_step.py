@@ -120,6 +120,8 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads (default: what relockit reports it used)")
+    ap.add_argument("--burn-autodiff", action="store_true",
+                    help="also time relockit's step through burn's autodiff (`bench train --burn-autodiff`)")
     a = ap.parse_args()
 
     cmd = [a.relockit, "bench", "train", "--json", "--steps", str(a.steps)]
@@ -154,10 +156,18 @@ def main():
         opt.step()
 
     torch_step = median_time(step, a.steps)
+    burn = None
+    if a.burn_autodiff:
+        run = cmd + ["--burn-autodiff"]
+        print("running", " ".join(run), file=sys.stderr)
+        burn = json.loads(subprocess.run(run, check=True, capture_output=True, text=True).stdout)
     print(f"train step, {bp} pairs of {size}x{size}, widths {model['widths']}, D {model['feature_dim']}, "
-          f"{n} + {n} samples, {torch.get_num_threads()} threads:")
+          f"{n} + {m} samples, {torch.get_num_threads()} threads:")
     print(f"  relockit {ours['step_s']:.3f} s   torch {torch.__version__} {torch_step:.3f} s   "
           f"relockit / torch = {ours['step_s'] / torch_step:.2f}")
+    if burn is not None:
+        print(f"  relockit through burn's autodiff {burn['step_s']:.3f} s   "
+              f"/ torch = {burn['step_s'] / torch_step:.2f}")
     with torch.no_grad():
         net.eval()
         for inf in ours["inference"]:

@@ -266,6 +266,14 @@ pub enum Command {
         /// the preset nearest to its image width); --steps still overrides its steps.
         #[arg(long)]
         train_config: Option<PathBuf>,
+        /// Training seeds per model (runs gn, gn-seed1, ...; the report gives their mean and
+        /// spread).
+        #[arg(long, default_value_t = 2)]
+        seeds: usize,
+        /// Leave out the GN-Net run on labels from the renderer's exact truth (gn-truth, which
+        /// needs a second alignment with `--correspondences-from ground_truth`).
+        #[arg(long)]
+        no_truth_run: bool,
     },
     /// The `reproduce` pipeline as Slurm jobs chained by `--dependency=afterok`: generate (an
     /// array of --shards), check, align (array), train both models (on --gpu-partition when
@@ -300,6 +308,12 @@ pub enum Command {
         /// Training config (TOML) of both models, as for reproduce.
         #[arg(long)]
         train_config: Option<PathBuf>,
+        /// Training seeds per model, as for reproduce.
+        #[arg(long, default_value_t = 2)]
+        seeds: usize,
+        /// Leave out the exact-truth-label run, as for reproduce.
+        #[arg(long)]
+        no_truth_run: bool,
         /// Print the plan, the job scripts and the sbatch lines; submit nothing.
         #[arg(long)]
         dry_run: bool,

@@ -53,7 +53,9 @@ fn run(cli: &Cli) -> Result<()> {
                 device,
                 !no_recording,
                 !no_progress,
+                None,
             )
+            .map(|_| ())
         }
         Command::Track {
             benchmark,
@@ -134,6 +136,8 @@ fn run(cli: &Cli) -> Result<()> {
             stage,
             shard,
             train_config,
+            seeds,
+            no_truth_run,
         } => reproduce::reproduce(&reproduce::Options {
             preset: preset.clone(),
             out: out
@@ -146,6 +150,8 @@ fn run(cli: &Cli) -> Result<()> {
             stage: *stage,
             shard: *shard,
             train_config: train_config.clone(),
+            seeds: (*seeds).max(1),
+            truth_run: !no_truth_run,
         }),
         Command::Slurm {
             preset,
@@ -157,6 +163,8 @@ fn run(cli: &Cli) -> Result<()> {
             steps,
             select_pairs,
             train_config,
+            seeds,
+            no_truth_run,
             dry_run,
         } => slurm::slurm(&slurm::Options {
             target: preset.clone(),
@@ -168,6 +176,8 @@ fn run(cli: &Cli) -> Result<()> {
             steps: *steps,
             select_pairs: (*select_pairs).max(1),
             train_config: train_config.clone(),
+            seeds: (*seeds).max(1),
+            truth_run: !no_truth_run,
             dry_run: *dry_run,
         }),
         Command::Features {

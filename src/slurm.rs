@@ -34,6 +34,9 @@ pub struct Options {
     pub steps: Option<usize>,
     pub select_pairs: usize,
     pub train_config: Option<PathBuf>,
+    /// Training seeds per model and the exact-truth-label run, as for `reproduce`.
+    pub seeds: usize,
+    pub truth_run: bool,
     pub dry_run: bool,
 }
 
@@ -109,7 +112,17 @@ fn size_of(scene: &Path) -> Result<Size> {
     })
 }
 
-fn jobs(size: &Size, shards: usize, gpu: bool, select_pairs: usize) -> Vec<Job> {
+fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
+    let (shards, gpu, select_pairs) =
+        (opts.shards, opts.gpu_partition.is_some(), opts.select_pairs);
+    // Feature models: every seed of both, and GN-Net on exact-truth labels.
+    let models = 2 * opts.seeds + usize::from(opts.truth_run);
+    let label_sets = 1 + usize::from(opts.truth_run);
+    let seeds = if opts.seeds == 1 {
+        "one seed".to_owned()
+    } else {
+        format!("{} seeds", opts.seeds)
+    };
     let align_tasks = shards.min(size.sequence_pairs).max(1);
     let eval_tasks = shards.min(size.test_pairs).max(1);
     let feature = EVAL_FEATURE_CORE_S_PER_PAIR_256 * size.pixels / 65_536.0;
@@ -139,18 +152,33 @@ fn jobs(size: &Size, shards: usize, gpu: bool, select_pairs: usize) -> Vec<Job> 
         Job {
             name: "align",
             what: format!(
-                "lidar ground truth of {} sequence pairs ({} query frames)",
-                size.sequence_pairs, size.query_frames
+                "lidar ground truth of {} sequence pairs ({} query frames){}",
+                size.sequence_pairs,
+                size.query_frames,
+                if opts.truth_run {
+                    ", again with exact-truth labels"
+                } else {
+                    ""
+                }
             ),
             stage: Some(Stage::Align),
             tasks: align_tasks,
             gpu: false,
             after: vec![1],
-            core_hours: hours(size.query_frames as f64 * ALIGN_CORE_S_PER_QUERY_FRAME),
+            core_hours: hours(
+                (label_sets * size.query_frames) as f64 * ALIGN_CORE_S_PER_QUERY_FRAME,
+            ),
         },
         Job {
             name: "train-gn",
-            what: "train GN-Net (Gauss-Newton + contrastive loss)".into(),
+            what: format!(
+                "train GN-Net (Gauss-Newton + contrastive loss), {seeds}{}",
+                if opts.truth_run {
+                    ", then on exact-truth labels"
+                } else {
+                    ""
+                }
+            ),
             stage: Some(Stage::TrainGn),
             tasks: 1,
             gpu,
@@ -159,7 +187,7 @@ fn jobs(size: &Size, shards: usize, gpu: bool, select_pairs: usize) -> Vec<Job> 
         },
         Job {
             name: "train-contrastive",
-            what: "train the contrastive-only ablation".into(),
+            what: format!("train the contrastive-only ablation, {seeds}"),
             stage: Some(Stage::TrainContrastive),
             tasks: 1,
             gpu,
@@ -169,7 +197,7 @@ fn jobs(size: &Size, shards: usize, gpu: bool, select_pairs: usize) -> Vec<Job> 
         Job {
             name: "select",
             what: format!(
-                "every checkpoint of both models on about {} of the {} validation pairs",
+                "every checkpoint of the {models} runs on about {} of the {} validation pairs",
                 select_pairs.min(size.val_pairs),
                 size.val_pairs
             ),
@@ -182,8 +210,9 @@ fn jobs(size: &Size, shards: usize, gpu: bool, select_pairs: usize) -> Vec<Job> 
         Job {
             name: "evaluate",
             what: format!(
-                "{} test pairs x 6 methods in {eval_tasks} slices",
-                size.test_pairs
+                "{} test pairs x {} methods in {eval_tasks} slices",
+                size.test_pairs,
+                4 + models
             ),
             stage: Some(Stage::Evaluate),
             tasks: eval_tasks,
@@ -191,7 +220,9 @@ fn jobs(size: &Size, shards: usize, gpu: bool, select_pairs: usize) -> Vec<Job> 
             after: vec![5],
             core_hours: hours(
                 size.test_pairs as f64
-                    * (EVAL_CLASSIC_CORE_S_PER_PAIR + EVAL_XFEAT_CORE_S_PER_PAIR + 2.0 * feature),
+                    * (EVAL_CLASSIC_CORE_S_PER_PAIR
+                        + EVAL_XFEAT_CORE_S_PER_PAIR
+                        + models as f64 * feature),
             ),
         },
         Job {
@@ -267,6 +298,10 @@ fn script(job: &Job, opts: &Options, target: &str, exe: &Path, out: &Path) -> St
     if let Some(n) = opts.steps {
         cmd.extend(["--steps".into(), n.to_string()]);
     }
+    cmd.extend(["--seeds".into(), opts.seeds.to_string()]);
+    if !opts.truth_run {
+        cmd.push("--no-truth-run".into());
+    }
     if let Some(f) = &opts.train_config {
         cmd.extend([
             "--train-config".into(),
@@ -334,12 +369,7 @@ pub fn slurm(opts: &Options) -> Result<()> {
         opts.target.clone()
     };
     let size = size_of(&scene)?;
-    let jobs = jobs(
-        &size,
-        opts.shards,
-        opts.gpu_partition.is_some(),
-        opts.select_pairs,
-    );
+    let jobs = jobs(&size, opts);
     let out = absolute(&opts.out)?;
     let exe = std::env::current_exe().context("the path of this relockit binary")?;
     let dir = out.join("slurm");

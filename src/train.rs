@@ -60,7 +60,8 @@ pub fn train(
     device: &str,
     record: bool,
     progress: bool,
-) -> Result<()> {
+    early_stop: Option<relockit_train::training::EarlyStop<'_>>,
+) -> Result<relockit_train::training::TrainSummary> {
     let alignment = alignment.map_or_else(|| benchmark.join("alignment"), Path::to_path_buf);
     let out = out.map_or_else(|| default_out(benchmark, cfg.loss.mode), Path::to_path_buf);
     let say = |m: &str| eprintln!("{m}");
@@ -74,6 +75,7 @@ pub fn train(
         record,
         progress,
         say: &say,
+        early_stop,
     };
     let t = Instant::now();
     let s = relockit_train::training::train(&opts)
@@ -95,7 +97,7 @@ pub fn train(
     }
     let summary = out.join("summary.json");
     relockit_core::atomic::write_bytes(&summary, serde_json::to_string_pretty(&s)?.as_bytes())?;
-    Ok(())
+    Ok(s)
 }
 
 pub fn features(checkpoint: &Path, image: &Path, out: &Path, device: &str) -> Result<()> {

@@ -137,6 +137,105 @@ fn a_few_steps_reduce_the_loss_and_features_are_written() {
     assert_eq!((pca.width(), pca.height()), (96, 40));
 }
 
+/// Early stopping in the real trainer, with a scripted score per checkpoint: the run stops once
+/// `patience` checkpoints in a row have not beaten the best, `early_stop.json` says where and
+/// why, its weights at that step are an uninterrupted run's, and running it again trains nothing
+/// (the earlier checkpoints are scored again, as a resumed run's).
+#[test]
+fn early_stopping_ends_a_run_after_patience_checkpoints_without_a_better_score() {
+    use relockit_train::training::{EarlyStop, TrainOptions};
+    let bench = fixture();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut cfg = relockit_train::TrainConfig::from_toml(SMALL, "small").expect("config");
+    cfg.run.steps = 12;
+    let scores = [
+        (2, 0.1),
+        (4, 0.3),
+        (6, 0.2),
+        (8, 0.25),
+        (10, 0.9),
+        (12, 0.9),
+    ];
+    let calls = std::sync::Mutex::new(Vec::new());
+    let score = |step: usize, ck: &Path| -> relockit_train::Result<f64> {
+        assert!(
+            ck.join("model.bpk").is_file(),
+            "{} is no checkpoint",
+            ck.display()
+        );
+        calls.lock().expect("lock").push(step);
+        Ok(scores
+            .iter()
+            .find(|s| s.0 == step)
+            .expect("a checkpoint step")
+            .1)
+    };
+    let say = |m: &str| eprintln!("{m}");
+    fn options<'a>(
+        bench: &Path,
+        out: &Path,
+        config: &relockit_train::TrainConfig,
+        say: &'a dyn Fn(&str),
+        early_stop: Option<EarlyStop<'a>>,
+    ) -> TrainOptions<'a> {
+        TrainOptions {
+            benchmark: bench.to_path_buf(),
+            alignment: bench.join("alignment"),
+            out: out.to_path_buf(),
+            config: config.clone(),
+            resume: true,
+            device: relockit_train::device("cpu").expect("cpu"),
+            record: false,
+            progress: false,
+            say,
+            early_stop,
+        }
+    }
+    let opts = |out: &Path, early| options(bench, out, &cfg, &say, early);
+    let early = || EarlyStop {
+        patience: 2,
+        score: &score,
+    };
+    let run = dir.path().join("stopped");
+    let s = relockit_train::training::train(&opts(&run, Some(early()))).expect("train");
+    // The best score is step 4's; steps 6 and 8 did not beat it.
+    assert_eq!(s.steps, 8);
+    assert_eq!(*calls.lock().expect("lock"), vec![2, 4, 6, 8]);
+    let record: relockit_train::training::EarlyStopRecord =
+        serde_json::from_slice(&std::fs::read(run.join("early_stop.json")).expect("read"))
+            .expect("early_stop.json");
+    assert_eq!(record.stopped_at, Some(8));
+    assert_eq!(record.best_step, Some(4));
+    assert_eq!(record.scores.len(), 4);
+    let steps: Vec<usize> = relockit_train::checkpoint::list(&run)
+        .into_iter()
+        .map(|c| c.0)
+        .collect();
+    assert_eq!(steps, vec![2, 4, 6, 8]);
+    assert_eq!(losses(&run).len(), 8);
+    // The same steps of a run without early stopping give the same weights.
+    let whole = dir.path().join("whole");
+    let w = relockit_train::training::train(&opts(&whole, None)).expect("train");
+    assert_eq!(w.steps, 12);
+    // Compared as weights: the .bpk files also hold random parameter ids.
+    let dev = relockit_train::device("cpu").expect("cpu");
+    let weights = |r: &Path| {
+        relockit_train::checkpoint::weights(&relockit_train::checkpoint::step_dir(r, 8), &dev)
+            .expect("weights")
+    };
+    assert!(
+        weights(&run) == weights(&whole),
+        "the stopped run's weights differ"
+    );
+    assert_eq!(losses(&run), losses(&whole)[..8]);
+    // Again: the earlier checkpoints are scored again, and nothing more is trained.
+    calls.lock().expect("lock").clear();
+    let again = relockit_train::training::train(&opts(&run, Some(early()))).expect("train");
+    assert_eq!(again.steps, 8);
+    assert_eq!(*calls.lock().expect("lock"), vec![2, 4, 6, 8]);
+    assert_eq!(relockit_train::checkpoint::list(&run).len(), 4);
+}
+
 #[test]
 fn resume_after_a_kill_gives_the_weights_of_an_uninterrupted_run() {
     let bench = fixture();

@@ -95,6 +95,58 @@ pub struct Options {
     /// Both models' training config (the loss is set per model; `steps` still overrides),
     /// instead of the preset's.
     pub train_config: Option<PathBuf>,
+    /// Training seeds per model (runs `gn`, `gn-seed1`, ...).
+    pub seeds: usize,
+    /// One more GN-Net run on correspondences from the renderer's exact truth (`gn-truth`).
+    pub truth_run: bool,
+}
+
+/// One training run of the pipeline.
+struct RunPlan {
+    /// The run folder's name (`gn`, `gn-seed1`, `contrastive`, `gn-truth`).
+    name: String,
+    loss: relockit_train::config::LossMode,
+    seed_offset: u64,
+    labels: stages::Labels,
+    stage: Stage,
+}
+
+/// The runs: every seed of both models, then GN-Net on exact-truth labels.
+fn run_plans(opts: &Options) -> Vec<RunPlan> {
+    use relockit_train::config::LossMode;
+    let mut v = Vec::new();
+    for (loss, base, stage) in [
+        (LossMode::Both, "gn", Stage::TrainGn),
+        (
+            LossMode::Contrastive,
+            "contrastive",
+            Stage::TrainContrastive,
+        ),
+    ] {
+        for seed in 0..opts.seeds.max(1) {
+            v.push(RunPlan {
+                name: if seed == 0 {
+                    base.to_owned()
+                } else {
+                    format!("{base}-seed{seed}")
+                },
+                loss,
+                seed_offset: seed as u64,
+                labels: stages::Labels::Lidar,
+                stage,
+            });
+        }
+    }
+    if opts.truth_run {
+        v.push(RunPlan {
+            name: "gn-truth".into(),
+            loss: LossMode::Both,
+            seed_offset: 0,
+            labels: stages::Labels::Truth,
+            stage: Stage::TrainGn,
+        });
+    }
+    v
 }
 
 /// `runs/PRESET`, or `runs/<stem>` for a scene file.
@@ -153,7 +205,19 @@ pub fn reproduce(opts: &Options) -> Result<()> {
     let ds = Dataset::open(&bench).with_context(|| format!("opening {}", bench.display()))?;
     let pairs = crate::align::all_alignment_pairs(&ds);
     if want(Stage::Align) {
-        let mine = &pairs[opts.shard.range(pairs.len())];
+        // The lidar labels of every sequence pair, and the exact-truth labels for the truth run.
+        let mut all: Vec<(stages::Labels, String, String)> = pairs
+            .iter()
+            .map(|(r, q)| (stages::Labels::Lidar, r.clone(), q.clone()))
+            .collect();
+        if opts.truth_run {
+            all.extend(
+                pairs
+                    .iter()
+                    .map(|(r, q)| (stages::Labels::Truth, r.clone(), q.clone())),
+            );
+        }
+        let mine = &all[opts.shard.range(all.len())];
         stages.run("align", || align_stage(&bench, mine))?;
     }
     if last(Stage::Align) {
@@ -161,46 +225,61 @@ pub fn reproduce(opts: &Options) -> Result<()> {
     }
 
     let mut runs = Vec::new();
-    use relockit_train::config::LossMode;
-    for (loss, name, stage) in [
-        (LossMode::Both, "gn", Stage::TrainGn),
-        (
-            LossMode::Contrastive,
-            "contrastive",
-            Stage::TrainContrastive,
-        ),
-    ] {
-        let cfg = match &opts.train_config {
-            Some(file) => {
-                crate::train::resolve_config("default", Some(file), Some(loss), opts.steps, None)?
-            }
+    let stop_subset = select::select_subset(&bench, opts.select_pairs)?.0;
+    for plan in run_plans(opts) {
+        let mut cfg = match &opts.train_config {
+            Some(file) => crate::train::resolve_config(
+                "default",
+                Some(file),
+                Some(plan.loss),
+                opts.steps,
+                None,
+            )?,
             None => {
                 let mut cfg = crate::train::resolve_config(
                     p.train_preset,
                     None,
-                    Some(loss),
+                    Some(plan.loss),
                     opts.steps.or((p.steps > 0).then_some(p.steps)),
                     None,
                 )?;
                 if let Some(c) = p.crop {
                     cfg.data.crop = c;
                 }
+                if let Some(every) = p.checkpoint_every {
+                    cfg.run.checkpoint_every = every;
+                }
                 cfg
             }
         };
+        cfg.run.seed += plan.seed_offset;
         cfg.validate()
             .map_err(|m| anyhow!("training config of preset {}: {m}", opts.preset))?;
-        let run = bench.join("training").join(name);
-        if want(stage) {
-            stages.run(stage.name(), || {
-                train_stage(&bench, &run, cfg, &opts.device, opts.progress)
+        let run = bench.join("training").join(&plan.name);
+        if want(plan.stage) {
+            let stop = stages::StopRule {
+                patience: p.patience,
+                subset: stop_subset,
+            };
+            let label = format!("train-{}", plan.name);
+            stages.run(&label, || {
+                train_stage(
+                    &bench,
+                    &run,
+                    plan.labels,
+                    cfg,
+                    &opts.device,
+                    opts.progress,
+                    Some(stop),
+                )
             })?;
         }
-        if last(stage) {
-            return Ok(());
-        }
-        runs.push(run);
+        runs.push((plan.stage, run));
     }
+    if only.is_some_and(|s| matches!(s, Stage::TrainGn | Stage::TrainContrastive)) {
+        return Ok(());
+    }
+    let runs: Vec<PathBuf> = runs.into_iter().map(|(_, r)| r).collect();
 
     let selection = if want(Stage::Select) {
         stages.run("select", || {

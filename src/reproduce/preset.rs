@@ -12,6 +12,12 @@ pub struct Preset {
     pub steps: usize,
     /// Training crop (0: whole images).
     pub crop: Option<u32>,
+    /// Checkpoint (and score on the validation split) every this many steps (`None`: the
+    /// training preset's).
+    pub checkpoint_every: Option<usize>,
+    /// Early stopping: stop a run once this many checkpoints in a row have not raised its
+    /// validation tracking AUC (0: train all `steps`).
+    pub patience: usize,
 }
 
 pub(super) fn preset(name: &str) -> Result<Preset> {
@@ -22,13 +28,19 @@ pub(super) fn preset(name: &str) -> Result<Preset> {
             train_preset: "default",
             steps: 300,
             crop: None,
+            checkpoint_every: None,
+            patience: 0,
         },
         "medium" => Preset {
             name: "medium",
             scene: "medium.toml",
             train_preset: "default",
-            steps: 1000,
+            // 5x the former 1000 steps at most; a checkpoint (and its validation tracking)
+            // every 250 steps, and a run stops after 1000 steps without a better one.
+            steps: 5000,
             crop: Some(128),
+            checkpoint_every: Some(250),
+            patience: 4,
         },
         "paper" => Preset {
             name: "paper",
@@ -36,6 +48,8 @@ pub(super) fn preset(name: &str) -> Result<Preset> {
             train_preset: "paper",
             steps: 0,
             crop: None,
+            checkpoint_every: None,
+            patience: 4,
         },
         other => bail!(
             "unknown preset {other:?}: use smoke, medium or paper, or give a scene file (.toml)"

@@ -71,6 +71,14 @@ pub(super) struct TrainRow {
     pub(super) first_loss: f64,
     pub(super) last_loss: f64,
     pub(super) seconds: f64,
+    /// The run's training seed (`run.seed` of its config).
+    pub(super) seed: Option<u64>,
+    /// Where its correspondences came from: `lidar` or `exact truth` (`alignment-truth/`).
+    pub(super) labels: &'static str,
+    /// Training pairs (inter- and intra-sequence) it drew from.
+    pub(super) train_pairs: Option<usize>,
+    /// The step early stopping ended it at (none: it ran all its steps).
+    pub(super) stopped_at: Option<usize>,
 }
 
 pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
@@ -86,10 +94,26 @@ pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
         .collect();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let k = losses.len().clamp(1, 10);
+    let json = |f: &str| -> Option<serde_json::Value> {
+        serde_json::from_slice(&std::fs::read(run.join(f)).ok()?).ok()
+    };
+    let name = run
+        .file_name()
+        .map_or(String::new(), |n| n.to_string_lossy().to_string());
     Ok(TrainRow {
-        run: run
-            .file_name()
-            .map_or(String::new(), |n| n.to_string_lossy().to_string()),
+        seed: json("config.json").and_then(|c| c["config"]["run"]["seed"].as_u64()),
+        labels: if name.ends_with("-truth") {
+            "exact truth"
+        } else {
+            "lidar"
+        },
+        train_pairs: json("summary.json")
+            .and_then(|c| c["train_pairs"].as_u64())
+            .map(|n| n as usize),
+        stopped_at: json("early_stop.json")
+            .and_then(|c| c["stopped_at"].as_u64())
+            .map(|n| n as usize),
+        run: name,
         steps: last.step,
         best_step: best.step,
         best_val_metric_px: best.val_metric.unwrap_or(f64::NAN),
@@ -97,6 +121,51 @@ pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
         last_loss: mean(&losses[losses.len().saturating_sub(k)..]),
         seconds: last.elapsed_s,
     })
+}
+
+/// The model a run trains: its name without the `-seedN` suffix (`gn-seed1` -> `gn`).
+fn model_of(run: &str) -> &str {
+    match run.rsplit_once("-seed") {
+        Some((m, n)) if n.parse::<usize>().is_ok() => m,
+        _ => run,
+    }
+}
+
+/// Per model (the seeds of one loss and labels), the test AUC of every seed, their mean and
+/// spread (largest minus smallest).
+pub(super) fn seeds_table(rows: &[TrainRow], summary: &Summary) -> String {
+    let mut models: BTreeMap<&str, Vec<(&str, f64)>> = BTreeMap::new();
+    for t in rows {
+        let auc = summary.auc(&format!("features-{}", t.run));
+        models
+            .entry(model_of(&t.run))
+            .or_default()
+            .push((&t.run, auc));
+    }
+    let mut md = String::from(
+        "\n## Training seeds (test AUC 0..1 m of each run's chosen checkpoint)\n\nThe same model trained from different seeds (`run.seed`); the spread is the largest minus the smallest AUC. `gn-truth` is GN-Net trained on correspondences from the renderer's exact truth instead of the lidar alignment.\n\n| model | runs | AUC per run | mean AUC | spread |\n| --- | ---: | --- | ---: | ---: |\n",
+    );
+    for (model, runs) in &models {
+        let aucs: Vec<f64> = runs.iter().map(|r| r.1).collect();
+        let mean = aucs.iter().sum::<f64>() / aucs.len().max(1) as f64;
+        let (lo, hi) = aucs
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &a| {
+                (l.min(a), h.max(a))
+            });
+        let each = runs
+            .iter()
+            .map(|(r, a)| format!("{r} {a:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let _ = writeln!(
+            md,
+            "| {model} | {} | {each} | {mean:.3} | {:.3} |",
+            runs.len(),
+            hi - lo
+        );
+    }
+    md
 }
 
 /// The records of the cluster jobs (`OUT/jobs/<job>.json`, one stage each), by job name.
@@ -311,14 +380,26 @@ pub(super) fn write_report(
             percent(a.rotation_within_2_sigma)
         );
     }
+    md.push_str(&seeds_table(&train_rows, summary));
     md.push_str("\n## Training (`best/`: the lowest one-step metric, a diagnostic)\n\n");
-    md.push_str("| run | steps | best step | validation abs(mu - u_b) [px] | loss, first 10 steps | loss, last 10 steps | training time [s] |\n");
-    md.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    md.push_str("| run | seed | labels | training pairs | steps | stopped early | best step | validation abs(mu - u_b) [px] | loss, first 10 steps | loss, last 10 steps | training time [s] |\n");
+    md.push_str("| --- | ---: | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |\n");
+    let or_dash = |v: Option<String>| v.unwrap_or_else(|| "-".into());
     for t in &train_rows {
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.0} |",
-            t.run, t.steps, t.best_step, t.best_val_metric_px, t.first_loss, t.last_loss, t.seconds
+            "| {} | {} | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.0} |",
+            t.run,
+            or_dash(t.seed.map(|s| s.to_string())),
+            t.labels,
+            or_dash(t.train_pairs.map(|n| n.to_string())),
+            t.steps,
+            or_dash(t.stopped_at.map(|s| format!("at {s}"))),
+            t.best_step,
+            t.best_val_metric_px,
+            t.first_loss,
+            t.last_loss,
+            t.seconds
         );
     }
     md.push_str("\n## Timings (wall clock, summed over resumed runs)\n\n| stage | seconds | runs | note |\n| --- | ---: | ---: | --- |\n");

@@ -40,6 +40,42 @@ impl Selection {
     }
 }
 
+/// The validation pairs that score checkpoints: about `pairs` of them, spread over the split
+/// (every k-th), and how many that is.
+pub(super) fn select_subset(bench: &Path, pairs: usize) -> Result<(Subset, usize)> {
+    let ds = Dataset::open(bench)?;
+    let n = relockit_track::evaluate::load_pairs(&ds, "val")?.len();
+    let subset = Subset {
+        every: n.div_ceil(pairs.max(1)).max(1),
+        ..Subset::ALL
+    };
+    Ok((subset, n.div_ceil(subset.every)))
+}
+
+/// The validation tracking AUC of `run`'s checkpoint at `step` (folder `dir`) on `subset`, into
+/// `evaluation/val-select/<run>-step-N/`: a second call (early stopping during training, then
+/// the select stage) reads the rows the first one tracked.
+pub(super) fn checkpoint_auc(
+    bench: &Path,
+    run: &str,
+    step: usize,
+    dir: &Path,
+    subset: Subset,
+    device: &str,
+) -> Result<f64> {
+    let out = bench
+        .join("evaluation")
+        .join("val-select")
+        .join(format!("{run}-step-{step:06}"));
+    let spec = format!("features:{}", dir.display());
+    let s = crate::track::evaluate(bench, "val", &[spec], None, Some(&out), subset, device)?;
+    Ok(s.scores
+        .values()
+        .next()
+        .and_then(|by| by.get("all"))
+        .map_or(f64::NAN, |x| x.auc))
+}
+
 /// Tracks about `pairs` spread validation pairs with every checkpoint of every run (never the
 /// test split) and keeps each run's best.
 pub(super) fn select_stage(
@@ -48,14 +84,9 @@ pub(super) fn select_stage(
     pairs: usize,
     device: &str,
 ) -> Result<(Selection, String)> {
-    let ds = Dataset::open(bench)?;
-    let n = relockit_track::evaluate::load_pairs(&ds, "val")?.len();
-    let subset = Subset {
-        every: n.div_ceil(pairs.max(1)).max(1),
-        ..Subset::ALL
-    };
+    let (subset, count) = select_subset(bench, pairs)?;
     let mut sel = Selection {
-        pairs: n.div_ceil(subset.every),
+        pairs: count,
         every: subset.every,
         runs: BTreeMap::new(),
         chosen: BTreeMap::new(),
@@ -66,19 +97,7 @@ pub(super) fn select_stage(
             .map_or(String::new(), |n| n.to_string_lossy().to_string());
         let mut cands = Vec::new();
         for (step, dir) in relockit_train::checkpoint::list(run) {
-            let out = bench
-                .join("evaluation")
-                .join("val-select")
-                .join(format!("{name}-step-{step:06}"));
-            let spec = format!("features:{}", dir.display());
-            let s =
-                crate::track::evaluate(bench, "val", &[spec], None, Some(&out), subset, device)?;
-            let auc = s
-                .scores
-                .values()
-                .next()
-                .and_then(|by| by.get("all"))
-                .map_or(f64::NAN, |x| x.auc);
+            let auc = checkpoint_auc(bench, &name, step, &dir, subset, device)?;
             let st = relockit_train::checkpoint::read_state(&dir)?;
             cands.push(Candidate {
                 step,

@@ -77,8 +77,54 @@ pub(super) fn alignment_problem(dir: &Path) -> Option<String> {
         .map(|e| e.to_string())
 }
 
-pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((), String)> {
-    let root = bench.join("alignment");
+/// The labels an alignment folder's correspondences come from: the lidar alignment
+/// (`alignment/`, the pipeline's ground truth) or the renderer's exact truth
+/// (`alignment-truth/`, for the run that measures what the lidar labels' error costs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Labels {
+    Lidar,
+    Truth,
+}
+
+impl Labels {
+    pub(super) fn root(self, bench: &Path) -> PathBuf {
+        bench.join(match self {
+            Labels::Lidar => "alignment",
+            Labels::Truth => "alignment-truth",
+        })
+    }
+}
+
+/// Aligns the sequence pairs of `pairs` (each with its labels) that have no usable folder yet.
+pub(super) fn align_stage(
+    bench: &Path,
+    pairs: &[(Labels, String, String)],
+) -> Result<((), String)> {
+    let mut notes = Vec::new();
+    for labels in [Labels::Lidar, Labels::Truth] {
+        let mine: Vec<(String, String)> = pairs
+            .iter()
+            .filter(|p| p.0 == labels)
+            .map(|(_, r, q)| (r.clone(), q.clone()))
+            .collect();
+        if mine.is_empty() {
+            continue;
+        }
+        let (_, note) = align_labels(bench, &mine, labels)?;
+        notes.push(match labels {
+            Labels::Lidar => note,
+            Labels::Truth => format!("exact-truth labels: {note}"),
+        });
+    }
+    Ok(((), notes.join("; ")))
+}
+
+fn align_labels(bench: &Path, pairs: &[(String, String)], labels: Labels) -> Result<((), String)> {
+    let root = labels.root(bench);
+    let mut cfg = relockit_align::config::AlignConfig::default();
+    if labels == Labels::Truth {
+        cfg.correspondences_from = relockit_align::config::CorrespondencesFrom::GroundTruth;
+    }
     let (mut todo, mut redone) = (Vec::new(), 0);
     for (r, q) in pairs {
         let dir = root.join(format!("{r}__{q}"));
@@ -97,14 +143,7 @@ pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((
         todo.push((r.clone(), q.clone()));
     }
     // The sequence pairs are independent: `align` runs as many at once as there are cores.
-    crate::align::align(
-        bench,
-        &todo,
-        None,
-        &relockit_align::config::AlignConfig::default(),
-        Some(&root),
-        None,
-    )?;
+    crate::align::align(bench, &todo, None, &cfg, Some(&root), None)?;
     for (r, q) in &todo {
         let dir = root.join(format!("{r}__{q}"));
         if let Some(why) = alignment_problem(&dir) {
@@ -122,16 +161,51 @@ pub(super) fn align_stage(bench: &Path, pairs: &[(String, String)]) -> Result<((
     ))
 }
 
+/// How a training run of `reproduce` stops early: after `patience` checkpoints without a better
+/// validation tracking AUC on `subset` (the select stage's pairs, whose rows it then reuses).
+pub(super) struct StopRule {
+    pub(super) patience: usize,
+    pub(super) subset: Subset,
+}
+
 pub(super) fn train_stage(
     bench: &Path,
     run: &Path,
+    labels: Labels,
     cfg: relockit_train::TrainConfig,
     device: &str,
     progress: bool,
+    stop: Option<StopRule>,
 ) -> Result<((), String)> {
     let steps = cfg.run.steps;
     let resume = !relockit_train::checkpoint::list(run).is_empty();
-    crate::train::train(bench, None, Some(run), cfg, resume, device, true, progress)?;
+    let name = run
+        .file_name()
+        .map_or(String::new(), |n| n.to_string_lossy().to_string());
+    let score = |step: usize, dir: &Path| -> relockit_train::Result<f64> {
+        let subset = stop.as_ref().map_or(Subset::ALL, |s| s.subset);
+        super::select::checkpoint_auc(bench, &name, step, dir, subset, device)
+            .map_err(|e| relockit_train::Error::Other(format!("validation tracking: {e:#}")))
+    };
+    let early =
+        stop.as_ref()
+            .filter(|s| s.patience > 0)
+            .map(|s| relockit_train::training::EarlyStop {
+                patience: s.patience,
+                score: &score,
+            });
+    let alignment = labels.root(bench);
+    let summary = crate::train::train(
+        bench,
+        Some(&alignment),
+        Some(run),
+        cfg,
+        resume,
+        device,
+        true,
+        progress,
+        early,
+    )?;
     let dev = relockit_train::device(device)?;
     let best = relockit_train::checkpoint::best_dir(run);
     if let Err(e) = relockit_train::checkpoint::load_any(&best, &dev) {
@@ -147,10 +221,23 @@ pub(super) fn train_stage(
         eprintln!("best checkpoint: step {step}");
     }
     let st = relockit_train::checkpoint::read_state(&best)?;
+    let stopped = match summary
+        .early_stop
+        .as_ref()
+        .and_then(|r| r.stopped_at.map(|at| (at, r)))
+    {
+        Some((at, r)) => format!(
+            "; stopped early at step {at} (best validation AUC at step {})",
+            r.best_step.unwrap_or(0)
+        ),
+        None => String::new(),
+    };
     Ok((
         (),
         format!(
-            "{steps} steps; best step {} (validation |mu - u_b| {:.3} px)",
+            "{}: {} of {steps} steps{stopped}; best one-step step {} (validation |mu - u_b| {:.3} px)",
+            name,
+            summary.steps,
             st.step,
             st.val_metric.unwrap_or(f64::NAN)
         ),

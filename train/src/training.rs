@@ -39,6 +39,56 @@ pub struct TrainOptions<'a> {
     pub record: bool,
     pub progress: bool,
     pub say: &'a dyn Fn(&str),
+    /// Stop before `config.run.steps` when a score of the checkpoints stops improving.
+    pub early_stop: Option<EarlyStop<'a>>,
+}
+
+/// Early stopping on a score of the saved checkpoints (higher is better; `reproduce` gives the
+/// validation tracking AUC). The learning-rate schedule still spans `run.steps`, so a stopped run
+/// is the same as the first steps of a full one.
+pub struct EarlyStop<'a> {
+    /// Stop once this many checkpoints in a row have not beaten the best score so far.
+    pub patience: usize,
+    /// The score of the checkpoint saved at `step` in `dir`. Called once per new checkpoint, and
+    /// on a resumed run again for the checkpoints it starts after (cache it).
+    pub score: &'a dyn Fn(usize, &std::path::Path) -> Result<f64>,
+}
+
+/// The scores of a run's checkpoints so far and whether they stop it (`early_stop.json`).
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct EarlyStopRecord {
+    pub patience: usize,
+    /// `(step, score)` of every checkpoint, in step order.
+    pub scores: Vec<(usize, f64)>,
+    /// The best-scoring checkpoint's step (the first of equal scores).
+    pub best_step: Option<usize>,
+    /// The step the run stopped at, when it stopped before its last step.
+    pub stopped_at: Option<usize>,
+}
+
+impl EarlyStopRecord {
+    fn best(&self) -> Option<(usize, f64)> {
+        self.scores
+            .iter()
+            .copied()
+            .fold(None, |b: Option<(usize, f64)>, (s, v)| match b {
+                Some((_, bv)) if bv >= v => b,
+                _ => Some((s, v)),
+            })
+    }
+
+    /// Whether the last `patience` checkpoints all came after the best one.
+    fn exhausted(&self) -> bool {
+        let Some((best, _)) = self.best() else {
+            return false;
+        };
+        self.scores.iter().filter(|(s, _)| *s > best).count() >= self.patience.max(1)
+    }
+
+    fn push(&mut self, step: usize, score: f64) {
+        self.scores.push((step, score));
+        self.best_step = self.best().map(|b| b.0);
+    }
 }
 
 /// What a run did.
@@ -55,6 +105,8 @@ pub struct TrainSummary {
     pub best_metric: Option<f64>,
     pub pairs_per_s: f64,
     pub recording: Option<PathBuf>,
+    /// With early stopping: every checkpoint's score and where the run stopped.
+    pub early_stop: Option<EarlyStopRecord>,
 }
 
 /// The loss terms of one forward pass, summed over levels with the level weights.
@@ -530,6 +582,39 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         )?;
     }
 
+    // Early stopping: the scores of the checkpoints a resumed run starts after, again.
+    let mut stop_record = match &opts.early_stop {
+        Some(es) => {
+            let mut r = EarlyStopRecord {
+                patience: es.patience,
+                ..EarlyStopRecord::default()
+            };
+            for (step, dir) in checkpoint::list(&opts.out) {
+                if step <= start {
+                    r.push(step, (es.score)(step, &dir)?);
+                }
+            }
+            if r.exhausted() {
+                r.stopped_at = Some(start);
+                (opts.say)(&format!(
+                    "stopped early at step {start} before: the best validation score is step {}'s",
+                    r.best_step.unwrap_or(0)
+                ));
+            }
+            Some(r)
+        }
+        None => None,
+    };
+    let stop_file = opts.out.join("early_stop.json");
+    let write_stop = |r: &EarlyStopRecord| -> Result<()> {
+        let json = serde_json::to_vec_pretty(r).map_err(|e| Error::Other(e.to_string()))?;
+        Ok(relockit_core::atomic::write_bytes(&stop_file, &json)?)
+    };
+    if let Some(r) = &stop_record {
+        write_stop(r)?;
+    }
+    let stopped = stop_record.as_ref().is_some_and(|r| r.stopped_at.is_some());
+    let end = if stopped { start } else { steps };
     let rx = data::spawn_loader(
         ds.clone(),
         train_set.clone(),
@@ -591,7 +676,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         }
         Ok(())
     };
-    for step in start..steps {
+    for step in start..end {
         let ts = Instant::now();
         let batch = rx
             .recv()
@@ -649,6 +734,24 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         let done = step + 1;
         if done.is_multiple_of(cfg.run.checkpoint_every) || done == steps {
             check(&model, done, &optim, &metrics, &mut window, &mut best)?;
+            if let (Some(es), Some(r)) = (&opts.early_stop, stop_record.as_mut()) {
+                let score = (es.score)(done, &checkpoint::step_dir(&opts.out, done))?;
+                r.push(done, score);
+                if done < steps && r.exhausted() {
+                    r.stopped_at = Some(done);
+                }
+                write_stop(r)?;
+                if let Some(at) = r.stopped_at {
+                    progress.finish();
+                    (opts.say)(&format!(
+                        "stopping early at step {at} of {steps}: {} checkpoints without a better validation score than step {}'s ({:.4})",
+                        r.patience,
+                        r.best_step.unwrap_or(0),
+                        r.best().map_or(f64::NAN, |b| b.1)
+                    ));
+                    break;
+                }
+            }
         }
     }
     progress.finish();
@@ -664,7 +767,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let summary = TrainSummary {
         out: opts.out.clone(),
         started_at_step: start,
-        steps,
+        steps: stop_record
+            .as_ref()
+            .and_then(|r| r.stopped_at)
+            .unwrap_or(steps),
         train_pairs: train_set.entries.len(),
         val_pairs: val_set.entries.len(),
         first_loss,
@@ -673,6 +779,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         best_metric: best.map(|b| b.1),
         pairs_per_s: rate,
         recording,
+        early_stop: stop_record,
     };
     Ok(summary)
 }
