@@ -67,7 +67,10 @@ fn check_report(out: &Path) {
         "configs/scene.toml",
         "configs/alignment.json",
         "configs/training-gn.json",
+        "configs/training-gn-seed1.json",
+        "configs/training-gn-truth.json",
         "configs/training-contrastive.json",
+        "configs/training-contrastive-seed1.json",
         "configs/evaluation.json",
     ] {
         assert!(report.join(f).is_file(), "report file {f} missing");
@@ -82,7 +85,10 @@ fn check_report(out: &Path) {
         methods,
         [
             "features-contrastive",
+            "features-contrastive-seed1",
             "features-gn",
+            "features-gn-seed1",
+            "features-gn-truth",
             "gray",
             "identity",
             "indirect",
@@ -97,7 +103,7 @@ fn check_report(out: &Path) {
     };
     // Every direct method of the evaluation tracked the same reference points, pair by pair.
     let gray = rows_of("gray");
-    for m in ["features-gn", "features-contrastive"] {
+    for m in ["features-gn", "features-contrastive", "features-gn-truth"] {
         let rows = rows_of(m);
         assert_eq!(rows.len(), gray.len());
         for (a, b) in gray.iter().zip(&rows) {
@@ -127,8 +133,8 @@ fn check_report(out: &Path) {
         .map(|s| s["pairs"].as_u64().expect("pairs"))
         .sum();
     assert_eq!(in_bins, pairs as u64, "distance bins cover all pairs");
-    // Every pair of the six methods.
-    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 15);
+    // Every pair of the nine methods.
+    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 36);
     assert!(t["start_distance"]["median"].as_f64().expect("median") > 0.0);
     for (m, by) in scores {
         let all = &by["all"];
@@ -173,7 +179,7 @@ fn check_report(out: &Path) {
     let chosen = r["checkpoint_selection"]["chosen"]
         .as_object()
         .expect("chosen checkpoints");
-    assert_eq!(chosen.len(), 2, "both models: {chosen:?}");
+    assert_eq!(chosen.len(), 5, "every run: {chosen:?}");
     for (m, step) in chosen {
         assert_eq!(
             step.as_u64(),
@@ -196,10 +202,31 @@ fn check_report(out: &Path) {
         assert!(a["translation_within_2_sigma"].is_f64(), "{a}");
     }
     let train = r["training"].as_array().expect("training rows");
-    assert_eq!(train.len(), 2);
+    assert_eq!(train.len(), 5);
     for t in train {
         assert_eq!(t["steps"].as_u64(), Some(20), "{t}");
+        assert!(t["stopped_at"].is_null(), "smoke trains every step: {t}");
+        assert!(t["train_pairs"].as_u64().is_some_and(|n| n > 0), "{t}");
     }
+    // Two seeds per model (seed 0 and 1), the truth run on exact-truth labels.
+    let row = |name: &str| {
+        train
+            .iter()
+            .find(|t| t["run"] == name)
+            .unwrap_or_else(|| panic!("no training row {name}"))
+    };
+    assert_eq!(row("gn")["seed"].as_u64(), Some(0));
+    assert_eq!(row("gn-seed1")["seed"].as_u64(), Some(1));
+    assert_eq!(row("contrastive-seed1")["seed"].as_u64(), Some(1));
+    assert_eq!(row("gn")["labels"], "lidar");
+    assert_eq!(row("gn-truth")["labels"], "exact truth");
+    // The seeds start from different weights: different test results.
+    assert_ne!(
+        scores["features-gn"]["all"]["auc"], scores["features-gn-seed1"]["all"]["auc"],
+        "two seeds gave the same AUC"
+    );
+    // The exact-truth labels are the renderer's poses: an alignment folder of their own.
+    assert!(out.join("benchmark/alignment-truth").is_dir());
     for (name, s) in r["stages"].as_object().expect("stages") {
         assert_eq!(s["done"].as_bool(), Some(true), "stage {name}");
         assert!(
@@ -213,6 +240,11 @@ fn check_report(out: &Path) {
         "| gray | all |",
         "Alignment accuracy",
         "| train-gn |",
+        "| train-gn-truth |",
+        "| train-contrastive-seed1 |",
+        "## Training seeds",
+        "| gn | 2 | gn ",
+        "| gn-truth | 1 |",
         "chosen on the validation split",
         "By start distance",
         "AUC differences",
@@ -258,7 +290,9 @@ fn reproduce_smoke_resumes_and_redoes_damaged_files() {
     assert_ok(&o);
     let stages = json(&out.join("stages.json"));
     assert_eq!(stages["align"]["runs"].as_u64(), Some(2));
+    // (The lidar labels' part of the note; the exact-truth labels are aligned after them.)
     let note = stages["align"]["note"].as_str().expect("note");
+    let note = note.split(';').next().unwrap_or(note);
     assert!(note.contains("reused"), "{note}");
     assert!(
         !note.contains(" 0 reused"),
@@ -368,7 +402,10 @@ fn check_layouts_in_the_viewer(bench: &Path) {
         "xfeat",
         "gray",
         "features-gn",
+        "features-gn-seed1",
         "features-contrastive",
+        "features-contrastive-seed1",
+        "features-gn-truth",
     ]
     .iter()
     .map(|m| {

@@ -238,7 +238,7 @@ impl Layout {
     /// Whether a top-level entry `name` of a benchmark folder is one relockit writes (the dataset
     /// itself, what later stages add to it, temporary files of atomic writes and renders).
     pub fn is_own_entry(name: &str) -> bool {
-        const OWN: [&str; 13] = [
+        const OWN: [&str; 14] = [
             "benchmark.json",
             "scene.toml",
             "scene",
@@ -248,6 +248,8 @@ impl Layout {
             "logs",
             ".tmp",
             "alignment",
+            // `reproduce`'s alignment with exact-truth correspondences (its truth run).
+            "alignment-truth",
             "training",
             "evaluation",
             "lidar_odometry",

@@ -789,6 +789,21 @@ mod tests {
     use super::*;
     use crate::checkpoint::model_weights;
 
+    /// `ours` equals the nonzero gradient `want` to 1e-4 of its largest value.
+    fn assert_close(ours: &[f32], want: &[f32]) {
+        assert_eq!(ours.len(), want.len());
+        let scale = want.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        let worst = ours
+            .iter()
+            .zip(want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            scale > 0.0 && worst < 1e-4 * scale,
+            "gradients differ by {worst} of {scale}"
+        );
+    }
+
     /// The network's training pass outside burn (`cpu_backward.rs`) gives burn autodiff's
     /// gradients and loss terms up to rounding, on a net whose widths and feature sizes fill no
     /// kernel block, an image whose rows have a tail past the last block, and two pairs.
@@ -829,17 +844,7 @@ mod tests {
                 .collect::<Vec<_>>()
         };
         let (ours, burns) = (grad(stepped(ours)), grad(stepped(burns)));
-        assert_eq!(ours.len(), burns.len());
-        let scale = burns.iter().fold(0.0f32, |m, g| m.max(g.abs()));
-        let worst = ours
-            .iter()
-            .zip(&burns)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(
-            scale > 0.0 && worst < 1e-4 * scale,
-            "gradients differ by {worst} of {scale}"
-        );
+        assert_close(&ours, &burns);
         for (a, b) in [
             (our_terms.total, burn_terms.total),
             (our_terms.positive, burn_terms.positive),
@@ -893,15 +898,6 @@ mod tests {
                 .collect::<Vec<_>>()
         };
         let (g_whole, g_parts) = (grad(&whole), grad(&in_turn));
-        let scale = g_whole.iter().fold(0.0f32, |m, g| m.max(g.abs()));
-        let worst = g_whole
-            .iter()
-            .zip(&g_parts)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(
-            scale > 0.0 && worst < 1e-4 * scale,
-            "gradients differ by {worst} of {scale}"
-        );
+        assert_close(&g_parts, &g_whole);
     }
 }
