@@ -72,7 +72,7 @@ fn start_cluster(dir: &Path) -> Option<Cluster> {
 fn generated(bench: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
     let mut files = common::dataset_files(bench);
     files.retain(|k, _| {
-        !["alignment/", "training/", "evaluation/"]
+        !["alignment/", "alignment-truth/", "training/", "evaluation/"]
             .iter()
             .any(|p| k.starts_with(p))
             && !k.starts_with("timing")
