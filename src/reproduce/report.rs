@@ -123,6 +123,75 @@ pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
     })
 }
 
+/// `a - b` of the test AUC with its bootstrap interval, from the summary's comparisons (which
+/// hold each two methods once, in name order).
+fn difference(summary: &Summary, a: &str, b: &str) -> Option<(f64, f64, f64)> {
+    summary.comparisons.iter().find_map(|c| {
+        if c.a == a && c.b == b {
+            Some((c.difference, c.low, c.high))
+        } else if c.a == b && c.b == a {
+            Some((-c.difference, -c.high, -c.low))
+        } else {
+            None
+        }
+    })
+}
+
+/// The paper's three claims, per training seed: GN-Net against gray direct tracking, against the
+/// contrastive-only ablation of the same seed, and against each indirect baseline, as test AUC
+/// differences with their 95 % intervals and what the interval says.
+pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
+    let mut md = String::from(
+        "\n## The paper's three claims (test AUC differences, 95 % moving-block bootstrap intervals)\n\n`above` / `below`: the whole interval is on that side of zero; `not separated`: it holds zero.\n\n| claim | a | b | AUC a - b | 95 % interval | a against b |\n| --- | --- | --- | ---: | --- | --- |\n",
+    );
+    let verdict = |lo: f64, hi: f64| {
+        if lo > 0.0 {
+            "above"
+        } else if hi < 0.0 {
+            "below"
+        } else {
+            "not separated"
+        }
+    };
+    let gn_runs = rows
+        .iter()
+        .filter(|t| model_of(&t.run) == "gn")
+        .map(|t| t.run.clone());
+    for gn in gn_runs {
+        let suffix = gn.strip_prefix("gn").unwrap_or("");
+        let a = format!("features-{gn}");
+        let mut claims = vec![
+            ("GN-Net above gray direct tracking", "gray".to_owned()),
+            (
+                "the GN loss above contrastive-only",
+                format!("features-contrastive{suffix}"),
+            ),
+        ];
+        for b in ["indirect", "xfeat"] {
+            claims.push(("GN-Net above the indirect methods", b.to_owned()));
+        }
+        for (claim, b) in claims {
+            let Some((d, lo, hi)) = difference(summary, &a, &b) else {
+                continue;
+            };
+            let _ = writeln!(
+                md,
+                "| {claim} | {a} | {b} | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} |",
+                verdict(lo, hi)
+            );
+        }
+    }
+    // What the lidar labels' error costs: the same run (seed 0) on exact-truth labels.
+    if let Some((d, lo, hi)) = difference(summary, "features-gn-truth", "features-gn") {
+        let _ = writeln!(
+            md,
+            "| (labels) exact-truth labels above the lidar labels | features-gn-truth | features-gn | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} |",
+            verdict(lo, hi)
+        );
+    }
+    md
+}
+
 /// The model a run trains: its name without the `-seedN` suffix (`gn-seed1` -> `gn`).
 fn model_of(run: &str) -> &str {
     match run.rsplit_once("-seed") {
@@ -380,6 +449,7 @@ pub(super) fn write_report(
             percent(a.rotation_within_2_sigma)
         );
     }
+    md.push_str(&claims_table(&train_rows, summary));
     md.push_str(&seeds_table(&train_rows, summary));
     md.push_str("\n## Training (`best/`: the lowest one-step metric, a diagnostic)\n\n");
     md.push_str("| run | seed | labels | training pairs | steps | stopped early | best step | validation abs(mu - u_b) [px] | loss, first 10 steps | loss, last 10 steps | training time [s] |\n");
