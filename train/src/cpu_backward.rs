@@ -315,14 +315,21 @@ pub(crate) fn weight_grad(x: &Act, g: &Act, k: usize) -> LayerGrad {
 /// [`weight_grad`] on plain arrays even where the CPU has V3 when `portable`.
 fn weight_grad_with(x: &Act, g: &Act, k: usize, portable: bool) -> LayerGrad {
     assert_eq!((x.h, x.w), (g.h, g.w), "input and output gradient sizes");
-    let n = g.c * x.c * k * k;
+    let (o, per_oc) = (g.c, x.c * k * k);
     let rows = chunk_rows(x.w);
+    // Tasks: a block of output channels (disjoint outputs) x a chunk of rows (summed in order).
+    let blocks: Vec<usize> = (0..o).step_by(GRAD_OB).collect();
     let starts: Vec<usize> = (0..x.h).step_by(rows).collect();
-    let parts: Vec<Vec<f32>> = starts
+    let tasks: Vec<(usize, usize)> = blocks
+        .iter()
+        .flat_map(|&ob| starts.iter().map(move |&y0| (ob, y0)))
+        .collect();
+    let parts: Vec<Vec<f32>> = tasks
         .par_iter()
-        .map(|&y0| {
+        .map(|&(ob, y0)| {
             let ys = y0..(y0 + rows).min(x.h);
-            let mut part = vec![0.0; n + g.c];
+            // This block's weights (`[oc - ob][C K K]`) then its biases.
+            let mut part = vec![0.0; GRAD_OB * (per_oc + 1)];
             #[cfg(target_arch = "x86_64")]
             if let Some(simd) = pulp::x86::V3::try_new().filter(|_| !portable) {
                 simd.vectorize(GradV3 {
@@ -330,29 +337,31 @@ fn weight_grad_with(x: &Act, g: &Act, k: usize, portable: bool) -> LayerGrad {
                     x,
                     g,
                     ys,
+                    ob,
                     out: &mut part,
                     k,
                 });
                 return part;
             }
             match k {
-                3 => grad_rows::<_, 3>(Portable, x, g, ys, &mut part),
-                _ => grad_rows::<_, 1>(Portable, x, g, ys, &mut part),
+                3 => grad_rows::<_, 3>(Portable, x, g, ys, ob, &mut part),
+                _ => grad_rows::<_, 1>(Portable, x, g, ys, ob, &mut part),
             }
             part
         })
         .collect();
-    let mut total = vec![0.0; n + g.c];
-    for part in &parts {
-        for (t, p) in total.iter_mut().zip(part) {
+    let mut weight = vec![0.0; o * per_oc];
+    let mut bias = vec![0.0; o];
+    for (&(ob, _), part) in tasks.iter().zip(&parts) {
+        let jn = (o - ob).min(GRAD_OB);
+        for (t, p) in weight[ob * per_oc..(ob + jn) * per_oc].iter_mut().zip(part) {
+            *t += p;
+        }
+        for (t, p) in bias[ob..ob + jn].iter_mut().zip(&part[GRAD_OB * per_oc..]) {
             *t += p;
         }
     }
-    let bias = total.split_off(n);
-    LayerGrad {
-        weight: total,
-        bias,
-    }
+    LayerGrad { weight, bias }
 }
 
 /// [`grad_rows`] for `pulp`'s `vectorize` (compiled with V3's features).
@@ -362,6 +371,7 @@ struct GradV3<'a> {
     x: &'a Act,
     g: &'a Act,
     ys: Range<usize>,
+    ob: usize,
     out: &'a mut [f32],
     k: usize,
 }
@@ -377,12 +387,13 @@ impl pulp::NullaryFnOnce for GradV3<'_> {
             x,
             g,
             ys,
+            ob,
             out,
             k,
         } = self;
         match k {
-            3 => grad_rows::<_, 3>(simd, x, g, ys, out),
-            _ => grad_rows::<_, 1>(simd, x, g, ys, out),
+            3 => grad_rows::<_, 3>(simd, x, g, ys, ob, out),
+            _ => grad_rows::<_, 1>(simd, x, g, ys, ob, out),
         }
     }
 }
@@ -390,71 +401,68 @@ impl pulp::NullaryFnOnce for GradV3<'_> {
 /// Output channels per register block of [`grad_rows`].
 const GRAD_OB: usize = 4;
 
-/// Adds rows `ys`' share of the weight gradient (`out[..O C K K]`, burn's layout) and the bias
-/// gradient (`out[O C K K..]`) of a `K` x `K` layer.
+/// Adds rows `ys`' share of the weight gradient of output channels `ob..ob + GRAD_OB` of a
+/// `K` x `K` layer (`out[(oc - ob) C K K + (ci K + ky) K + kx]`) and of their biases
+/// (`out[GRAD_OB C K K + oc - ob]`).
 #[inline(always)]
 fn grad_rows<L: Lanes, const K: usize>(
     lanes: L,
     x: &Act,
     g: &Act,
     ys: Range<usize>,
+    ob: usize,
     out: &mut [f32],
 ) {
     let (o, c, w, wp, r) = (g.c, x.c, x.w, x.w + 2, K / 2);
     let (x_row, g_row) = (x.row_len(), g.row_len());
     let full = w / LANES * LANES;
-    let taps = K * K;
-    for ob in (0..o).step_by(GRAD_OB) {
-        let jn = (o - ob).min(GRAD_OB);
-        // Lanes past the last output channel repeat channel `ob` (and are not kept).
-        let oc = |j: usize| ob + if j < jn { j } else { 0 };
-        for ci in 0..c {
-            for ky in 0..K {
-                let mut acc = [[lanes.splat(0.0); K]; GRAD_OB];
-                let mut tail = [[0.0f32; K]; GRAD_OB];
-                for y in ys.clone() {
-                    let xb = (y + ky + 1 - r) * x_row + ci * wp + 1 - r;
-                    let xr = &x.data[xb..xb + w + K - 1];
-                    let gb = (y + 1) * g_row + 1;
-                    let mut xs = 0;
-                    while xs < full {
-                        let xv: [L::V; K] = std::array::from_fn(|kx| {
-                            lanes.load(xr[xs + kx..].first_chunk().expect("within the row"))
-                        });
-                        for (j, a) in acc.iter_mut().enumerate() {
-                            let gv = lanes.load(
-                                g.data[gb + oc(j) * wp + xs..]
-                                    .first_chunk()
-                                    .expect("within the row"),
-                            );
-                            for (ak, &xk) in a.iter_mut().zip(&xv) {
-                                *ak = lanes.madd(gv, xk, *ak);
-                            }
+    let per_oc = c * K * K;
+    let jn = (o - ob).min(GRAD_OB);
+    // Lanes past the last output channel repeat channel `ob` (and are not kept).
+    let oc = |j: usize| ob + if j < jn { j } else { 0 };
+    for ci in 0..c {
+        for ky in 0..K {
+            let mut acc = [[lanes.splat(0.0); K]; GRAD_OB];
+            let mut tail = [[0.0f32; K]; GRAD_OB];
+            for y in ys.clone() {
+                let xb = (y + ky + 1 - r) * x_row + ci * wp + 1 - r;
+                let xr = &x.data[xb..xb + w + K - 1];
+                let gb = (y + 1) * g_row + 1;
+                let gr: [&[f32]; GRAD_OB] =
+                    std::array::from_fn(|j| &g.data[gb + oc(j) * wp..][..w]);
+                let mut xs = 0;
+                while xs < full {
+                    let xv: [L::V; K] = std::array::from_fn(|kx| {
+                        lanes.load(xr[xs + kx..].first_chunk().expect("within the row"))
+                    });
+                    for (a, gj) in acc.iter_mut().zip(&gr) {
+                        let gv = lanes.load(gj[xs..].first_chunk().expect("within the row"));
+                        for (ak, &xk) in a.iter_mut().zip(&xv) {
+                            *ak = lanes.madd(gv, xk, *ak);
                         }
-                        xs += LANES;
                     }
-                    for xt in full..w {
-                        for (j, t) in tail.iter_mut().enumerate().take(jn) {
-                            let gv = g.data[gb + oc(j) * wp + xt];
-                            for (kx, tk) in t.iter_mut().enumerate() {
-                                *tk += gv * xr[xt + kx];
-                            }
+                    xs += LANES;
+                }
+                for xt in full..w {
+                    for (t, gj) in tail.iter_mut().zip(&gr).take(jn) {
+                        for (kx, tk) in t.iter_mut().enumerate() {
+                            *tk += gj[xt] * xr[xt + kx];
                         }
                     }
                 }
-                for j in 0..jn {
-                    for kx in 0..K {
-                        let s = lanes.store(acc[j][kx]).iter().sum::<f32>() + tail[j][kx];
-                        out[((ob + j) * c + ci) * taps + ky * K + kx] += s;
-                    }
+            }
+            for j in 0..jn {
+                for kx in 0..K {
+                    let s = lanes.store(acc[j][kx]).iter().sum::<f32>() + tail[j][kx];
+                    out[j * per_oc + (ci * K + ky) * K + kx] += s;
                 }
             }
         }
-        for j in 0..jn {
-            for y in ys.clone() {
-                let gb = (y + 1) * g_row + oc(j) * wp + 1;
-                out[o * c * taps + ob + j] += g.data[gb..gb + w].iter().sum::<f32>();
-            }
+    }
+    for j in 0..jn {
+        for y in ys.clone() {
+            let gb = (y + 1) * g_row + oc(j) * wp + 1;
+            out[GRAD_OB * per_oc + j] += g.data[gb..gb + w].iter().sum::<f32>();
         }
     }
 }
