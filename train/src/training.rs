@@ -244,12 +244,10 @@ fn gradients_on_cpu(
 ) -> (GradientsParams, StepTerms) {
     use rayon::prelude::*;
     let [b, c, h, w] = batch.shape;
-    let tt = std::time::Instant::now();
     let passes: Vec<(Vec<LevelMap>, Tape)> = (0..2 * b)
         .into_par_iter()
         .map(|i| net.forward(batch.image(i), c, h, w))
         .collect();
-    let t_fwd = tt.elapsed().as_secs_f64();
     let share = 1.0 / b as f64;
     // Per pair: the gradients of its two images' levels, and its loss terms.
     let losses: Vec<([Vec<Vec<f32>>; 2], StepTerms)> = (0..b)
@@ -290,7 +288,6 @@ fn gradients_on_cpu(
             (d, t)
         })
         .collect();
-    let t_loss = tt.elapsed().as_secs_f64();
     let image_grads: Vec<NetGrad> = passes
         .par_iter()
         .enumerate()
@@ -301,12 +298,6 @@ fn gradients_on_cpu(
     for g in images {
         sum.add(&g);
     }
-    let t_bwd = tt.elapsed().as_secs_f64();
-    eprintln!(
-        "TIMING fwd {t_fwd:.4} loss {:.4} bwd {:.4}",
-        t_loss - t_fwd,
-        t_bwd - t_loss
-    );
     let mut terms = StepTerms::default();
     for (_, t) in &losses {
         terms.total += share * t.total;
