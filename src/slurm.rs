@@ -59,14 +59,15 @@ struct Job {
 /// (`reproduce medium`, `docs/RESULTS.md`), i.e. 0.92 core-s per million samples. Alignment: 15
 /// min on 2 cores for 8 sequence pairs of 150 query frames (same run): 1.5 core-s per query frame.
 /// Evaluation: gray and indirect 16 s and 45 s for 2,268 pairs on 2 cores (0.054 core-s per pair
-/// together); a feature method ~0.18 s per pair on 2 cores at 256x256 (the network; 0.36 core-s,
+/// together); a feature method 97-106 s for the 2,400 medium test pairs on 2 cores at 256x256
+/// (`relockit evaluate BENCH --split test --method features:...`, README; 0.09 core-s per pair,
 /// scaled with the pixels). XFeat: 30.5 s for the smoke test split's 336 pairs on 2 cores
 /// (`relockit evaluate BENCH --split test --method xfeat`; images upsampled to 640 px, so
 /// independent of the benchmark's image size).
 const RENDER_CORE_S_PER_MSAMPLE: f64 = 0.92;
 const ALIGN_CORE_S_PER_QUERY_FRAME: f64 = 1.5;
 const EVAL_CLASSIC_CORE_S_PER_PAIR: f64 = 0.054;
-const EVAL_FEATURE_CORE_S_PER_PAIR_256: f64 = 0.36;
+const EVAL_FEATURE_CORE_S_PER_PAIR_256: f64 = 0.09;
 const EVAL_XFEAT_CORE_S_PER_PAIR: f64 = 0.18;
 
 /// What the scene asks for: images, samples, sequence pairs, query frames, pairs per split.
@@ -352,7 +353,7 @@ fn plan_table(jobs: &[Job]) -> String {
     }
     let _ = writeln!(
         t,
-        "\nabout {total:.0} core-hours on CPUs (render 0.92 core-s per million samples, alignment 1.5 core-s per query frame, evaluation 0.05 core-s per pair, XFeat 0.18, the feature networks 0.36 each at 256x256, scaled with the pixels; measured by `reproduce medium`, docs/RESULTS.md); training and the networks' time on a GPU are not estimated"
+        "\nabout {total:.0} core-hours on CPUs (render {RENDER_CORE_S_PER_MSAMPLE} core-s per million samples, alignment {ALIGN_CORE_S_PER_QUERY_FRAME} core-s per query frame, evaluation {EVAL_CLASSIC_CORE_S_PER_PAIR} core-s per pair, XFeat {EVAL_XFEAT_CORE_S_PER_PAIR}, each feature network {EVAL_FEATURE_CORE_S_PER_PAIR_256} at 256x256, scaled with the pixels; measured on medium and smoke, README and docs/RESULTS.md); training and the networks' time on a GPU are not estimated"
     );
     t
 }
