@@ -67,10 +67,13 @@ pub struct EarlyStopRecord {
 }
 
 impl EarlyStopRecord {
+    /// The first checkpoint with the highest score (a NaN score, a checkpoint that could not be
+    /// scored, is never the best).
     fn best(&self) -> Option<(usize, f64)> {
         self.scores
             .iter()
             .copied()
+            .filter(|(_, v)| !v.is_nan())
             .fold(None, |b: Option<(usize, f64)>, (s, v)| match b {
                 Some((_, bv)) if bv >= v => b,
                 _ => Some((s, v)),
@@ -594,7 +597,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                     r.push(step, (es.score)(step, &dir)?);
                 }
             }
-            if r.exhausted() {
+            if start < steps && r.exhausted() {
                 r.stopped_at = Some(start);
                 (opts.say)(&format!(
                     "stopped early at step {start} before: the best validation score is step {}'s",
@@ -788,6 +791,31 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
 mod tests {
     use super::*;
     use crate::checkpoint::model_weights;
+
+    /// The stopping rule: the first of equal best scores counts, NaN scores never do, and the
+    /// rule needs `patience` checkpoints after the best.
+    #[test]
+    fn early_stopping_counts_checkpoints_after_the_best() {
+        let mut r = EarlyStopRecord {
+            patience: 2,
+            ..EarlyStopRecord::default()
+        };
+        for (step, score) in [(1, 0.2), (2, f64::NAN), (3, 0.5), (4, 0.5)] {
+            r.push(step, score);
+        }
+        assert_eq!(r.best_step, Some(3));
+        assert!(!r.exhausted(), "one checkpoint after the best");
+        r.push(5, f64::NAN);
+        assert!(r.exhausted(), "two after the best, one of them unscored");
+        let mut only_nan = EarlyStopRecord {
+            patience: 1,
+            ..EarlyStopRecord::default()
+        };
+        only_nan.push(1, f64::NAN);
+        only_nan.push(2, f64::NAN);
+        assert_eq!(only_nan.best_step, None);
+        assert!(!only_nan.exhausted(), "nothing scored: no stop");
+    }
 
     /// `ours` equals the nonzero gradient `want` to 1e-4 of its largest value.
     fn assert_close(ours: &[f32], want: &[f32]) {
