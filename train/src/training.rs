@@ -209,6 +209,28 @@ pub struct StepTerms {
     pub gn_distance: f64,
 }
 
+impl StepTerms {
+    /// The values of `terms`, whose total (consumed by the backward pass) was `total`.
+    fn of(terms: &Terms, total: f64) -> StepTerms {
+        StepTerms {
+            total,
+            positive: terms.positive,
+            negative: terms.negative,
+            gn: terms.gn,
+            gn_distance: terms.gn_distance,
+        }
+    }
+
+    /// Adds `w` times `other`.
+    fn add_scaled(&mut self, w: f64, other: &StepTerms) {
+        self.total += w * other.total;
+        self.positive += w * other.positive;
+        self.negative += w * other.negative;
+        self.gn += w * other.gn;
+        self.gn_distance += w * other.gn_distance;
+    }
+}
+
 /// One training step's gradients and loss terms. On the CPU each pair of the batch is a part of
 /// its own, and the parts run forward and backward at once on the rayon pool (a step's burn ops
 /// are mostly single-threaded); every term is a mean over the batch's pairs, so part `k`'s loss is
@@ -269,6 +291,7 @@ fn gradients_on_cpu(
                 .collect();
             let terms = pyramid_loss(leaves.clone(), &part, cfg, device);
             let total = value(terms.total.clone().detach());
+            let step_terms = StepTerms::of(&terms, total);
             let grads = (terms.total * share).backward();
             let mut d = [Vec::new(), Vec::new()];
             for (leaf, fa) in leaves.iter().zip(&passes[k].0) {
@@ -281,14 +304,7 @@ fn gradients_on_cpu(
                 d[1].push(g.split_off(n));
                 d[0].push(g);
             }
-            let t = StepTerms {
-                total,
-                positive: terms.positive,
-                negative: terms.negative,
-                gn: terms.gn,
-                gn_distance: terms.gn_distance,
-            };
-            (d, t)
+            (d, step_terms)
         })
         .collect();
     let image_grads: Vec<NetGrad> = passes
@@ -303,11 +319,7 @@ fn gradients_on_cpu(
     }
     let mut terms = StepTerms::default();
     for (_, t) in &losses {
-        terms.total += share * t.total;
-        terms.positive += share * t.positive;
-        terms.negative += share * t.negative;
-        terms.gn += share * t.gn;
-        terms.gn_distance += share * t.gn_distance;
+        terms.add_scaled(share, t);
     }
     (model.cpu_gradients(sum, &device.clone().inner()), terms)
 }
@@ -331,15 +343,9 @@ fn gradients_of_parts(
         let local = model.valid().train();
         let terms = burn_forward(&local, part, cfg, device);
         let total = value(terms.total.clone().detach());
+        let step_terms = StepTerms::of(&terms, total);
         let grads = GradientsParams::from_grads((terms.total * share(part)).backward(), &local);
-        let t = StepTerms {
-            total,
-            positive: terms.positive,
-            negative: terms.negative,
-            gn: terms.gn,
-            gn_distance: terms.gn_distance,
-        };
-        (grads, t)
+        (grads, step_terms)
     };
     let done: Vec<(GradientsParams, StepTerms)> = if parallel {
         parts.par_iter().map(run).collect()
@@ -351,11 +357,7 @@ fn gradients_of_parts(
     for ((grads, t), part) in done.into_iter().zip(parts) {
         let w = share(part);
         sum.accumulate(model, grads);
-        terms.total += w * t.total;
-        terms.positive += w * t.positive;
-        terms.negative += w * t.negative;
-        terms.gn += w * t.gn;
-        terms.gn_distance += w * t.gn_distance;
+        terms.add_scaled(w, &t);
     }
     (sum.grads(), terms)
 }
