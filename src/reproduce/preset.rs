@@ -36,11 +36,13 @@ pub(super) fn preset(name: &str) -> Result<Preset> {
             scene: "medium.toml",
             train_preset: "default",
             // 5x the former 1000 steps at most; a checkpoint (and its validation tracking)
-            // every 250 steps, and a run stops after 1000 steps without a better one.
+            // every 250 steps, and a run stops after 2000 steps without a better one. Patience 4
+            // (1000 steps) stopped the first medium run at step 1750 of 5000: its validation AUC
+            // swung by up to 0.33 between neighbouring checkpoints (docs/RESULTS.md).
             steps: 5000,
             crop: Some(128),
             checkpoint_every: Some(250),
-            patience: 4,
+            patience: 8,
         },
         "paper" => Preset {
             name: "paper",
