@@ -51,13 +51,19 @@ pub fn method_colour(k: usize) -> [u8; 3] {
     [c.0, c.1, c.2]
 }
 
-const COLORS: [RGBColor; 6] = [
+/// Ten distinguishable colours: `reproduce` compares nine methods (five trained runs among them),
+/// and six colours had given features-gn and xfeat, features-contrastive and identity the same.
+const COLORS: [RGBColor; 10] = [
     RGBColor(90, 90, 90),
     RGBColor(214, 39, 40),
     RGBColor(31, 119, 180),
     RGBColor(44, 160, 44),
     RGBColor(148, 103, 189),
     RGBColor(255, 127, 14),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
 
 /// Cumulative curve points `(error, fraction <= error)` on 0..1 m.
@@ -171,5 +177,11 @@ mod tests {
         let c = curve(&[0.3, f64::INFINITY, 0.1, 2.0]);
         assert!(c.windows(2).all(|w| w[1].0 >= w[0].0 && w[1].1 >= w[0].1));
         assert_eq!(c.last().copied(), Some((1.0, 0.5)));
+    }
+
+    #[test]
+    fn ten_methods_get_ten_different_colours() {
+        let colours: std::collections::BTreeSet<[u8; 3]> = (0..10).map(method_colour).collect();
+        assert_eq!(colours.len(), 10);
     }
 }
