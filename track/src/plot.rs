@@ -47,8 +47,13 @@ fn font() -> Result<()> {
 
 /// The colour of the `k`-th method (in name order) in the plots and the recording's series.
 pub fn method_colour(k: usize) -> [u8; 3] {
-    let c = COLORS[k % COLORS.len()];
+    let c = colour(k);
     [c.0, c.1, c.2]
+}
+
+/// The `k`-th method's colour, for the plot and (through `method_colour`) the recording.
+fn colour(k: usize) -> RGBColor {
+    COLORS[k % COLORS.len()]
 }
 
 /// Ten distinguishable colours: `reproduce` compares nine methods (five trained runs among them),
@@ -116,7 +121,7 @@ fn draw<DB: DrawingBackend>(
                 .filter(|r| &r.weather_pair == w)
                 .map(|r| r.translation_error_m)
                 .collect();
-            let color = COLORS[k % COLORS.len()];
+            let color = colour(k);
             chart
                 .draw_series(LineSeries::new(curve(&errs), color.stroke_width(2)))
                 .map_err(e)?
