@@ -76,12 +76,57 @@ pub fn align(
     out: Option<&std::path::Path>,
     export_windows: Option<&std::path::Path>,
 ) -> Result<()> {
+    align_with(benchmark, pairs, init, cfg, out, export_windows, false)
+}
+
+/// [`align`] of a benchmark's pairs into `BENCHMARK/alignment`, printing nothing but errors
+/// (`bench towns`).
+pub fn align_quiet(
+    benchmark: &std::path::Path,
+    pairs: &[(String, String)],
+    cfg: &AlignConfig,
+) -> Result<()> {
+    align_with(benchmark, pairs, None, cfg, None, None, true)
+}
+
+fn align_with(
+    benchmark: &std::path::Path,
+    pairs: &[(String, String)],
+    init: Option<&str>,
+    cfg: &AlignConfig,
+    out: Option<&std::path::Path>,
+    export_windows: Option<&std::path::Path>,
+    quiet: bool,
+) -> Result<()> {
     let ds = relockit_core::dataset::Dataset::open(benchmark)
         .with_context(|| format!("opening {}", benchmark.display()))?;
     let init = init.map(parse_init).transpose()?;
     let root = out
         .map(std::path::Path::to_path_buf)
         .unwrap_or_else(|| benchmark.join("alignment"));
+    // Resume: a sequence pair whose folder is complete and was made with these settings (and
+    // this version) is kept; the others are aligned (again).
+    let all = pairs;
+    let todo: Vec<(String, String)> = if export_windows.is_some() {
+        all.to_vec()
+    } else {
+        all.iter()
+            .filter(|(r, q)| !aligned_with(&root.join(format!("{r}__{q}")), cfg, init.is_some()))
+            .cloned()
+            .collect()
+    };
+    if todo.len() < all.len() && !quiet {
+        eprintln!(
+            "{} of {} sequence pairs already aligned with these settings in {}: kept",
+            all.len() - todo.len(),
+            all.len(),
+            root.display()
+        );
+    }
+    let pairs = &todo[..];
+    if pairs.is_empty() {
+        return Ok(());
+    }
     let workers = std::thread::available_parallelism()
         .map_or(1, std::num::NonZeroUsize::get)
         .min(pairs.len())
@@ -96,7 +141,8 @@ pub fn align(
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     let Some((r, q)) = pairs.get(i) else { break };
                     let say = |m: &str| {
-                        if workers > 1 {
+                        if quiet {
+                        } else if workers > 1 {
                             eprintln!("{q} -> {r}: {m}");
                         } else {
                             eprintln!("{m}");
@@ -115,7 +161,11 @@ pub fn align(
                         &say,
                     )
                     .with_context(|| format!("aligning {q} to {r}"))
-                    .map(|s| println!("{}", summary_lines(r, q, &s, &dir)));
+                    .map(|s| {
+                        if !quiet {
+                            println!("{}", summary_lines(r, q, &s, &dir));
+                        }
+                    });
                     outcomes
                         .lock()
                         .expect("no worker panics holding it")
@@ -127,7 +177,7 @@ pub fn align(
     let mut outcomes = outcomes.into_inner().expect("no worker panicked");
     outcomes.sort_by_key(|(i, _)| *i);
     outcomes.into_iter().try_for_each(|(_, o)| o)?;
-    if pairs.len() > 1 {
+    if pairs.len() > 1 && !quiet {
         println!(
             "{} sequence pairs aligned in {:.1} min ({workers} at once)",
             pairs.len(),
@@ -135,6 +185,22 @@ pub fn align(
         );
     }
     Ok(())
+}
+
+/// Whether `dir` holds a complete alignment made by this version with `cfg` (and without an
+/// `--init`, which only a new run can take into account).
+fn aligned_with(dir: &Path, cfg: &AlignConfig, init: bool) -> bool {
+    if init || relockit_core::outputs::alignment::verify(dir).is_err() {
+        return false;
+    }
+    let Some(saved) = std::fs::read(dir.join("config.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+    else {
+        return false;
+    };
+    saved["tool"]["version"] == relockit_core::TOOL_VERSION
+        && serde_json::to_value(cfg).is_ok_and(|c| saved["config"] == c)
 }
 
 /// What `align-sequences` prints for one aligned sequence pair.
@@ -302,6 +368,7 @@ pub fn align_generic(
     out: &Path,
 ) -> Result<()> {
     let init = init.map(parse_init).transpose()?;
+    relockit_core::outputs::check_own_folder(out, "alignment")?;
     let cfg = relockit_align::pipeline::AlignConfig::default();
     let say = |m: &str| eprintln!("{m}");
     let s = relockit_align::pipeline::align_generic(rdir, qdir, init, step_m, &cfg, out, &say)

@@ -19,6 +19,10 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Print the reference of every command as Markdown (`docs/cli.md` is this output; a test
+    /// keeps the two equal).
+    #[command(hide = true)]
+    CliDocs,
     /// Render a multi-weather benchmark (RGB, exact depth, poses) from a scene file with Mitsuba 3.
     ///
     /// Re-running the same command resumes: only missing images are rendered.
@@ -38,10 +42,15 @@ pub enum Command {
         /// No progress bar.
         #[arg(long)]
         no_progress: bool,
+        /// Lidar, odometry, poses and pairs only: no images (no Mitsuba), for measuring the
+        /// lidar alignment cheaply (`align-sequences` then writes poses, no correspondences).
+        #[arg(long)]
+        lidar_only: bool,
     },
-    /// Align sequences with lidar (accumulation along odometry, global registration, ICP), write
-    /// the estimated inter-sequence poses, their error against the exact truth, and pixel
-    /// correspondences for training.
+    /// Align sequences with lidar (accumulation along odometry, global registration, ICP, the
+    /// drift-aware refinement and the sequence solution, and the test that refuses a solution
+    /// ambiguous along a repeating street), write the estimated inter-sequence poses with their
+    /// sigmas, their error against the exact truth, and pixel correspondences for training.
     AlignSequences {
         /// Benchmark folder (or give --reference-dir and --query-dir for sequences in the generic format).
         #[arg(required_unless_present = "reference_dir")]
@@ -134,11 +143,21 @@ pub enum Command {
         /// No progress bar.
         #[arg(long)]
         no_progress: bool,
+        /// Track about this many spread validation pairs with every checkpoint (as `reproduce`
+        /// chooses checkpoints) and write their AUCs to OUT/early_stop.json; the best is printed.
+        #[arg(long, value_name = "PAIRS")]
+        select_pairs: Option<usize>,
+        /// With --select-pairs: stop once this many checkpoints in a row have not raised the
+        /// validation AUC (0: train every step).
+        #[arg(long, default_value_t = 0, requires = "select_pairs")]
+        patience: usize,
     },
     /// Open every Rerun recording under a relockit folder (benchmark, alignment, training run,
-    /// evaluation) in one viewer, each with its own layout (pick one under "Sources"); without a
-    /// `rerun` on the PATH, print the command instead.
+    /// evaluation) in one viewer, each with its own layout (pick one under "Sources"). The viewer
+    /// is `RELOCKIT_RERUN`, a `rerun` on the PATH or the one in relockit's cache, installed there
+    /// (rerun-sdk 0.36.3 from PyPI) when there is none.
     View {
+        /// A relockit output folder (a benchmark, a training run, an evaluation, `runs/PRESET`): every `.rrd` under it.
         #[arg(default_value = "benchmark")]
         folder: PathBuf,
         /// Only print the viewer command.
@@ -159,6 +178,7 @@ pub enum Command {
         /// Output folder.
         #[arg(long, default_value = "features")]
         out: PathBuf,
+        /// Inference device: cpu, or cuda in a build with `--features cuda`.
         #[arg(long, default_value = "cpu")]
         device: String,
     },
@@ -177,10 +197,13 @@ pub enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
-    /// Track one pair of a split (direct image alignment from identity) and print the result.
+    /// Track one pair of a split from identity with one method (direct on gray or features, or
+    /// indirect with ORB or XFeat) and print the result as JSON.
     Track {
+        /// The benchmark folder (`generate-benchmark --out`, or `runs/PRESET/benchmark`).
         #[arg(default_value = "benchmark")]
         benchmark: PathBuf,
+        /// The split whose pairs file is read (`pairs/SPLIT.csv`): train, val or test.
         #[arg(long, default_value = "test")]
         split: String,
         /// Row of pairs/SPLIT.csv (0-based).
@@ -192,6 +215,7 @@ pub enum Command {
         /// Tracker config (TOML; only the values to change).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Feature network device: cpu, or cuda in a build with `--features cuda`.
         #[arg(long, default_value = "cpu")]
         device: String,
     },
@@ -201,30 +225,34 @@ pub enum Command {
     /// Re-running resumes: pairs already in a method's results.csv are kept while its inputs.json
     /// (tracker config, network, benchmark, pairs) is unchanged.
     Evaluate {
+        /// The benchmark folder (`generate-benchmark --out`, or `runs/PRESET/benchmark`).
         #[arg(default_value = "benchmark")]
         benchmark: PathBuf,
+        /// The split to evaluate (`pairs/SPLIT.csv`): train, val or test.
         #[arg(long, default_value = "test")]
         split: String,
         /// gray, indirect, xfeat, identity, features:<checkpoint folder> (repeat the flag for
         /// several methods); a suffix @L tracks on at most L pyramid levels (e.g. gray@2).
         #[arg(long = "method", default_values_t = vec!["gray".to_string()])]
         methods: Vec<String>,
+        /// Tracker config (TOML; only the values to change; `track/README.md` lists them).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Output folder (default: BENCHMARK/evaluation/SPLIT).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Only every N-th pair of the split.
-        #[arg(long, default_value_t = 1)]
-        every: usize,
-        /// Only the first N pairs (of those).
-        #[arg(long)]
-        limit: Option<usize>,
+        /// Only every N-th pair of the split (N >= 1).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+        every: u64,
+        /// Only the first N pairs (of those; N >= 1).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        limit: Option<u64>,
         /// Track only slice I of N of the pairs (e.g. 0/4), for batch schedulers: rows go to
         /// OUT/shards/I-of-N/; a later evaluate into OUT without --shard takes them (when made
         /// with the same inputs) and tracks only what no shard did.
         #[arg(long, default_value = "0/1")]
         shard: Shard,
+        /// Feature network device: cpu, or cuda in a build with `--features cuda`.
         #[arg(long, default_value = "cpu")]
         device: String,
     },
@@ -235,7 +263,7 @@ pub enum Command {
     /// Re-running continues where a killed run stopped; damaged intermediate files are named and redone.
     Reproduce {
         /// smoke (minutes), medium (hours on 2 cores) or paper (a cluster and a GPU), or a scene
-        /// file (.toml; trained like smoke).
+        /// file (.toml; trained with the settings of the preset nearest its image width).
         #[arg(default_value = "smoke")]
         preset: String,
         /// Output folder (default: runs/PRESET, runs/<scene file stem> for a scene file).
@@ -344,6 +372,7 @@ pub enum Command {
         /// Odometry settings (TOML, `align/src/odometry.rs` `OdometryConfig`; only what changes).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// No progress bar (for logs).
         #[arg(long)]
         no_progress: bool,
     },
@@ -402,6 +431,7 @@ pub enum BenchCommand {
         /// the scene's `[render] denoise_quality`).
         #[arg(long, value_delimiter = ',')]
         quality: Vec<String>,
+        /// Samples per pixel of the reference render the PSNR is measured against.
         #[arg(long, default_value_t = 512)]
         reference_spp: u32,
         /// The spp of the time base (relockit's setting before denoising: Russian roulette from
@@ -447,6 +477,7 @@ pub enum BenchCommand {
         /// Timed steps (after one warm-up step).
         #[arg(long, default_value_t = 5)]
         steps: usize,
+        /// Training device: cpu, or cuda in a build with `--features cuda`.
         #[arg(long, default_value = "cpu")]
         device: String,
         /// Image sides for the inference timing (one image, forward only, no autodiff).
@@ -465,6 +496,20 @@ pub enum BenchCommand {
         #[arg(long)]
         burn_autodiff: bool,
     },
+    /// The lidar alignment's accuracy over random towns (one per seed, generated without images):
+    /// per town the camera pairs aligned, error median / p95 / max, accepted pairs over 0.1 m,
+    /// sigma coverage (OUT/towns.md, towns.json).
+    Towns {
+        /// Seeds, `A..B` (B excluded); the presets use seeds below 1000.
+        #[arg(long, default_value = "1000..1020", value_parser = parse_seeds)]
+        seeds: std::ops::Range<u64>,
+        /// Where the towns and the table go (a town already there is reused).
+        #[arg(long, default_value = "bench-out/towns")]
+        out: PathBuf,
+        /// No progress bars.
+        #[arg(long)]
+        no_progress: bool,
+    },
     /// Time each registration stage on a fixed synthetic street pair with a known transform; the
     /// clouds are written as PLY for `bench/open3d_align.py`.
     Align {
@@ -475,4 +520,97 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 5)]
         trials: usize,
     },
+}
+
+/// `A..B` as a range of seeds.
+fn parse_seeds(s: &str) -> Result<std::ops::Range<u64>, String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("{s:?}: give seeds as A..B (B excluded)"))?;
+    let (a, b): (u64, u64) = (
+        a.trim().parse().map_err(|e| format!("{s:?}: {e}"))?,
+        b.trim().parse().map_err(|e| format!("{s:?}: {e}"))?,
+    );
+    if a >= b || b - a > 10_000 {
+        return Err(format!("{s:?}: give A < B, at most 10000 seeds"));
+    }
+    Ok(a..b)
+}
+
+/// The help of every command, as Markdown: `docs/cli.md`.
+pub fn markdown() -> String {
+    use clap::CommandFactory;
+    fn walk(cmd: &mut clap::Command, path: &str, out: &mut String) {
+        let help = cmd.render_long_help().to_string();
+        out.push_str(&format!(
+            "\n## `{path}`\n\n```text\n{}\n```\n",
+            help.trim_end()
+        ));
+        let names: Vec<String> = cmd
+            .get_subcommands()
+            .filter(|s| !s.is_hide_set() && s.get_name() != "help")
+            .map(|s| s.get_name().to_string())
+            .collect();
+        for n in names {
+            let sub = cmd.find_subcommand_mut(&n).expect("listed subcommand");
+            walk(sub, &format!("{path} {n}"), out);
+        }
+    }
+    let mut cmd = Cli::command().term_width(100);
+    cmd.build();
+    let mut out = String::from(
+        "# Command reference\n\nThe help of every `relockit` command, as the binary prints it \
+         (`relockit <command> --help`). Generated by `relockit cli-docs > docs/cli.md`; a test \
+         fails when this page and the binary differ.\n",
+    );
+    walk(&mut cmd, "relockit", &mut out);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// `docs/cli.md` is what the binary prints (regenerate: `relockit cli-docs > docs/cli.md`).
+    #[test]
+    fn the_cli_reference_is_the_binarys_help() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/cli.md");
+        let page = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(
+            page == super::markdown(),
+            "docs/cli.md differs from the binary's help: run `cargo run --release -- cli-docs > docs/cli.md`"
+        );
+    }
+
+    /// Every argument of every subcommand says what it is (`relockit <cmd> --help`).
+    #[test]
+    fn every_argument_has_help() {
+        fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            for a in cmd.get_arguments() {
+                let id = a.get_id().as_str();
+                if id == "help" || id == "version" || a.is_hide_set() {
+                    continue;
+                }
+                if a.get_help().is_none() && a.get_long_help().is_none() {
+                    missing.push(format!("{path} {id}"));
+                }
+            }
+            for sub in cmd.get_subcommands() {
+                if sub.get_name() == "help" || sub.is_hide_set() {
+                    continue;
+                }
+                if sub.get_about().is_none() && sub.get_long_about().is_none() {
+                    missing.push(format!("{path} {} (the command)", sub.get_name()));
+                }
+                walk(sub, &format!("{path} {}", sub.get_name()), missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(&super::Cli::command(), "relockit", &mut missing);
+        assert!(
+            missing.is_empty(),
+            "arguments without help:\n{}",
+            missing.join("\n")
+        );
+    }
 }

@@ -12,6 +12,7 @@ pub fn generate_benchmark(
     shard: Shard,
     max_images: Option<usize>,
     progress: bool,
+    lidar_only: bool,
 ) -> Result<()> {
     if !scene.is_file() {
         bail!(
@@ -23,11 +24,19 @@ pub fn generate_benchmark(
         shard,
         max_images,
         progress,
+        lidar_only,
     };
     let say = |msg: &str| eprintln!("{msg}");
     let s = generate(scene, out, &opts, &say)
         .with_context(|| format!("generating the benchmark of {}", scene.display()))?;
     println!("benchmark written to {}", s.out.display());
+    if lidar_only {
+        println!(
+            "  lidar only: {} scans, no images ({:.1} s)",
+            s.lidar.scans, s.total_s
+        );
+        return Ok(());
+    }
     println!(
         "  {} images in this shard: {} rendered now, {} already there",
         s.images_in_shard, s.images_rendered, s.images_skipped

@@ -9,6 +9,7 @@ mod cli;
 mod generate;
 mod reproduce;
 mod slurm;
+mod towns;
 mod track;
 mod train;
 mod view;
@@ -29,6 +30,10 @@ fn rayon_threads() -> usize {
 
 fn run(cli: &Cli) -> Result<()> {
     match &cli.command {
+        Command::CliDocs => {
+            print!("{}", cli::markdown());
+            Ok(())
+        }
         Command::Train {
             benchmark,
             alignment,
@@ -42,20 +47,57 @@ fn run(cli: &Cli) -> Result<()> {
             device,
             no_recording,
             no_progress,
+            select_pairs,
+            patience,
         } => {
             let cfg = train::resolve_config(preset, config.as_deref(), *loss, *steps, *seed)?;
-            train::train(
+            let out = out
+                .clone()
+                .unwrap_or_else(|| train::default_out(benchmark, cfg.loss.mode));
+            let subset = match select_pairs {
+                Some(n) => Some(reproduce::select_subset(benchmark, *n)?.0),
+                None => None,
+            };
+            let name = out
+                .file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().to_string());
+            let score = |step: usize, dir: &std::path::Path| -> relockit_train::Result<f64> {
+                let subset = subset.unwrap_or(relockit_track::evaluate::Subset::ALL);
+                reproduce::checkpoint_auc(benchmark, &name, step, dir, subset, device).map_err(
+                    |e| relockit_train::Error::Other(format!("validation tracking: {e:#}")),
+                )
+            };
+            let early = subset.map(|_| relockit_train::training::EarlyStop {
+                patience: if *patience == 0 {
+                    usize::MAX
+                } else {
+                    *patience
+                },
+                score: &score,
+            });
+            let summary = train::train(
                 benchmark,
                 alignment.as_deref(),
-                out.as_deref(),
+                Some(&out),
                 cfg,
                 *resume,
                 device,
                 !no_recording,
                 !no_progress,
-                None,
-            )
-            .map(|_| ())
+                early,
+            )?;
+            if let Some(r) = &summary.early_stop {
+                for (step, auc) in &r.scores {
+                    println!("validation tracking AUC at step {step}: {auc:.3}");
+                }
+                if let Some(best) = r.best_step {
+                    println!(
+                        "best validation tracking AUC: step {best} -> {}",
+                        relockit_train::checkpoint::step_dir(&out, best).display()
+                    );
+                }
+            }
+            Ok(())
         }
         Command::Track {
             benchmark,
@@ -82,8 +124,8 @@ fn run(cli: &Cli) -> Result<()> {
             config.as_deref(),
             out.as_deref(),
             relockit_track::evaluate::Subset {
-                every: *every,
-                limit: *limit,
+                every: *every as usize,
+                limit: limit.map(|n| n as usize),
                 shard: *shard,
             },
             device,
@@ -227,6 +269,14 @@ fn run(cli: &Cli) -> Result<()> {
         } => bench::bench_align(out, *trials),
         Command::Bench {
             what:
+                BenchCommand::Towns {
+                    seeds,
+                    out,
+                    no_progress,
+                },
+        } => towns::bench_towns(out, seeds.clone(), !no_progress),
+        Command::Bench {
+            what:
                 BenchCommand::Render {
                     scene,
                     sequence,
@@ -291,6 +341,9 @@ fn run(cli: &Cli) -> Result<()> {
             shard,
             max_images,
             no_progress,
-        } => generate::generate_benchmark(scene, out, *shard, *max_images, !no_progress),
+            lidar_only,
+        } => {
+            generate::generate_benchmark(scene, out, *shard, *max_images, !no_progress, *lidar_only)
+        }
     }
 }

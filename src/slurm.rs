@@ -262,9 +262,10 @@ fn script(job: &Job, opts: &Options, target: &str, exe: &Path, out: &Path) -> St
     } else {
         "%x-%j.log"
     };
+    // sbatch reads a directive's value as one word, double quotes and all (no shell runs it).
     let _ = writeln!(
         s,
-        "#SBATCH --output={}",
+        "#SBATCH --output=\"{}\"",
         out.join("slurm").join("logs").join(log).display()
     );
     let _ = writeln!(s, "#SBATCH --cpus-per-task={}", opts.cpus);
@@ -358,10 +359,47 @@ fn plan_table(jobs: &[Job]) -> String {
     t
 }
 
+/// Refuses what cannot go into a job script safely: a control character (a newline would end the
+/// `#SBATCH` header and start a shell line) or a double quote in a path, and a partition that is
+/// not a plain name.
+fn check_script_inputs(opts: &Options, exe: &Path) -> Result<()> {
+    let mut paths: Vec<(&str, String)> = vec![
+        ("--out", opts.out.display().to_string()),
+        ("the relockit binary's path", exe.display().to_string()),
+        ("the scene or preset", opts.target.clone()),
+    ];
+    if let Some(f) = &opts.train_config {
+        paths.push(("--train-config", f.display().to_string()));
+    }
+    for (what, p) in paths {
+        if let Some(c) = p.chars().find(|c| c.is_control() || *c == '"') {
+            bail!(
+                "{what} {p:?} holds {c:?}: a path that goes into a job script may hold no control characters or double quotes"
+            );
+        }
+    }
+    for (what, p) in [
+        ("--partition", &opts.partition),
+        ("--gpu-partition", &opts.gpu_partition),
+    ] {
+        if let Some(p) = p
+            && (p.is_empty()
+                || !p
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "_-.,".contains(c)))
+        {
+            bail!("{what} {p:?}: a partition name is letters, digits, '_', '-', '.' or ','");
+        }
+    }
+    Ok(())
+}
+
 pub fn slurm(opts: &Options) -> Result<()> {
     if opts.shards == 0 {
         bail!("--shards must be at least 1");
     }
+    let exe = std::env::current_exe().context("the path of this relockit binary")?;
+    check_script_inputs(opts, &exe)?;
     let (_, scene) = crate::reproduce::resolve(&opts.target)?;
     // A scene file is passed on as an absolute path (the jobs may start elsewhere).
     let target = if Path::new(&opts.target).is_file() {
@@ -372,7 +410,6 @@ pub fn slurm(opts: &Options) -> Result<()> {
     let size = size_of(&scene)?;
     let jobs = jobs(&size, opts);
     let out = absolute(&opts.out)?;
-    let exe = std::env::current_exe().context("the path of this relockit binary")?;
     let dir = out.join("slurm");
     print!("{}", plan_table(&jobs));
     let scripts: Vec<(PathBuf, String)> = jobs
@@ -400,7 +437,7 @@ pub fn slurm(opts: &Options) -> Result<()> {
                 } else {
                     format!(" --dependency=afterok:{}", dep.join(":"))
                 },
-                path.display()
+                quote(&path.display().to_string())
             );
         }
         return Ok(());

@@ -25,15 +25,71 @@ pub fn recordings(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// The viewer: `RELOCKIT_RERUN`, else a `rerun` binary on the PATH.
+/// The rerun SDK version relockit links (its recordings need a viewer of the same version).
+pub const RERUN_VERSION: &str = "0.36.3";
+
+/// The venv `scripts/test.sh` and `relockit view` install the rerun CLI into.
+fn rerun_venv() -> PathBuf {
+    relockit_gen::render::pyenv::cache_dir().join(format!("rerun-sdk-{RERUN_VERSION}"))
+}
+
+/// The viewer: `RELOCKIT_RERUN`, else a `rerun` binary on the PATH, else the one in relockit's
+/// cache.
 fn rerun_on_path() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("RELOCKIT_RERUN") {
         return Some(PathBuf::from(p));
     }
-    let path = std::env::var_os("PATH")?;
-    std::env::split_paths(&path)
-        .map(|d| d.join("rerun"))
-        .find(|p| p.is_file())
+    let on_path = std::env::var_os("PATH").and_then(|path| {
+        std::env::split_paths(&path)
+            .map(|d| d.join("rerun"))
+            .find(|p| p.is_file())
+    });
+    on_path.or_else(|| Some(rerun_venv().join("bin/rerun")).filter(|p| p.is_file()))
+}
+
+/// The viewer, installed into relockit's cache (a venv with `rerun-sdk` of the linked version,
+/// from PyPI) when there is none: system Pythons refuse a bare `pip install` (PEP 668).
+fn rerun_cli() -> Result<PathBuf> {
+    if let Some(p) = rerun_on_path() {
+        return Ok(p);
+    }
+    let venv = rerun_venv();
+    eprintln!(
+        "no `rerun` viewer found: installing rerun-sdk=={RERUN_VERSION} (the version relockit writes) into {} (set RELOCKIT_RERUN to use another)",
+        venv.display()
+    );
+    let _ = std::fs::remove_dir_all(&venv);
+    let run = |cmd: &Path, args: &[&str]| -> Result<()> {
+        let status = std::process::Command::new(cmd)
+            .args(args)
+            .status()
+            .map_err(|e| anyhow::anyhow!("running {}: {e}", cmd.display()))?;
+        if !status.success() {
+            let _ = std::fs::remove_dir_all(&venv);
+            bail!(
+                "`{} {}` failed ({status}): install python3 with venv, or the viewer by hand (pip install rerun-sdk=={RERUN_VERSION}) and set RELOCKIT_RERUN",
+                cmd.display(),
+                args.join(" ")
+            );
+        }
+        Ok(())
+    };
+    let venv_s = venv.display().to_string();
+    run(Path::new("python3"), &["-m", "venv", &venv_s])?;
+    run(
+        &venv.join("bin/pip"),
+        &[
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+            &format!("rerun-sdk=={RERUN_VERSION}"),
+        ],
+    )?;
+    let bin = venv.join("bin/rerun");
+    if !bin.is_file() {
+        bail!("{} is missing after the install", bin.display());
+    }
+    Ok(bin)
 }
 
 /// The screenshot name of `file` under `dir`: its relative path with `/` as `__`, `.png`.
@@ -56,11 +112,7 @@ pub fn screenshots(dir: &Path, out: &Path) -> Result<()> {
     if files.is_empty() {
         bail!("{}: no .rrd recordings", dir.display());
     }
-    let Some(bin) = rerun_on_path() else {
-        bail!(
-            "no `rerun` on the PATH: pip install rerun-sdk==0.36.3 (the version relockit writes) or set RELOCKIT_RERUN"
-        );
-    };
+    let bin = rerun_cli()?;
     for f in &files {
         let png = out.join(screenshot_name(dir, f));
         let t0 = std::time::Instant::now();
@@ -88,22 +140,15 @@ pub fn view(dir: &Path, print_only: bool) -> Result<()> {
         );
     }
     let args: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
-    match rerun_on_path().filter(|_| !print_only) {
-        Some(bin) => {
-            eprintln!("opening {} recording(s) in {}", files.len(), bin.display());
-            let status = std::process::Command::new(bin).args(&args).status()?;
-            if !status.success() {
-                bail!("the viewer exited with {status}");
-            }
-        }
-        None => {
-            if !print_only {
-                eprintln!(
-                    "no `rerun` on the PATH (pip install rerun-sdk==0.36.3, the version relockit writes); open them with:"
-                );
-            }
-            println!("rerun {}", args.join(" "));
-        }
+    if print_only {
+        println!("rerun {}", args.join(" "));
+        return Ok(());
+    }
+    let bin = rerun_cli()?;
+    eprintln!("opening {} recording(s) in {}", files.len(), bin.display());
+    let status = std::process::Command::new(bin).args(&args).status()?;
+    if !status.success() {
+        bail!("the viewer exited with {status}");
     }
     Ok(())
 }

@@ -47,11 +47,33 @@ pub(crate) fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
             .get(1)
             .and_then(|s| s.parse::<f64>().ok())
             .filter(|t| t.is_finite());
-        match (f.len(), t) {
-            (2, Some(t)) => out.push(t),
+        let index = f.first().and_then(|s| s.parse::<usize>().ok());
+        match (f.len(), index, t) {
+            (2, Some(k), Some(t)) => {
+                // The index names the scan (`scans/<index>.ply`): the lines must list the scans
+                // in order, 0, 1, 2, ..., at increasing times.
+                if k != out.len() {
+                    return Err(AlignError::Input(format!(
+                        "{} line {}: scan index {k}, expected {} (the lines list scans 0, 1, 2, ... in order)",
+                        path.display(),
+                        i + 1,
+                        out.len()
+                    )));
+                }
+                if let Some(prev) = out.last()
+                    && t <= *prev
+                {
+                    return Err(AlignError::Input(format!(
+                        "{} line {}: timestamp {t} s is not after the previous scan's ({prev} s): timestamps must increase",
+                        path.display(),
+                        i + 1
+                    )));
+                }
+                out.push(t);
+            }
             _ => {
                 return Err(AlignError::Input(format!(
-                    "{} line {}: expected 'index timestamp_s'",
+                    "{} line {}: expected 'index timestamp_s' (a scan number from 0 and seconds)",
                     path.display(),
                     i + 1
                 )));
@@ -263,5 +285,40 @@ impl SequenceScans {
             }
         }
         voxel_downsample(&pts, voxel_m)
+    }
+}
+
+#[cfg(test)]
+mod timestamp_tests {
+    /// Defect 7 of the reliability round: the index column of `timestamps.txt` is the scan it
+    /// names, so lines out of order, repeated times and impossible indices are refused with the
+    /// line number instead of aligning the wrong scans.
+    #[test]
+    fn timestamps_must_list_scans_in_order_at_increasing_times() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("timestamps.txt");
+        let read = |text: &str| {
+            std::fs::write(&p, text).expect("write");
+            super::read_timestamps(&p)
+        };
+        assert_eq!(
+            read("0 0.0\n1 0.1\n2 0.2\n").expect("in order"),
+            vec![0.0, 0.1, 0.2]
+        );
+        for (text, needle) in [
+            ("1 0.1\n0 0.0\n", "line 1: scan index 1, expected 0"),
+            ("0 0.0\n1 0.0\n", "line 2: timestamp 0 s is not after"),
+            ("-1 0.0\n", "line 1: expected 'index timestamp_s'"),
+            (
+                "0 0.0\n99999999999 0.1\n",
+                "line 2: scan index 99999999999, expected 1",
+            ),
+        ] {
+            let e = read(text).expect_err(text).to_string();
+            assert!(
+                e.contains(needle) && e.contains("timestamps.txt"),
+                "{text:?}: {e}"
+            );
+        }
     }
 }

@@ -6,10 +6,11 @@
 //! Pieces: `grid` (voxel hash index), `normals`, `icp`, `fpfh`, `ransac` (global registration),
 //! `accumulate` (scans along odometry), `correspondences`, `config` (the typed configuration),
 //! `register` (the per-pair decision), `refine` (the drift-aware refinement with the rig's 3D
-//! lidar), `graph` (the sequence-level pose graph over all frame pairs), `output` (what is written), `pipeline` (the two drivers), `recording`, `synthetic` (a
+//! lidar), `ambiguity` (is a solution the only minimum along its weakest direction), `graph` (the sequence-level pose graph over all frame pairs), `output` (what is written), `pipeline` (the two drivers), `recording`, `synthetic` (a
 //! street cloud for tests and benchmarks).
 
 pub mod accumulate;
+pub mod ambiguity;
 pub mod bench;
 pub mod config;
 pub mod correspondences;

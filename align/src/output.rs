@@ -118,6 +118,8 @@ pub fn write_benchmark_pair(
     results: &[FrameResult],
     mut recorder: AlignRecorder,
 ) -> Result<AlignSummary> {
+    // A lidar-only benchmark has no images, so no correspondences.
+    let images = has_images(ds);
     let by_frames: BTreeMap<(usize, usize), &FrameResult> = results
         .iter()
         .map(|r| ((r.ref_frame, r.query_frame), r))
@@ -171,7 +173,7 @@ pub fn write_benchmark_pair(
             CorrespondencesFrom::GroundTruth => gt,
             CorrespondencesFrom::Aligned => est,
         };
-        if let Some(refcam_from_querycam) = pose {
+        if let Some(refcam_from_querycam) = pose.filter(|_| images) {
             let row = CorrespondenceRow::inter(p);
             index.push(write_correspondences(
                 ds,
@@ -184,7 +186,7 @@ pub fn write_benchmark_pair(
         }
     }
     // Intra-sequence pairs of the reference sequence, from its ground truth when the benchmark has it.
-    if let Some(gt) = &gt_ref {
+    if let Some(gt) = gt_ref.as_ref().filter(|_| images) {
         let ref_frames: BTreeSet<(usize, String)> = pairs
             .iter()
             .map(|p| (p.ref_frame, p.ref_camera.clone()))
@@ -243,6 +245,11 @@ pub fn write_benchmark_pair(
     }
     recorder.finish()?;
     Ok(AlignSummary::new(out, results, report, &index))
+}
+
+/// Whether the benchmark has images (not one generated with `--lidar-only`).
+pub fn has_images(ds: &Dataset) -> bool {
+    ds.manifest.renderer.name != relockit_core::dataset::NO_RENDERER
 }
 
 /// Writes the correspondences of `row`'s two images under `out` and returns the row with its count.

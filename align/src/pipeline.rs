@@ -55,7 +55,23 @@ fn solve_frame_pair(
         crate::refine::apply(&mut r, rl, ql, &cfg.refine, guess);
     }
     let solution = &r.solution;
-    recorder.log_pair(qf, reference, query, guess.map(|g| g.0), solution.pose)?;
+    let decision = format!(
+        "{}{}",
+        solution.path.name(),
+        if solution.reason.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", solution.reason)
+        }
+    );
+    recorder.log_pair(
+        qf,
+        reference,
+        query,
+        guess.map(|g| g.0),
+        solution.pose,
+        &decision,
+    )?;
     say(&format!(
         "pair {}/{n}: reference frame {rf}, query frame {qf}: {}{}",
         k + 1,
@@ -136,9 +152,12 @@ pub fn align_sequences(
     export: Option<&Path>,
     say: &dyn Fn(&str),
 ) -> Result<AlignSummary> {
+    let pairs = pairs_between(ds, reference, query)?;
+    if cfg.correspondences_from == CorrespondencesFrom::GroundTruth && export.is_none() {
+        return labels_from_truth(ds, reference, query, cfg, out, &pairs);
+    }
     // The exact poses, read only for the exported windows (the outputs read their own).
     let truth = export.map(|_| crate::windows::Truth::of(ds, reference, query));
-    let pairs = pairs_between(ds, reference, query)?;
     let lidar = pick_lidar(ds, cfg)?;
     let rs = load_along_odometry(ds, reference, &lidar, cfg, say)?;
     let qs = load_along_odometry(ds, query, &lidar, cfg, say)?;
@@ -162,7 +181,7 @@ pub fn align_sequences(
     let mut last_good: Option<(usize, usize, Pose)> = None;
     let contents = crate::recording::Contents {
         truth: ds.poses(reference).is_ok() && ds.poses(query).is_ok(),
-        images: true,
+        images: crate::output::has_images(ds),
     };
     let mut recorder = AlignRecorder::new(out, reference, query, contents)?;
     let mut exported = Vec::new();
@@ -223,6 +242,54 @@ pub fn align_sequences(
         }
     }
     crate::output::write_benchmark_pair(ds, reference, query, cfg, out, &pairs, &results, recorder)
+}
+
+/// The exact-truth labels of `reference` and `query`: every frame pair's pose from the
+/// renderer's poses (no lidar is read, nothing registered), written by the same outputs and
+/// correspondence code as an alignment, so only the poses differ.
+fn labels_from_truth(
+    ds: &Dataset,
+    reference: &str,
+    query: &str,
+    cfg: &AlignConfig,
+    out: &Path,
+    pairs: &[Pair],
+) -> Result<AlignSummary> {
+    let (a, b) = (ds.poses(reference)?, ds.poses(query)?);
+    let frames: BTreeSet<(usize, usize)> =
+        pairs.iter().map(|p| (p.query_frame, p.ref_frame)).collect();
+    let mut results = Vec::with_capacity(frames.len());
+    for (qf, rf) in frames {
+        let (Some(ra), Some(qb)) = (a.get(rf), b.get(qf)) else {
+            return Err(AlignError::Input(format!(
+                "pair frames {rf} / {qf} outside the poses of {reference} ({}) or {query} ({})",
+                a.len(),
+                b.len()
+            )));
+        };
+        results.push(FrameResult {
+            ref_frame: rf,
+            query_frame: qf,
+            solution: relockit_core::outputs::alignment::Solution {
+                path: AlignPath::Truth,
+                fitness: 1.0,
+                inlier_rmse_m: 0.0,
+                iterations: 0,
+                pose: Some(ra.pose.inverse() * qb.pose),
+                sigma: None,
+                reason: String::new(),
+            },
+            unconstrained: None,
+            covariance: None,
+            candidate: None,
+        });
+    }
+    let contents = crate::recording::Contents {
+        truth: true,
+        images: crate::output::has_images(ds),
+    };
+    let recorder = AlignRecorder::new(out, reference, query, contents)?;
+    crate::output::write_benchmark_pair(ds, reference, query, cfg, out, pairs, &results, recorder)
 }
 
 /// The scans of `seq` placed along the configured odometry.

@@ -3,6 +3,7 @@
 //! align/<ref>__<query>/reference            Points3D, the accumulated reference cloud (reference vehicle frame)
 //! align/<ref>__<query>/query_before         Points3D, the query cloud at the initial guess
 //! align/<ref>__<query>/query_after          Points3D, the query cloud at the solution
+//! align/<ref>__<query>/decision             TextLog, per pair: accepted or refused, and why (as poses.csv)
 //! align/<ref>__<query>/translation_error_m  Scalars, per pair (timeline `frame` = query frame)
 //! align/<ref>__<query>/fitness              Scalars, per pair
 //! world/<seq>/trajectory                    LineStrips3D of both sequences (ground truth when known)
@@ -194,8 +195,17 @@ impl AlignRecorder {
         query: &[Vector3<f64>],
         guess: Option<Pose>,
         solution: Option<Pose>,
+        decision: &str,
     ) -> Result<()> {
         viz::set_frame(&self.rec.rec, query_frame, 0.0);
+        // Why the pair was accepted or refused (as `poses.csv`'s path and reason).
+        self.rec
+            .rec
+            .log(
+                format!("{}/decision", self.base),
+                &re_sdk_types::archetypes::TextLog::new(decision.to_owned()),
+            )
+            .map_err(err)?;
         self.log_cloud("reference", reference, None, REFERENCE_RGB)?;
         self.log_cloud("query_before", query, guess.as_ref(), BEFORE_RGB)?;
         if solution.is_some() {

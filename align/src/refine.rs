@@ -61,6 +61,9 @@ pub struct RefineConfig {
     /// of medium `test_b`'s translation errors were within 2 sigma at 0.002).
     pub sigma_floor_m: f64,
     pub sigma_floor_deg: f64,
+    /// A refined pose is accepted only when it is the only minimum of the local maps' cost along
+    /// their weakest direction (a street that repeats along itself has several).
+    pub ambiguity: crate::ambiguity::AmbiguityConfig,
 }
 
 fn stage(voxel_m: f64, max_correspondence_m: f64, iterations: usize) -> IcpStage {
@@ -107,6 +110,7 @@ impl Default for RefineConfig {
             keep_window: false,
             sigma_floor_m: 0.004,
             sigma_floor_deg: 0.04,
+            ambiguity: crate::ambiguity::AmbiguityConfig::default(),
         }
     }
 }
@@ -145,7 +149,7 @@ impl RefineConfig {
         ] {
             relockit_core::config_file::check_range(k, v, lo, hi)?;
         }
-        Ok(())
+        self.ambiguity.validate()
     }
 }
 
@@ -303,6 +307,22 @@ pub fn apply(
     let refined = refined.map_err(|(why, candidate)| {
         r.candidate = candidate.map(|c| *c);
         why
+    });
+    // A pose that is one of several minima along the street is no answer, and no candidate for
+    // the sequence solution either.
+    let refined = refined.and_then(|res| {
+        if !cfg.ambiguity.enabled {
+            return Ok(res);
+        }
+        let p =
+            crate::ambiguity::probe(&qm, &rm, &res.target_from_source, &cfg.icp, &cfg.ambiguity);
+        match p.verdict(&cfg.ambiguity) {
+            Some(why) => {
+                r.candidate = None;
+                Err(why)
+            }
+            None => Ok(res),
+        }
     });
     match (refined, corridor) {
         (Ok(res), None) => {

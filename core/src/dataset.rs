@@ -29,6 +29,10 @@ use crate::pose_io::{StampedPose, read_tum};
 use crate::{Error, Result, Rig, RigCamera, atomic};
 
 /// The manifest format this build reads and writes.
+/// `RendererInfo::name` of a benchmark generated without images (`generate-benchmark
+/// --lidar-only`): lidar, odometry, poses and pairs only.
+pub const NO_RENDERER: &str = "none";
+
 pub const FORMAT_VERSION: u32 = 1;
 
 /// `benchmark.json`: everything needed to interpret the dataset.

@@ -84,13 +84,21 @@ pub fn read_npy_f32_array(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
         .filter(|d| !d.is_empty())
         .map(|d| d.parse().map_err(|_| bad(&format!("shape ({shape})"))))
         .collect::<Result<_>>()?;
-    let count: usize = dims.iter().product();
+    // Checked arithmetic: a crafted shape must not wrap around to a small size.
+    let bytes_needed = dims
+        .iter()
+        .try_fold(4usize, |acc, d| acc.checked_mul(*d))
+        .ok_or_else(|| bad(&format!("shape ({shape}) is too large")))?;
     let data = &bytes[10 + hlen..];
-    if data.len() != count * 4 {
+    if data.len() != bytes_needed {
         return Err(bad(&format!(
-            "truncated: {} data bytes for shape ({shape}), expected {}",
+            "{}: {} data bytes for shape ({shape}), which needs {bytes_needed}",
+            if data.len() < bytes_needed {
+                "truncated"
+            } else {
+                "too long"
+            },
             data.len(),
-            count * 4
         )));
     }
     let values = data
@@ -127,5 +135,14 @@ mod tests {
             .expect_err("must be refused")
             .to_string();
         assert!(e.contains("truncated") && e.contains("c.npy"), "{e}");
+        // A shape whose size overflows is named, not wrapped around.
+        let header =
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (4611686018427387904, 4), }";
+        let mut crafted = b"\x93NUMPY\x01\x00".to_vec();
+        crafted.extend((header.len() as u16).to_le_bytes());
+        crafted.extend(header.as_bytes());
+        std::fs::write(&p, &crafted).expect("write");
+        let e = read_npy_f32_array(&p).expect_err("refused").to_string();
+        assert!(e.contains("too large"), "{e}");
     }
 }

@@ -330,11 +330,26 @@ pub fn finish(rec: RecordingStream, path: &Path) -> Result<()> {
 }
 
 /// A recording written as `<path>.partial` and renamed to `path` by [`PartialRecording::finish`],
-/// so a killed stage never leaves a truncated file under the real name.
+/// so a killed stage never leaves a truncated file under the real name; one dropped unfinished (a
+/// stage that failed, a full disk) removes its `.partial` file (a killed process leaves it, and
+/// the next run writes it anew).
 pub struct PartialRecording {
     pub rec: RecordingStream,
     partial: PathBuf,
     path: PathBuf,
+    finished: bool,
+}
+
+impl Drop for PartialRecording {
+    fn drop(&mut self) {
+        if !self.finished {
+            drop(std::mem::replace(
+                &mut self.rec,
+                RecordingStream::disabled(),
+            ));
+            let _ = std::fs::remove_file(&self.partial);
+        }
+    }
 }
 
 impl PartialRecording {
@@ -347,13 +362,17 @@ impl PartialRecording {
             rec,
             partial,
             path: path.to_path_buf(),
+            finished: false,
         })
     }
 
-    /// Flushes, closes and renames the recording; returns its final path.
-    pub fn finish(self) -> Result<PathBuf> {
-        finish(self.rec, &self.partial)?;
+    /// Flushes, closes and renames the recording; returns its final path (on an error the
+    /// `.partial` file is removed).
+    pub fn finish(mut self) -> Result<PathBuf> {
+        let rec = std::mem::replace(&mut self.rec, RecordingStream::disabled());
+        finish(rec, &self.partial)?;
         std::fs::rename(&self.partial, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        Ok(self.path)
+        self.finished = true;
+        Ok(self.path.clone())
     }
 }

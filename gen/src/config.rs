@@ -19,6 +19,10 @@ pub const MAX_SPP: u32 = 65_536;
 pub const MAX_BOUNCES: u32 = 64;
 pub const MAX_BLOCK_SIZE_M: f64 = 1000.0;
 
+/// Between the route and the weather in a sequence name (`east__wet_noon`); route and weather
+/// names may not hold it, so that no two drives share a name.
+pub const SEQUENCE_SEPARATOR: &str = "__";
+
 /// A whole scene: town, render settings, rig, weathers and routes.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -358,6 +362,173 @@ impl SceneConfig {
     }
 
     /// Checks ranges and consistency; `path` is named in every message.
+    /// Every number of the scene within physical bounds, the key named in the message: the
+    /// relations between keys are checked by [`SceneConfig::validate`] after this.
+    fn check_bounds(&self) -> std::result::Result<(), String> {
+        use relockit_core::config_file::check_range;
+        let t = &self.town;
+        let m = &self.motion;
+        let mut checks: Vec<(String, f64, f64, f64)> = vec![
+            ("town.road_width_m".into(), t.road_width_m, 2.0, 200.0),
+            (
+                "town.sidewalk_width_m".into(),
+                t.sidewalk_width_m,
+                0.0,
+                100.0,
+            ),
+            ("town.lights_per_100m".into(), t.lights_per_100m, 0.0, 200.0),
+            ("town.trees_per_100m".into(), t.trees_per_100m, 0.0, 200.0),
+            (
+                "town.parked_cars_per_100m".into(),
+                t.parked_cars_per_100m,
+                0.0,
+                200.0,
+            ),
+            (
+                "town.clutter_per_100m".into(),
+                t.clutter_per_100m,
+                0.0,
+                1000.0,
+            ),
+            (
+                "town.facade_textures".into(),
+                t.facade_textures as f64,
+                0.0,
+                256.0,
+            ),
+            (
+                "motion.lateral_period_m".into(),
+                m.lateral_period_m,
+                0.0,
+                1e5,
+            ),
+            ("motion.lane_offset_m".into(), m.lane_offset_m, -50.0, 50.0),
+            ("motion.wander_m".into(), m.wander_m, 0.0, 50.0),
+            (
+                "motion.roll_pitch_jitter_deg".into(),
+                m.roll_pitch_jitter_deg,
+                0.0,
+                45.0,
+            ),
+            ("motion.turn_radius_m".into(), m.turn_radius_m, 0.0, 1000.0),
+            (
+                "recording.image_every".into(),
+                self.recording.image_every as f64,
+                0.0,
+                1e6,
+            ),
+            (
+                "pairs.cross_camera_max_angle_deg".into(),
+                self.pairs.cross_camera_max_angle_deg,
+                0.0,
+                180.0,
+            ),
+            (
+                "pairs.max_distance_m".into(),
+                self.pairs.max_distance_m,
+                0.0,
+                1e4,
+            ),
+            (
+                "pairs.query_every".into(),
+                self.pairs.query_every as f64,
+                1.0,
+                1e6,
+            ),
+        ];
+        for (i, name) in ["building_height_m", "building_width_m", "building_depth_m"]
+            .iter()
+            .enumerate()
+        {
+            let v = [t.building_height_m, t.building_width_m, t.building_depth_m][i];
+            for (k, x) in v.iter().enumerate() {
+                checks.push((format!("town.{name}[{k}]"), *x, 0.0, 1000.0));
+            }
+        }
+        for k in 0..2 {
+            checks.push((format!("motion.speed_mps[{k}]"), m.speed_mps[k], 0.0, 100.0));
+            checks.push((
+                format!("motion.lateral_offset_m[{k}]"),
+                m.lateral_offset_m[k],
+                -50.0,
+                50.0,
+            ));
+        }
+        for (i, c) in self.rig.cameras.iter().enumerate() {
+            for (k, x) in c.position_m.iter().enumerate() {
+                checks.push((
+                    format!("rig.cameras[{i}].position_m[{k}]"),
+                    *x,
+                    -100.0,
+                    100.0,
+                ));
+            }
+            for (key, x) in [
+                ("yaw_deg", c.yaw_deg),
+                ("pitch_deg", c.pitch_deg),
+                ("roll_deg", c.roll_deg),
+            ] {
+                checks.push((format!("rig.cameras[{i}].{key}"), x, -360.0, 360.0));
+            }
+        }
+        for (i, r) in self.routes.iter().enumerate() {
+            checks.push((format!("routes[{i}].start_m"), r.start_m, 0.0, 1e6));
+            checks.push((format!("routes[{i}].length_m"), r.length_m, 0.0, 1e6));
+        }
+        for (i, l) in self.lidars.iter().enumerate() {
+            let p = format!("lidars[{i}]");
+            for (k, x) in l.position_m.iter().enumerate() {
+                checks.push((format!("{p}.position_m[{k}]"), *x, -100.0, 100.0));
+            }
+            for (key, x, lo, hi) in [
+                ("yaw_deg", l.yaw_deg, -360.0, 360.0),
+                ("pitch_deg", l.pitch_deg, -360.0, 360.0),
+                ("roll_deg", l.roll_deg, -360.0, 360.0),
+                ("rate_hz", l.rate_hz, 0.0, 1000.0),
+                ("max_range_m", l.max_range_m, 0.0, 10_000.0),
+                ("range_noise_m", l.range_noise_m, 0.0, 100.0),
+                ("beams", l.beams as f64, 0.0, 100_000.0),
+                ("fov_deg", l.fov_deg, 0.0, 360.0),
+                ("rings", l.rings as f64, 0.0, 1024.0),
+                ("azimuth_steps", l.azimuth_steps as f64, 0.0, 100_000.0),
+                ("vertical_fov_deg[0]", l.vertical_fov_deg[0], -90.0, 90.0),
+                ("vertical_fov_deg[1]", l.vertical_fov_deg[1], -90.0, 90.0),
+            ] {
+                checks.push((format!("{p}.{key}"), x, lo, hi));
+            }
+        }
+        let o = &self.odometry;
+        for (key, x) in [
+            ("translation_noise", o.translation_noise),
+            ("rotation_noise_deg_per_m", o.rotation_noise_deg_per_m),
+            ("scale_bias", o.scale_bias),
+            ("scale_walk_per_sqrt_m", o.scale_walk_per_sqrt_m),
+        ] {
+            checks.push((format!("odometry.{key}"), x, 0.0, 10.0));
+        }
+        for (i, mk) in self.markers.iter().enumerate() {
+            checks.push((format!("markers[{i}].radius_m"), mk.radius_m, 0.0, 100.0));
+            for k in 0..3 {
+                checks.push((
+                    format!("markers[{i}].position_m[{k}]"),
+                    mk.position_m[k],
+                    -1e5,
+                    1e5,
+                ));
+                checks.push((
+                    format!("markers[{i}].radiance[{k}]"),
+                    mk.radiance[k],
+                    0.0,
+                    1e6,
+                ));
+            }
+        }
+        for (key, v, lo, hi) in checks {
+            check_range(&key, v, lo, hi)?;
+        }
+        Ok(())
+    }
+
     pub fn validate(&self, path: &Path) -> Result<()> {
         let bad = |msg: String| {
             Err(GenError::Scene {
@@ -373,6 +544,9 @@ impl SceneConfig {
             path: path.to_path_buf(),
             msg: m,
         })?;
+        if let Err(msg) = self.check_bounds() {
+            return bad(msg);
+        }
         // Values that size memory or time have an upper limit too (the limit is in the message).
         if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= MAX_FPS) {
             return bad(format!("fps = {} must be in (0, {MAX_FPS}]", self.fps));
@@ -419,7 +593,10 @@ impl SceneConfig {
             || t.building_width_m[0] < 2.0
             || t.building_depth_m[0] < 2.0
         {
-            return bad("building sizes must be positive (width and depth at least 2 m)".into());
+            return bad(
+                "town.building_height_m[0] must be positive, town.building_width_m[0] and town.building_depth_m[0] at least 2 m"
+                    .into(),
+            );
         }
         for (i, size) in t.block_size_m.iter().enumerate() {
             if !size.is_finite() || *size > MAX_BLOCK_SIZE_M {
@@ -448,7 +625,7 @@ impl SceneConfig {
         }
         if r.width < 8 || r.height < 8 || r.width > 8192 || r.height > 8192 {
             return bad(format!(
-                "render size {}x{} must be within 8..=8192",
+                "render.width x render.height = {}x{} must be within 8..=8192",
                 r.width, r.height
             ));
         }
@@ -523,6 +700,11 @@ impl SceneConfig {
             if !weather_names.insert(w.as_str()) {
                 return bad(format!("weather {w:?} is listed twice in weathers"));
             }
+            if w.contains(SEQUENCE_SEPARATOR) {
+                return bad(format!(
+                    "weather name {w:?} holds {SEQUENCE_SEPARATOR:?}, the separator of sequence names (ROUTE{SEQUENCE_SEPARATOR}WEATHER): two drives could get one name"
+                ));
+            }
         }
         if self.routes.is_empty() {
             return bad("routes is empty: give at least one [[routes]]".into());
@@ -535,6 +717,12 @@ impl SceneConfig {
             })?;
             if !route_names.insert(route.name.as_str()) {
                 return bad(format!("route name {:?} is used twice", route.name));
+            }
+            if route.name.contains(SEQUENCE_SEPARATOR) {
+                return bad(format!(
+                    "route name {:?} holds {SEQUENCE_SEPARATOR:?}, the separator of sequence names (ROUTE{SEQUENCE_SEPARATOR}WEATHER): two drives could get one name",
+                    route.name
+                ));
             }
             if !["train", "val", "test"].contains(&route.split.as_str()) {
                 return bad(format!(
@@ -560,7 +748,7 @@ impl SceneConfig {
             for w in &route.waypoints {
                 if w[0] > t.blocks[0] || w[1] > t.blocks[1] {
                     return bad(format!(
-                        "route {:?}: waypoint {w:?} is outside the town (intersections 0..={} x 0..={})",
+                        "route {:?}: waypoints entry {w:?} is outside the town (intersections 0..={} x 0..={})",
                         route.name, t.blocks[0], t.blocks[1]
                     ));
                 }

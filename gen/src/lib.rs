@@ -16,6 +16,7 @@ pub mod pairs;
 pub mod pipeline;
 pub mod plan;
 pub mod postprocess;
+pub mod random_town;
 pub mod raycast;
 pub mod recording;
 pub mod render;

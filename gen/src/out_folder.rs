@@ -118,8 +118,24 @@ pub(crate) fn check_out_folder(layout: &Layout, scene_path: &Path) -> Result<()>
 /// Refuses to write into a folder that holds a different dataset.
 pub(crate) fn check_existing(layout: &Layout, manifest: &Manifest) -> Result<()> {
     let path = layout.manifest();
+    let new_text = format!(
+        "{}\n",
+        serde_json::to_string_pretty(manifest).map_err(|e| GenError::Other(e.to_string()))?
+    );
+    // The folder is claimed by the first run to create its manifest: written under a name of this
+    // process, then hard-linked into place, which fails when another run got there first (two
+    // runs started at the same moment: the second then compares its dataset with the first's).
     if !path.exists() {
-        return Ok(());
+        atomic::create_parent(&path)?;
+        let tmp = path.with_extension(format!("json.claim-{}", process_tag()));
+        std::fs::write(&tmp, &new_text).map_err(|e| relockit_core::Error::io(&tmp, e))?;
+        let linked = std::fs::hard_link(&tmp, &path);
+        let _ = std::fs::remove_file(&tmp);
+        match linked {
+            Ok(()) => return Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+            Err(e) => return Err(relockit_core::Error::io(&path, e).into()),
+        }
     }
     let old = Manifest::read(&path)?;
     if old.renderer.variant != manifest.renderer.variant
@@ -138,10 +154,6 @@ pub(crate) fn check_existing(layout: &Layout, manifest: &Manifest) -> Result<()>
     }
     // Compare as written: parsing renormalises quaternions, so the structs may differ in the last bit.
     let text = std::fs::read_to_string(&path).map_err(|e| relockit_core::Error::io(&path, e))?;
-    let new_text = format!(
-        "{}\n",
-        serde_json::to_string_pretty(manifest).map_err(|e| GenError::Other(e.to_string()))?
-    );
     if text != new_text {
         return Err(GenError::Other(format!(
             "{} holds a different dataset (scene {:?} seed {}); use another --out or remove that folder",

@@ -38,6 +38,9 @@ pub struct GenerateOptions {
     pub max_images: Option<usize>,
     /// Show a progress bar (when stderr is a terminal; plain lines otherwise).
     pub progress: bool,
+    /// Lidar, odometry, poses and pairs only: no Mitsuba, no images or depth (the manifest's
+    /// renderer is `none`), for measuring the alignment over many towns cheaply.
+    pub lidar_only: bool,
 }
 
 impl Default for GenerateOptions {
@@ -46,6 +49,7 @@ impl Default for GenerateOptions {
             shard: Shard::ALL,
             max_images: None,
             progress: true,
+            lidar_only: false,
         }
     }
 }
@@ -113,6 +117,9 @@ pub fn generate(
     std::fs::create_dir_all(out).map_err(|e| relockit_core::Error::io(out, e))?;
     let _lock = crate::out_folder::lock_shard(&layout, opts.shard)?;
     atomic::remove_stray_temps(out);
+    if opts.lidar_only {
+        return generate_lidar_only(&scene, &plan, &layout, opts, say, t_start);
+    }
     let setup = pyenv::setup(say)?;
     say(&format!(
         "Mitsuba variant {} ({})",
@@ -277,6 +284,53 @@ pub fn generate(
         serde_json::to_string_pretty(&summary).map_err(|e| GenError::Other(e.to_string()))?;
     atomic::write_bytes(&timing, text.as_bytes())?;
     Ok(summary)
+}
+
+/// [`generate`] without images: the static files, the manifest (renderer `none`), lidar,
+/// odometry and pairs of the shard.
+fn generate_lidar_only(
+    scene: &LoadedScene,
+    plan: &Plan,
+    layout: &Layout,
+    opts: &GenerateOptions,
+    say: &dyn Fn(&str),
+    t_start: Instant,
+) -> Result<Summary> {
+    let (pairs, pair_stats) = crate::sensors::pairs_and_stats(scene, plan);
+    let info = crate::render::worker::WorkerInfo {
+        mitsuba: String::new(),
+        drjit: String::new(),
+        variant: String::new(),
+    };
+    let mut manifest = build_manifest(scene, plan, &info, pair_stats);
+    manifest.renderer.name = relockit_core::dataset::NO_RENDERER.into();
+    crate::out_folder::check_existing(layout, &manifest)?;
+    write_static(layout, scene, plan, &manifest)?;
+    crate::sensors::write_sensor_files(layout, scene, plan, &pairs)?;
+    let items: Vec<(usize, usize)> = plan
+        .sequences
+        .iter()
+        .enumerate()
+        .flat_map(|(si, s)| (0..s.info.num_frames).map(move |f| (si, f)))
+        .collect();
+    let shard_items = &items[opts.shard.range(items.len())];
+    let lidar = simulate_lidars_of_shard(layout, scene, plan, shard_items, opts.progress, say)?;
+    Ok(Summary {
+        out: layout.root.clone(),
+        recording: None,
+        variant: String::new(),
+        variant_reason: "lidar only: no images".into(),
+        images_in_shard: 0,
+        images_rendered: 0,
+        images_skipped: 0,
+        render_loop_s: 0.0,
+        mitsuba_s: 0.0,
+        scene_load_s: 0.0,
+        total_s: t_start.elapsed().as_secs_f64(),
+        peak_rss_mib: relockit_core::memory::peak_rss_mib().unwrap_or(0.0),
+        worker_peak_rss_mib: 0.0,
+        lidar,
+    })
 }
 
 fn worker_peak_rss(worker: &mut Worker) -> f64 {

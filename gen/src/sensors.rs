@@ -172,9 +172,18 @@ pub fn simulate_lidars(
                     ((t * cfg.fps + 1e-9).floor() as usize).min(seq.poses.len().saturating_sub(1));
                 // A scan counts as done only when it reads (a truncated PLY is simulated again).
                 let scan = layout.lidar_scan(&seq.info.name, &lidar.name, k);
-                if owned.contains(&(si, frame))
-                    && relockit_core::pointcloud::read_ply_cloud(&scan).is_err()
-                {
+                if !owned.contains(&(si, frame)) {
+                    continue;
+                }
+                let problem = match relockit_core::pointcloud::read_ply_cloud(&scan) {
+                    Ok(_) => None,
+                    Err(_) if !scan.exists() => Some(None),
+                    Err(e) => Some(Some(e)),
+                };
+                if let Some(damaged) = problem {
+                    if let Some(e) = damaged {
+                        eprintln!("damaged scan, simulating it again: {e}");
+                    }
                     jobs.push(ScanJob {
                         seq,
                         lidar,

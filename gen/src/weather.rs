@@ -94,8 +94,27 @@ impl Weather {
         if !(self.exposure.is_finite() && self.exposure > 0.0) {
             return Err(format!("exposure = {} must be positive", self.exposure));
         }
-        if !(self.sun_elevation_deg.is_finite() && self.sun_azimuth_deg.is_finite()) {
-            return Err("sun angles must be finite".into());
+        for (name, v) in [
+            ("sun_elevation_deg", self.sun_elevation_deg),
+            ("sun_azimuth_deg", self.sun_azimuth_deg),
+        ] {
+            relockit_core::config_file::check_range(name, v, -360.0, 360.0)?;
+        }
+        for (name, v) in [
+            ("fog_density", self.fog_density),
+            ("exposure", self.exposure),
+        ] {
+            relockit_core::config_file::check_range(name, v, 0.0, 1e6)?;
+        }
+        for (name, c) in [
+            ("sun_irradiance", self.sun_irradiance),
+            ("sky_radiance", self.sky_radiance),
+            ("fog_color", self.fog_color),
+            ("street_lights", self.street_lights),
+        ] {
+            for x in c {
+                relockit_core::config_file::check_range(name, x, 0.0, 1e9)?;
+            }
         }
         Ok(())
     }

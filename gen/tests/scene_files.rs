@@ -193,3 +193,70 @@ fn bad_sensor_settings_are_explained() {
     let e = error_of(&format!("{GOOD}{}", lidar.replace("spinning", "rotating")));
     assert!(e.contains("rotating"), "{e}");
 }
+
+/// Every numeric key of a scene file (taken from the resolved config, so a new key is covered
+/// automatically) set to NaN, infinity, -1, 0 and 1e12: the scene is refused with a message naming
+/// the key, or it plans in bounded time (town, trajectories, the lidars' beams and scan times)
+/// without a panic. A case that hangs fails the test by its timeout; one that would abort on an
+/// allocation aborts the test.
+#[test]
+fn every_numeric_scene_key_is_checked_or_bounded() {
+    use relockit_core::config_file::{
+        HOSTILE_NUMBERS, KeyStep, key_name, numeric_keys, with_number,
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = load_scene(&write(dir.path(), GOOD)).expect("the base scene loads");
+    let doc = toml::Value::try_from(&base.config).expect("the config as TOML");
+    let keys = numeric_keys(&doc);
+    assert!(keys.len() > 80, "only {} numeric keys found", keys.len());
+    let mut problems = Vec::new();
+    for (k, path) in keys.iter().enumerate() {
+        let name = key_name(path);
+        let leaf = path
+            .iter()
+            .rev()
+            .find_map(|s| match s {
+                KeyStep::Key(k) => Some(k.clone()),
+                KeyStep::Index(_) => None,
+            })
+            .unwrap_or_default();
+        for v in HOSTILE_NUMBERS {
+            let text = toml::to_string(&with_number(&doc, path, v)).expect("serialise");
+            let case = dir.path().join(format!("case-{k}"));
+            std::fs::create_dir_all(&case).expect("mkdir");
+            let file = write(&case, &text);
+            let (tx, rx) = std::sync::mpsc::channel();
+            std::thread::spawn(move || {
+                let outcome = std::panic::catch_unwind(|| match load_scene(&file) {
+                    Err(e) => Err(e.to_string()),
+                    Ok(scene) => {
+                        let plan = build_plan(&scene, &[]).map_err(|e| e.to_string())?;
+                        for l in &scene.config.lidars {
+                            let _ = l.beam_directions();
+                            for s in &plan.sequences {
+                                let _ = relockit_gen::sensors::scan_times(s, l, scene.config.fps);
+                            }
+                        }
+                        Ok(())
+                    }
+                });
+                let _ = tx.send(outcome);
+            });
+            match rx.recv_timeout(std::time::Duration::from_secs(60)) {
+                Err(_) => problems.push(format!("{name} = {v}: no answer in 60 s (a hang)")),
+                Ok(Err(_)) => problems.push(format!("{name} = {v}: panicked")),
+                Ok(Ok(Err(msg))) if !msg.contains(&leaf) => problems.push(format!(
+                    "{name} = {v}: refused without naming {leaf}: {msg}"
+                )),
+                Ok(Ok(_)) => {}
+            }
+        }
+    }
+    assert!(
+        problems.is_empty(),
+        "{} of {} cases:\n{}",
+        problems.len(),
+        keys.len() * HOSTILE_NUMBERS.len(),
+        problems.join("\n")
+    );
+}

@@ -45,6 +45,7 @@ use methods::method_specs;
 pub use preset::resolve;
 use report::write_report;
 use select::select_stage;
+pub(crate) use select::{checkpoint_auc, select_subset};
 use stages::{align_stage, evaluate_stage, generate_stage, train_stage};
 
 /// One stage of the pipeline, run alone by `reproduce --stage` (a cluster job); the report is
@@ -201,6 +202,17 @@ pub fn reproduce(opts: &Options) -> Result<()> {
     }
     if last(Stage::Generate) {
         return Ok(());
+    }
+    if !relockit_core::dataset::Layout::new(&bench)
+        .manifest()
+        .is_file()
+    {
+        bail!(
+            "{} holds no benchmark yet: run `relockit reproduce {} --out {}` without --stage, or its generate stage first (--stage generate)",
+            bench.display(),
+            opts.preset,
+            opts.out.display()
+        );
     }
     let ds = Dataset::open(&bench).with_context(|| format!("opening {}", bench.display()))?;
     let pairs = crate::align::all_alignment_pairs(&ds);

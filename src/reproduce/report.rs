@@ -36,12 +36,21 @@ pub(super) struct AlignRow {
     rotation_within_2_sigma: Option<f64>,
     /// Aligned pairs the sequence-level solution bridged from their neighbours.
     bridged: usize,
+    /// Camera pairs refused as ambiguous along the street (a second minimum of the alignment
+    /// cost, `relockit_align::ambiguity`).
+    pub(super) ambiguous: usize,
 }
 
 pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
-    let e = relockit_core::outputs::alignment::read_errors(
-        &bench.join("alignment").join(format!("{r}__{q}")),
-    )?;
+    let dir = bench.join("alignment").join(format!("{r}__{q}"));
+    let e = relockit_core::outputs::alignment::read_errors(&dir)?;
+    let ambiguous = relockit_core::outputs::alignment::read_poses(&dir)?
+        .iter()
+        .filter(|p| {
+            p.path == relockit_core::outputs::alignment::AlignPath::Failed
+                && p.reason.contains("ambiguous")
+        })
+        .count();
     // Nothing aligned: no statistics (NaN, null in report.json), not zeros.
     let stat = |v: f64| if e.aligned == 0 { f64::NAN } else { v };
     Ok(AlignRow {
@@ -58,6 +67,7 @@ pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
         translation_within_2_sigma: e.translation_within_2_sigma,
         rotation_within_2_sigma: e.rotation_within_2_sigma,
         bridged: e.bridged,
+        ambiguous,
     })
 }
 
@@ -125,12 +135,18 @@ pub(super) fn train_row(run: &Path) -> Result<TrainRow> {
 
 /// `a - b` of the test AUC with its bootstrap interval, from the summary's comparisons (which
 /// hold each two methods once, in name order).
-fn difference(summary: &Summary, a: &str, b: &str) -> Option<(f64, f64, f64)> {
+fn difference(summary: &Summary, a: &str, b: &str) -> Option<[(f64, f64, f64); 2]> {
     summary.comparisons.iter().find_map(|c| {
         if c.a == a && c.b == b {
-            Some((c.difference, c.low, c.high))
+            Some([
+                (c.difference, c.low, c.high),
+                (c.strict_difference, c.strict_low, c.strict_high),
+            ])
         } else if c.a == b && c.b == a {
-            Some((-c.difference, -c.high, -c.low))
+            Some([
+                (-c.difference, -c.high, -c.low),
+                (-c.strict_difference, -c.strict_high, -c.strict_low),
+            ])
         } else {
             None
         }
@@ -141,8 +157,21 @@ fn difference(summary: &Summary, a: &str, b: &str) -> Option<(f64, f64, f64)> {
 /// contrastive-only ablation of the same seed, and against each indirect baseline, as test AUC
 /// differences with their 95 % intervals and what the interval says.
 pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
-    let mut md = String::from(
-        "\n## The paper's three claims (test AUC differences, 95 % moving-block bootstrap intervals)\n\n`above` / `below`: the whole interval is on that side of zero; `not separated`: it holds zero.\n\n| claim | a | b | AUC a - b | 95 % interval | a against b |\n| --- | --- | --- | ---: | --- | --- |\n",
+    let mut md = format!(
+        "\n## The paper's three claims (test AUC differences, 95 % moving-block bootstrap intervals)\n\n`above` / `below`: the whole interval is on that side of zero; `not separated`: it holds zero. The headline convention scores a failed track at the pose it started from (identity), as DSO keeps its predicted pose when tracking fails; the last three columns score it at an infinite error instead.{}\n\n| claim | a | b | AUC a - b | 95 % interval | a against b | failed = inf: a - b | 95 % interval | a against b |\n| --- | --- | --- | ---: | --- | --- | ---: | --- | --- |\n",
+        if summary.levels_tracked.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " Pyramid levels tracked: {}.",
+                summary
+                    .levels_tracked
+                    .iter()
+                    .map(|(m, l)| format!("{m} {l}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        }
     );
     let verdict = |lo: f64, hi: f64| {
         if lo > 0.0 {
@@ -171,22 +200,26 @@ pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
             claims.push(("GN-Net above the indirect methods", b.to_owned()));
         }
         for (claim, b) in claims {
-            let Some((d, lo, hi)) = difference(summary, &a, &b) else {
+            let Some([(d, lo, hi), (sd, slo, shi)]) = difference(summary, &a, &b) else {
                 continue;
             };
             let _ = writeln!(
                 md,
-                "| {claim} | {a} | {b} | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} |",
-                verdict(lo, hi)
+                "| {claim} | {a} | {b} | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} | {sd:+.3} | [{slo:+.3}, {shi:+.3}] | {} |",
+                verdict(lo, hi),
+                verdict(slo, shi)
             );
         }
     }
     // What the lidar labels' error costs: the same run (seed 0) on exact-truth labels.
-    if let Some((d, lo, hi)) = difference(summary, "features-gn-truth", "features-gn") {
+    if let Some([(d, lo, hi), (sd, slo, shi)]) =
+        difference(summary, "features-gn-truth", "features-gn")
+    {
         let _ = writeln!(
             md,
-            "| (labels) exact-truth labels above the lidar labels | features-gn-truth | features-gn | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} |",
-            verdict(lo, hi)
+            "| (labels) exact-truth labels above the lidar labels | features-gn-truth | features-gn | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} | {sd:+.3} | [{slo:+.3}, {shi:+.3}] | {} |",
+            verdict(lo, hi),
+            verdict(slo, shi)
         );
     }
     md
@@ -387,7 +420,7 @@ pub(super) fn write_report(
     );
     let _ = writeln!(
         md,
-        "## Relocalization tracking (test split, {} pairs, from identity)\n\nEvery direct method tracks the same reference points (DSO's selector on the reference gray image) with DSO's coarse tracker; `identity` is the start itself. AUC is the area under the cumulative translation-error curve on 0..1 m. Made by `relockit reproduce {}` (the same tables: `{}`).\n",
+        "## Relocalization tracking (test split, {} pairs, from identity)\n\nEvery direct method tracks the same reference points (DSO's selector on the reference gray image) with DSO's coarse tracker, gray on DSO's pyramid levels for the image size and each feature method on every level its network was trained on; `identity` is the start itself. The reference points take the renderer's exact depth (the benchmark's oracle-depth condition; DSO tracks its window's points with estimated depth), which flatters every direct method alike. A failed track scores the pose it started from (DSO keeps its predicted pose when tracking fails); the tables give the AUC with failed pairs at an infinite error beside it. AUC is the area under the cumulative translation-error curve on 0..1 m. Made by `relockit reproduce {}` (the same tables: `{}`).\n",
         summary.pairs,
         opts.preset,
         eval.join("summary.md").display()
@@ -417,28 +450,29 @@ pub(super) fn write_report(
         "## Alignment accuracy (lidar ground truth against the renderer's exact truth)\n\n",
     );
     md.push_str("Per sequence pair: camera pairs, aligned (of them bridged: pinned by the sequence-level solution from their neighbours), the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; a registered pair's sigma is its ICP covariance, which counts every correspondence as independent, plus `[refine] sigma_floor_m` / `sigma_floor_deg`; a bridged pair's is the pose graph's marginal).\n\n");
-    md.push_str("| reference | query | camera pairs | aligned | bridged | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
+    md.push_str("| reference | query | camera pairs | aligned | bridged | refused as ambiguous | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
     md.push_str(
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for a in &align_rows {
         if a.aligned == 0 {
             // No error statistics without an aligned pair (not zeros).
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | 0 | 0 | - | - | - | - | - | - | - | - |",
-                a.reference, a.query, a.camera_pairs
+                "| {} | {} | {} | 0 | 0 | {} | - | - | - | - | - | - | - | - |",
+                a.reference, a.query, a.camera_pairs, a.ambiguous
             );
             continue;
         }
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
             a.reference,
             a.query,
             a.camera_pairs,
             a.aligned,
             a.bridged,
+            a.ambiguous,
             a.translation_median_m,
             a.translation_p95_m,
             a.translation_max_m,
@@ -447,6 +481,19 @@ pub(super) fn write_report(
             a.rotation_max_deg,
             percent(a.translation_within_2_sigma),
             percent(a.rotation_within_2_sigma)
+        );
+    }
+    let left_out: Vec<String> = align_rows
+        .iter()
+        .filter(|a| a.aligned == 0)
+        .map(|a| format!("{} -> {}", a.query, a.reference))
+        .collect();
+    if !left_out.is_empty() {
+        let _ = writeln!(
+            md,
+            "
+Sequence pairs the alignment refused entirely (no camera pair aligned; their reasons are in `alignment/<reference>__<query>/poses.csv`), left out of training: {}. Training and evaluation ran on what aligned (the evaluation's truth is the renderer's).",
+            left_out.join(", ")
         );
     }
     md.push_str(&claims_table(&train_rows, summary));

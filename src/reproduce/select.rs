@@ -42,7 +42,7 @@ impl Selection {
 
 /// The validation pairs that score checkpoints: about `pairs` of them, spread over the split
 /// (every k-th), and how many that is.
-pub(super) fn select_subset(bench: &Path, pairs: usize) -> Result<(Subset, usize)> {
+pub(crate) fn select_subset(bench: &Path, pairs: usize) -> Result<(Subset, usize)> {
     let ds = Dataset::open(bench)?;
     let n = relockit_track::evaluate::load_pairs(&ds, "val")?.len();
     let subset = Subset {
@@ -55,7 +55,7 @@ pub(super) fn select_subset(bench: &Path, pairs: usize) -> Result<(Subset, usize
 /// The validation tracking AUC of `run`'s checkpoint at `step` (folder `dir`) on `subset`, into
 /// `evaluation/val-select/<run>-step-N/`: a second call (early stopping during training, then
 /// the select stage) reads the rows the first one tracked.
-pub(super) fn checkpoint_auc(
+pub(crate) fn checkpoint_auc(
     bench: &Path,
     run: &str,
     step: usize,

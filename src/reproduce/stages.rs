@@ -57,6 +57,7 @@ pub(super) fn generate_stage(
         shard,
         max_images: None,
         progress,
+        lidar_only: false,
     };
     let say = |m: &str| eprintln!("{m}");
     let s = relockit_gen::pipeline::generate(scene, bench, &opts, &say)

@@ -43,6 +43,52 @@ fn render(cam: &PinholeCamera, cam_from_ref: &Pose, channels: usize) -> Planes {
     Planes::new(channels, w, h, data)
 }
 
+/// Tracks one small synthetic pair (64x64, a textured plane, a known motion) with `cfg` in every
+/// mode: gray, 3-channel features and the indirect baseline (the same plane as RGB); for tests
+/// that any accepted config runs in bounded time.
+pub fn track_small_pair(cfg: &TrackConfig) -> Vec<crate::result::TrackResult> {
+    let size = 64;
+    let cam = PinholeCamera::from_hfov(size, size, 70.0);
+    let truth: Pose = Isometry3::new(Vector3::new(0.05, -0.02, 0.08), Vector3::zeros());
+    let depth = DepthMap {
+        width: size,
+        height: size,
+        data: vec![5.0; (size * size) as usize],
+    };
+    let mut out = Vec::new();
+    for (mode, d) in [(Mode::Gray, 1), (Mode::features(cfg.gray_thresholds()), 3)] {
+        let levels = cfg.levels_for(size, size);
+        let pyr = |pose: &Pose| {
+            Pyramid::new(render(&cam, pose, d).pyramid(levels), &cam).expect("pyramid sizes")
+        };
+        if let Ok(reference) = Reference::new(pyr(&Pose::identity()), &depth, &cfg.points) {
+            out.push(track(
+                &reference,
+                &pyr(&truth),
+                &mode,
+                &Pose::identity(),
+                cfg,
+            ));
+        }
+    }
+    let rgb = |pose: &Pose| {
+        let p = render(&cam, pose, 1);
+        image::RgbImage::from_fn(size, size, |x, y| {
+            let v = p.data[(y * size + x) as usize].clamp(0.0, 255.0) as u8;
+            image::Rgb([v, v, v])
+        })
+    };
+    out.push(crate::indirect::track_indirect(
+        &rgb(&Pose::identity()),
+        &depth,
+        &cam,
+        &rgb(&truth),
+        &cam,
+        &cfg.indirect,
+    ));
+    out
+}
+
 /// One timing figure.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrackTiming {
@@ -81,7 +127,7 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
     let mut cases: Vec<(Mode, usize, usize)> = counts.iter().map(|&n| (Mode::Gray, 1, n)).collect();
     for &d in dims {
         for &n in counts {
-            cases.push((Mode::Features(cfg0.gray_thresholds()), d, n));
+            cases.push((Mode::features(cfg0.gray_thresholds()), d, n));
         }
     }
     for (mode, d, n) in cases {
@@ -100,7 +146,7 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
         let mut iterations = 0;
         for _ in 0..repeats.max(1) {
             let t0 = Instant::now();
-            let r = track(&reference, &query, mode, &Pose::identity(), &cfg);
+            let r = track(&reference, &query, &mode, &Pose::identity(), &cfg);
             times.push(t0.elapsed().as_secs_f64() * 1e3);
             err = translation_error(&r.refcam_from_querycam, &truth.inverse());
             iterations = r.iterations.iter().sum();
@@ -109,7 +155,7 @@ pub fn run(size: u32, dims: &[usize], counts: &[usize], repeats: usize) -> Vec<T
         let jobs = 4 * rayon::current_num_threads();
         let t0 = Instant::now();
         (0..jobs).into_par_iter().for_each(|_| {
-            let _ = track(&reference, &query, mode, &Pose::identity(), &cfg);
+            let _ = track(&reference, &query, &mode, &Pose::identity(), &cfg);
         });
         let par = t0.elapsed().as_secs_f64() * 1e3 / jobs as f64;
         out.push(TrackTiming {

@@ -52,12 +52,31 @@ pub use crate::config::{Thresholds, TrackConfig};
 pub use crate::result::TrackResult;
 
 /// What is tracked on: gray images (optionally with affine brightness; one-channel pyramids such
-/// as [`Pyramid::gray`]) or feature maps, with the feature model's thresholds
-/// (`TrackConfig::feature_thresholds`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// as [`Pyramid::gray`]) or feature maps, with the feature model's thresholds per level, fine to
+/// coarse (`TrackConfig::feature_thresholds`; a level past the last entry uses the last).
+#[derive(Clone, Debug, PartialEq)]
 pub enum Mode {
     Gray,
-    Features(Thresholds),
+    Features(Vec<Thresholds>),
+}
+
+impl Mode {
+    /// Feature mode with the same thresholds on every level.
+    pub fn features(t: Thresholds) -> Mode {
+        Mode::Features(vec![t])
+    }
+
+    /// The thresholds of level `level`.
+    fn thresholds(&self, level: usize, cfg: &TrackConfig) -> Thresholds {
+        match self {
+            Mode::Gray => cfg.gray_thresholds(),
+            Mode::Features(t) => t
+                .get(level)
+                .or(t.last())
+                .copied()
+                .unwrap_or_else(|| cfg.gray_thresholds()),
+        }
+    }
 }
 
 /// An image pyramid with its per-level intrinsics.
@@ -585,20 +604,26 @@ fn pose_only(eq: &NormalEquationsN<8>) -> NormalEquationsN<6> {
     }
 }
 
+/// DSO's bound on a tracked affine brightness change (`CoarseTracker::trackNewestCoarse`: a
+/// result with `|a| > 1.2` or `|b| > 200` is a failed track).
+pub const DSO_MAX_AFFINE: (f64, f64) = (1.2, 200.0);
+
 /// Tracks `query` against `reference` from `init` (`querycam_from_refcam`; identity in the paper's
 /// protocol) on the levels both pyramids have.
+///
+/// A failed track (too few points in view or inliers at the finest level, a pose that is not
+/// finite, for gray an affine brightness change beyond DSO's bound, and with
+/// `TrackConfig::energy_test` a pose that does not lower the finest level's mean energy below the
+/// start's) returns `init`, as DSO keeps the predicted pose when tracking fails, with
+/// `converged = false` and the reason.
 pub fn track(
     reference: &Reference,
     query: &Pyramid,
-    mode: Mode,
+    mode: &Mode,
     init: &Pose,
     cfg: &TrackConfig,
 ) -> TrackResult {
-    let affine = mode == Mode::Gray && cfg.affine;
-    let base = match mode {
-        Mode::Gray => cfg.gray_thresholds(),
-        Mode::Features(t) => t,
-    };
+    let affine = *mode == Mode::Gray && cfg.affine;
     let mut levels = reference.pyramid.levels().min(query.levels());
     if cfg.max_levels > 0 {
         levels = levels.min(cfg.max_levels);
@@ -610,6 +635,25 @@ pub fn track(
     };
     let mut iterations = vec![0; levels];
     let mut buf = WarpBuffer::default();
+    let score_at = |lvl: usize, cutoff: f64| Scoring {
+        affine,
+        huber: mode.thresholds(lvl, cfg).huber,
+        cutoff,
+        border: cfg.border_px,
+    };
+    // The start's energy on the finest level, for the energy test.
+    let start_energy =
+        (cfg.energy_test && levels > 0 && !reference.points[0].is_empty()).then(|| {
+            energy(
+                &reference.points[0],
+                &reference.lanes[0],
+                &query.cams[0],
+                &query.samplers[0],
+                &s,
+                score_at(0, mode.thresholds(0, cfg).cutoff),
+                &mut buf,
+            )
+        });
     let mut last: Option<Energy> = None;
     let mut repeated = false;
     let mut l = levels;
@@ -622,12 +666,8 @@ pub fn track(
         }
         let cam = &query.cams[lvl];
         let sampler = &query.samplers[lvl];
-        let score = |cutoff: f64| Scoring {
-            affine,
-            huber: base.huber,
-            cutoff,
-            border: cfg.border_px,
-        };
+        let base = mode.thresholds(lvl, cfg);
+        let score = |cutoff: f64| score_at(lvl, cutoff);
         // DSO: while most points in view are outliers, relax this level's cutoff.
         let mut factor = 1.0;
         let mut e = energy(pts, lanes, cam, sampler, &s, score(base.cutoff), &mut buf);
@@ -718,18 +758,40 @@ pub fn track(
         reason = format!("{in_view} of {points} points in view");
     } else if (inliers as f64) < cfg.min_inliers * in_view as f64 {
         reason = format!("{inliers} of {in_view} points in view are inliers");
-    } else if !s.t.translation.vector.iter().all(|v| v.is_finite()) {
+    } else if !s.t.translation.vector.iter().all(|v| v.is_finite())
+        || !s.t.rotation.coords.iter().all(|v| v.is_finite())
+    {
         reason = "the pose is not finite".into();
+    } else if affine && (s.a.abs() > DSO_MAX_AFFINE.0 || s.b.abs() > DSO_MAX_AFFINE.1) {
+        reason = format!(
+            "affine brightness a = {:.2}, b = {:.1} beyond DSO's bound (|a| <= {}, |b| <= {})",
+            s.a, s.b, DSO_MAX_AFFINE.0, DSO_MAX_AFFINE.1
+        );
+    } else if let (Some(start), Some(end)) = (start_energy, last)
+        && end.mean_energy() >= start.mean_energy()
+    {
+        reason = format!(
+            "the tracked pose does not lower the finest level's mean energy ({:.4} against {:.4} at the start)",
+            end.mean_energy(),
+            start.mean_energy()
+        );
     }
+    let converged = reason.is_empty();
+    // DSO's failure semantics: a failed track keeps the pose it started from.
+    let (t, a, b) = if converged {
+        (s.t, s.a, s.b)
+    } else {
+        (*init, 0.0, 0.0)
+    };
     TrackResult {
-        refcam_from_querycam: s.t.inverse(),
-        affine: (s.a, s.b),
+        refcam_from_querycam: t.inverse(),
+        affine: (a, b),
         rms,
         inliers,
         points,
         in_view,
         iterations,
-        converged: reason.is_empty(),
+        converged,
         reason,
     }
 }

@@ -2,7 +2,7 @@
 //! identity, and scored by the translation error of `refcam_from_querycam` against the truth.
 //!
 //! ```text
-//! OUT/<method>/results.csv     one row per pair (failed pairs: converged = false, errors = inf)
+//! OUT/<method>/results.csv     one row per pair (failed pairs: converged = false, the start's errors)
 //! OUT/summary.json             per method and weather pair: fractions under 0.05/0.1/0.25/0.5/1 m, AUC
 //! OUT/summary.md               the same as a Markdown table
 //! OUT/cumulative.{png,svg}     cumulative translation error, a panel per weather pair, a curve per method
@@ -10,7 +10,9 @@
 //! ```
 //!
 //! AUC is the area under the cumulative curve on 0..1 m divided by 1 m: the mean over pairs of
-//! `1 - min(error, 1 m)`. Resumable: pairs already in a method's `results.csv` are not tracked again.
+//! `1 - min(error, 1 m)`. A failed track scores the pose it started from (DSO's convention; the
+//! summary also holds every score with failed = infinite error, `relockit_core::outputs::
+//! evaluation`). Resumable: pairs already in a method's `results.csv` are not tracked again.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fmt::Write as _;
@@ -63,9 +65,10 @@ pub struct Method<'a> {
     pub model: Option<String>,
     /// This method's `TrackConfig::max_levels` (else the shared config's).
     pub max_levels: Option<usize>,
-    /// A feature model's feature-to-gray spread ratio on its training split (its checkpoint's
-    /// `feature_stats.json`): scales gray's thresholds into its feature units.
-    pub feature_scale: Option<f64>,
+    /// A feature model's feature-to-gray spread ratio per level, fine to coarse, on its training
+    /// split (its checkpoint's `feature_stats.json`; empty when unknown): scales gray's thresholds
+    /// into its feature units.
+    pub feature_scales: Vec<f64>,
 }
 
 impl Method<'_> {
@@ -83,7 +86,7 @@ impl Method<'_> {
     pub fn mode(&self, cfg: &TrackConfig) -> Result<Mode> {
         match self.kind {
             MethodKind::Features(_) => cfg
-                .feature_thresholds(self.feature_scale)
+                .feature_thresholds(&self.feature_scales)
                 .map(Mode::Features)
                 .ok_or_else(|| {
                     TrackError::Features(format!(
@@ -250,23 +253,38 @@ fn prepare(
             query_cam: qc.intrinsics,
         });
     }
-    // Every direct method tracks the points DSO's selector chooses on the reference gray image.
-    let levels = cfg.levels_for(rc.intrinsics.width, rc.intrinsics.height);
+    // Every direct method tracks the points DSO's selector chooses on the reference gray image:
+    // gray on DSO's levels for the image size, a feature method on every level its network
+    // outputs (`TrackConfig::feature_levels`), the points of the coarser levels made from the
+    // finest level's as DSO makes them.
+    let (w, h) = (rc.intrinsics.width, rc.intrinsics.height);
+    let features = match kind {
+        MethodKind::Features(_) => {
+            let (fr, fq) =
+                features.ok_or_else(|| TrackError::Features("no feature pyramids".into()))?;
+            Some((fr?, fq?))
+        }
+        _ => None,
+    };
+    let levels = match &features {
+        Some((fr, _)) => cfg.feature_levels_for(fr.len(), w, h),
+        None => cfg.levels_for(w, h),
+    };
     let gray = Reference::new(
         Pyramid::gray(&rgb_r, &rc.intrinsics, levels)?,
         &depth,
         &cfg.points,
     )?;
-    let (reference, query) = match kind {
-        MethodKind::Features(_) => {
-            let (fr, fq) =
-                features.ok_or_else(|| TrackError::Features("no feature pyramids".into()))?;
+    let (reference, query) = match features {
+        Some((mut fr, mut fq)) => {
+            fr.truncate(levels);
+            fq.truncate(levels);
             (
-                Reference::with_points_of(Pyramid::new(fr?, &rc.intrinsics)?, &gray)?,
-                Pyramid::new(fq?, &qc.intrinsics)?,
+                Reference::with_points_of(Pyramid::new(fr, &rc.intrinsics)?, &gray)?,
+                Pyramid::new(fq, &qc.intrinsics)?,
             )
         }
-        _ => (
+        None => (
             gray,
             Pyramid::gray(
                 &rgb_q()?,
@@ -279,7 +297,7 @@ fn prepare(
 }
 
 /// Tracks a prepared pair from identity.
-fn run_prepared(prep: &Prepared, mode: Mode, cfg: &TrackConfig) -> TrackResult {
+fn run_prepared(prep: &Prepared, mode: &Mode, cfg: &TrackConfig) -> TrackResult {
     match prep {
         Prepared::Identity => TrackResult {
             refcam_from_querycam: Pose::identity(),
@@ -456,6 +474,8 @@ pub fn evaluate(
     for m in methods {
         let mcfg = m.config(cfg);
         let cfg = &mcfg;
+        // A feature method without thresholds fails here, before any pair.
+        let mode = m.mode(cfg)?;
         let inputs = outputs::Inputs {
             tool_version: relockit_core::TOOL_VERSION.to_string(),
             benchmark: benchmark_fingerprint.clone(),
@@ -465,6 +485,10 @@ pub fn evaluate(
             config: serde_json::to_value(cfg)
                 .map_err(|e| TrackError::Pairs(format!("tracker config: {e}")))?,
             model: m.model.clone(),
+            thresholds: match &mode {
+                Mode::Features(t) => t.iter().map(|t| (t.huber, t.cutoff)).collect(),
+                Mode::Gray => Vec::new(),
+            },
         };
         let results_file = outputs::results_path(out, &m.name);
         if results_file.exists() {
@@ -509,18 +533,14 @@ pub fn evaluate(
             }
         }
         // A row counts only for the pair it names (the split or the subset may have changed), and
-        // a pair whose inputs could not be read (no iteration ran) is tried again: its files may
-        // have been fixed.
+        // a pair whose inputs could not be read is tried again: its files may have been fixed.
         let before = done.len();
         done.retain(|i, r| pairs.get(*i).is_some_and(|p| r.is_of(p)));
-        let broken = done
-            .values()
-            .filter(|r| !r.converged && r.iterations == 0)
-            .count();
-        done.retain(|_, r| r.converged || r.iterations > 0);
+        let broken = done.values().filter(|r| r.unreadable()).count();
+        done.retain(|_, r| !r.unreadable());
         if broken > 0 || done.len() + broken < before {
             say(&format!(
-                "{}: {broken} pairs that could not be prepared and {} rows of other pairs are tracked again",
+                "{}: {broken} pairs whose inputs could not be read and {} rows of other pairs are tracked again",
                 m.name,
                 before - done.len() - broken
             ));
@@ -541,8 +561,6 @@ pub fn evaluate(
             &format!("tracked ({})", m.name),
             "pairs",
         );
-        // A feature method without thresholds fails here, before any pair.
-        let mode = m.mode(cfg)?;
         // The recording starts empty on every run: a resumed run logs the errors of the pairs
         // done before, and a direct method tracks the last of them once more (it is
         // deterministic) so its query view shows a pair even when nothing is left to do.
@@ -555,7 +573,7 @@ pub fn evaluate(
             let feats = pair_features(ds, &pairs[i], &m.kind, &mut FeatureCache::new(&[]), 0);
             let prep = prepare(ds, &pairs[i], &m.kind, cfg, feats, None);
             if let ((_, Some((t, truth))), Ok(Prepared::Direct { reference, .. })) =
-                (run_pair(ds, &pairs[i], i, &prep, mode, cfg), &prep)
+                (run_pair(ds, &pairs[i], i, &prep, &mode, cfg), &prep)
             {
                 rec.log_pair(ds, &m.name, &pairs[i], i, reference, &t, &truth)?;
             }
@@ -600,7 +618,7 @@ pub fn evaluate(
                 .collect();
             let results: Vec<(PairResult, Option<(TrackResult, Pose)>)> = prepared
                 .par_iter()
-                .map(|(i, prep)| run_pair(ds, &pairs[*i], *i, prep, mode, cfg))
+                .map(|(i, prep)| run_pair(ds, &pairs[*i], *i, prep, &mode, cfg))
                 .collect();
             for ((r, tracked), (_, prep)) in results.into_iter().zip(&prepared) {
                 if let (Some((t, truth)), Ok(Prepared::Direct { reference, .. })) = (&tracked, prep)
@@ -643,10 +661,29 @@ pub fn evaluate(
     }
     let summary = summarize(split, &pairs[range], &all);
     outputs::write_summary(out, &summary)?;
+    let unreadable: Vec<(&String, usize, &PairResult)> = all
+        .iter()
+        .filter_map(|(m, rows)| {
+            let bad: Vec<&PairResult> = rows.iter().filter(|r| r.unreadable()).collect();
+            bad.first().map(|first| (m, bad.len(), *first))
+        })
+        .collect();
     relockit_core::atomic::write_bytes(&out.join("summary.md"), markdown(&summary).as_bytes())?;
     crate::plot::cumulative(&all, &out.join("cumulative"))?;
     rec.log_curves(&out.join("cumulative.png"))?;
     rec.finish()?;
+    if let Some((m, n, first)) = unreadable.first() {
+        return Err(TrackError::Pairs(format!(
+            "{n} pairs of {m} could not be read{} and are not scored (first: pair {}, {}): fix or regenerate those files and run again (the other pairs are kept)",
+            if unreadable.len() > 1 {
+                format!(" ({} methods have such pairs)", unreadable.len())
+            } else {
+                String::new()
+            },
+            first.index,
+            first.reason
+        )));
+    }
     Ok(summary)
 }
 
@@ -657,7 +694,7 @@ pub fn summarize(split: &str, pairs: &[Pair], all: &BTreeMap<String, Vec<PairRes
     for (name, results) in all {
         let mut by: BTreeMap<String, Vec<&PairResult>> = BTreeMap::new();
         let mut bins: BTreeMap<String, Vec<&PairResult>> = BTreeMap::new();
-        for r in results {
+        for r in results.iter().filter(|r| !r.unreadable()) {
             by.entry(r.weather_pair.clone()).or_default().push(r);
             by.entry("all".into()).or_default().push(r);
             if let Some(b) = outputs::distance_bin(r.start_distance_m) {
@@ -686,6 +723,11 @@ pub fn summarize(split: &str, pairs: &[Pair], all: &BTreeMap<String, Vec<PairRes
         comparisons: outputs::compare(all, bootstrap),
         bootstrap,
         start_distance: outputs::DistanceSpread::of(&distances),
+        levels_tracked: all
+            .iter()
+            .filter_map(|(m, rows)| Some((m.clone(), rows.iter().map(|r| r.levels).max()?)))
+            .filter(|(_, l)| *l > 0)
+            .collect(),
     }
 }
 
@@ -858,14 +900,19 @@ fn run_pair(
     p: &Pair,
     index: usize,
     prep: &Result<Prepared>,
-    mode: Mode,
+    mode: &Mode,
     cfg: &TrackConfig,
 ) -> (PairResult, Option<(TrackResult, Pose)>) {
     let mut r = PairResult::untracked(index, p, weather_pair(ds, p));
     let (prep, truth) = match (prep, p.refcam_from_querycam) {
         (Ok(prep), Some(t)) => (prep, t),
         (Err(e), _) => {
-            r.reason = e.to_string();
+            // Too few points to track is the method's failure (scored at its start, as DSO);
+            // anything else is an input that could not be read, which has no score.
+            r.reason = match e {
+                TrackError::Points(_) => e.to_string(),
+                _ => format!("{}{e}", outputs::UNREADABLE),
+            };
             return (r, None);
         }
         (_, None) => {
@@ -883,13 +930,13 @@ fn run_pair(
     r.iterations = t.iterations.iter().sum();
     if let Prepared::Direct { reference, .. } = prep {
         r.point_set = reference.points[0].fingerprint();
+        r.levels = t.iterations.len();
     }
     r.reason.clone_from(&t.reason);
-    // A pair that did not converge counts as failed: its error is infinite.
-    if t.converged {
-        r.translation_error_m = translation_error(&t.refcam_from_querycam, &truth);
-        r.rotation_error_deg = rotation_error_deg(&t.refcam_from_querycam, &truth);
-    }
+    // The pose the tracker returned: for a failed track, its start (`converged` says which, for
+    // the convention failed = infinite error).
+    r.translation_error_m = translation_error(&t.refcam_from_querycam, &truth);
+    r.rotation_error_deg = rotation_error_deg(&t.refcam_from_querycam, &truth);
     (r, Some((t, truth)))
 }
 
@@ -914,7 +961,7 @@ pub fn track_pair(
     let kps = pair_keypoints(ds, p, &method.kind, &mut FeatureCache::new(&[]), 0);
     let prep = prepare(ds, p, &method.kind, cfg, feats, kps)?;
     let t0 = Instant::now();
-    let result = run_prepared(&prep, method.mode(cfg)?, cfg);
+    let result = run_prepared(&prep, &method.mode(cfg)?, cfg);
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let truth = p.refcam_from_querycam;
     Ok(SinglePair {
@@ -935,15 +982,28 @@ fn write_results(out: &Path, method: &str, done: &BTreeMap<usize, PairResult>) -
 /// differences with their block-bootstrap intervals, the start distances.
 pub fn markdown(s: &Summary) -> String {
     let mut t = format!(
-        "Relocalization tracking on split `{}` ({} pairs); translation error of `refcam_from_querycam`, failed pairs count as errors; closer / farther: the fraction of pairs that ended closer to / (converged) farther from the truth than their start.\n\n",
-        s.split, s.pairs
+        "Relocalization tracking on split `{}` ({} pairs); translation error of `refcam_from_querycam`. A failed track scores the pose it started from (DSO's convention: the start is identity); `AUC failed = inf` is the same AUC with failed pairs at an infinite error. closer / farther: the fraction of pairs that ended closer to / (converged) farther from the truth than their start.{}\n\n",
+        s.split,
+        s.pairs,
+        if s.levels_tracked.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " Pyramid levels tracked: {}.",
+                s.levels_tracked
+                    .iter()
+                    .map(|(m, l)| format!("{m} {l}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        }
     );
     let table = |t: &mut String, key: &str, by: &BTreeMap<String, BTreeMap<String, Score>>| {
         let _ = writeln!(
             t,
-            "| method | {key} | pairs | failed | < 0.05 m | < 0.1 m | < 0.25 m | < 0.5 m | < 1 m | AUC 0..1 m | closer | farther | ms/pair |"
+            "| method | {key} | pairs | failed | < 0.05 m | < 0.1 m | < 0.25 m | < 0.5 m | < 1 m | AUC 0..1 m | AUC failed = inf | closer | farther | ms/pair |"
         );
-        t.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+        t.push_str("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
         for (m, by) in by {
             for (w, sc) in by {
                 let _ = write!(t, "| {m} | {w} | {} | {} |", sc.pairs, sc.failed);
@@ -952,8 +1012,8 @@ pub fn markdown(s: &Summary) -> String {
                 }
                 let _ = writeln!(
                     t,
-                    " {:.3} | {:.3} | {:.3} | {:.1} |",
-                    sc.auc, sc.closer, sc.farther, sc.median_ms
+                    " {:.3} | {:.3} | {:.3} | {:.3} | {:.1} |",
+                    sc.auc, sc.strict_auc, sc.closer, sc.farther, sc.median_ms
                 );
             }
         }
@@ -964,14 +1024,14 @@ pub fn markdown(s: &Summary) -> String {
     let b = &s.bootstrap;
     let _ = writeln!(
         t,
-        "\nAUC differences (a - b) on the same pairs, 95 % moving-block bootstrap intervals (blocks of {} consecutive pairs, {} resamples, seed {}):\n\n| a | b | AUC a - b | 95 % interval |\n| --- | --- | ---: | --- |",
+        "\nAUC differences (a - b) on the same pairs, 95 % moving-block bootstrap intervals (blocks of {} consecutive pairs, {} resamples, seed {}), failed = start pose and failed = inf:\n\n| a | b | AUC a - b | 95 % interval | failed = inf: a - b | 95 % interval |\n| --- | --- | ---: | --- | ---: | --- |",
         b.block, b.resamples, b.seed
     );
     for c in &s.comparisons {
         let _ = writeln!(
             t,
-            "| {} | {} | {:+.3} | [{:+.3}, {:+.3}] |",
-            c.a, c.b, c.difference, c.low, c.high
+            "| {} | {} | {:+.3} | [{:+.3}, {:+.3}] | {:+.3} | [{:+.3}, {:+.3}] |",
+            c.a, c.b, c.difference, c.low, c.high, c.strict_difference, c.strict_low, c.strict_high
         );
     }
     let d = &s.start_distance;

@@ -253,6 +253,70 @@ impl XFeatSettings {
     }
 }
 
+impl IndirectConfig {
+    /// Ranges of every setting (the upper limits bound the time and memory a pair may take).
+    pub fn validate(&self) -> Result<(), String> {
+        use relockit_core::config_file::check_range;
+        let o = &self.orb;
+        check_range("indirect.orb.features", o.features as f64, 1.0, 100_000.0)?;
+        check_range("indirect.orb.levels", o.levels as f64, 1.0, 16.0)?;
+        check_range("indirect.orb.scale_factor", o.scale_factor, 1.01, 4.0)?;
+        check_range("indirect.orb.patch_size", o.patch_size as f64, 0.0, 255.0)?;
+        check_range("indirect.orb.cell_px", o.cell_px as f64, 4.0, 4096.0)?;
+        if o.min_fast_threshold > o.fast_threshold {
+            return Err(format!(
+                "indirect.orb.min_fast_threshold = {} must not exceed indirect.orb.fast_threshold = {}",
+                o.min_fast_threshold, o.fast_threshold
+            ));
+        }
+        check_range("indirect.ratio", self.ratio, 1e-6, 1.0)?;
+        check_range(
+            "indirect.max_hamming",
+            f64::from(self.max_hamming),
+            0.0,
+            256.0,
+        )?;
+        check_range(
+            "indirect.ransac_iterations",
+            self.ransac_iterations as f64,
+            1.0,
+            100_000.0,
+        )?;
+        check_range("indirect.confidence", self.confidence, 1e-6, 1.0)?;
+        check_range("indirect.inlier_px", self.inlier_px, 1e-3, 1000.0)?;
+        check_range(
+            "indirect.refine_rounds",
+            self.refine_rounds as f64,
+            0.0,
+            100.0,
+        )?;
+        check_range(
+            "indirect.guided_radius_px",
+            self.guided_radius_px,
+            0.0,
+            1000.0,
+        )?;
+        check_range(
+            "indirect.min_inliers",
+            self.min_inliers as f64,
+            1.0,
+            100_000.0,
+        )?;
+        check_range("indirect.max_depth_m", self.max_depth_m, 1e-3, 10_000.0)?;
+        let x = &self.xfeat;
+        check_range("indirect.xfeat.top_k", x.top_k as f64, 1.0, 100_000.0)?;
+        check_range(
+            "indirect.xfeat.detection_threshold",
+            f64::from(x.detection_threshold),
+            0.0,
+            1.0,
+        )?;
+        check_range("indirect.xfeat.min_side", x.min_side as f64, 0.0, 4096.0)?;
+        check_range("indirect.xfeat.min_cossim", x.min_cossim, -1.0, 1.0)?;
+        check_range("indirect.xfeat.ratio", x.ratio, 1e-6, 1.0)
+    }
+}
+
 impl Default for IndirectConfig {
     fn default() -> Self {
         IndirectConfig {
@@ -739,6 +803,10 @@ pub fn track_keypoints(
         result.reason = format!("{} inliers of {} matches", inl.len(), corr.len());
     } else {
         result.converged = true;
+    }
+    if !result.converged {
+        // A failed track answers with the protocol's start, as a failed direct track does.
+        result.refcam_from_querycam = Pose::identity();
     }
     result
 }

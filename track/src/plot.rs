@@ -118,7 +118,7 @@ fn draw<DB: DrawingBackend>(
         for (k, (name, rs)) in results.iter().enumerate() {
             let errs: Vec<f64> = rs
                 .iter()
-                .filter(|r| &r.weather_pair == w)
+                .filter(|r| &r.weather_pair == w && !r.unreadable())
                 .map(|r| r.translation_error_m)
                 .collect();
             let color = colour(k);

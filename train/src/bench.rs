@@ -39,6 +39,7 @@ pub fn synthetic_batch(cfg: &TrainConfig, size: u32, seed: u64) -> HostBatch {
             a_pos: grid(b * n * 2),
             b_pts: grid(b * 6 * n * 2),
             start_to_true: grid(b * n * 2),
+            gn_mask: vec![1.0; b * n],
             a_neg: grid(b * m * 2),
             b_neg: grid(b * m * 2),
         })

@@ -4,13 +4,15 @@
 //! <run>/config.json                     resolved config + benchmark + tool version
 //! <run>/metrics.csv                     one row per step (losses, learning rate, pairs/s)
 //! <run>/validation.csv                  one row per validation
-//! <run>/checkpoints/step-NNNNNN/        model.bpk, optimizer.bpk, config.json, feature_stats.json, state.json
+//! <run>/checkpoints/step-NNNNNN/        model.bpk, optimizer.bpk, config.json, feature_stats.json, checksums.json, state.json
 //! <run>/best/                           copy of the checkpoint with the lowest validation metric
 //! <run>/recording.rrd                   Rerun recording (losses, validation, feature pictures)
 //! ```
 //!
 //! A checkpoint folder is written under a temporary name and renamed when complete, so a killed
 //! run never leaves a half-written checkpoint under a real name; `state.json` is its last file.
+//! `checksums.json` holds the FNV-1a hash of each weight file, checked on every load: weights
+//! damaged after they were written are an error, never a model.
 
 use std::path::{Path, PathBuf};
 
@@ -113,17 +115,58 @@ pub fn save(
         .map_err(|e| ck_err(&dir, e.to_string()))?;
     let state_bytes = serde_json::to_vec_pretty(state).map_err(|e| ck_err(&dir, e.to_string()))?;
     let stats_bytes = serde_json::to_vec_pretty(stats).map_err(|e| ck_err(&dir, e.to_string()))?;
+    let (model_bytes, optim_bytes) = (model_bytes.to_vec(), optim_bytes.to_vec());
+    let sums: std::collections::BTreeMap<&str, String> = [
+        ("model.bpk", checksum(&model_bytes)),
+        ("optimizer.bpk", checksum(&optim_bytes)),
+    ]
+    .into();
+    let sums = serde_json::to_vec_pretty(&sums).map_err(|e| ck_err(&dir, e.to_string()))?;
     write_dir(
         &dir,
         &[
-            ("model.bpk", model_bytes.to_vec()),
-            ("optimizer.bpk", optim_bytes.to_vec()),
+            ("model.bpk", model_bytes),
+            ("optimizer.bpk", optim_bytes),
             ("config.json", config_json.to_vec()),
             (crate::feature_stats::FILE, stats_bytes),
+            (CHECKSUMS, sums),
             ("state.json", state_bytes),
         ],
     )?;
     Ok(dir)
+}
+
+/// The file of a checkpoint's weight checksums.
+pub const CHECKSUMS: &str = "checksums.json";
+
+/// The checksum of a weight file's bytes (FNV-1a, hex).
+fn checksum(bytes: &[u8]) -> String {
+    format!("{:016x}", relockit_core::hash::fnv1a(bytes))
+}
+
+/// Reads weight file `name` of checkpoint `dir`, checked against its `checksums.json` (a
+/// checkpoint written before checksums has none to check).
+fn read_checked(dir: &Path, name: &str) -> Result<Vec<u8>> {
+    let p = dir.join(name);
+    let bytes = std::fs::read(&p).map_err(|e| io(&p, e))?;
+    let sums = dir.join(CHECKSUMS);
+    if sums.exists() {
+        let text = std::fs::read_to_string(&sums).map_err(|e| io(&sums, e))?;
+        let map: std::collections::BTreeMap<String, String> = serde_json::from_str(&text)
+            .map_err(|e| ck_err(&sums, format!("unreadable checksums: {e}")))?;
+        if let Some(want) = map.get(name)
+            && *want != checksum(&bytes)
+        {
+            return Err(ck_err(
+                &p,
+                format!(
+                    "does not match its checksum in {CHECKSUMS} ({want}, the file has {}): the file was damaged after it was written; use another checkpoint or train again",
+                    checksum(&bytes)
+                ),
+            ));
+        }
+    }
+    Ok(bytes)
 }
 
 /// Copies checkpoint `from` to `<run>/best` (atomically).
@@ -133,11 +176,12 @@ pub fn mark_best(run: &Path, from: &Path) -> Result<()> {
         "model.bpk",
         "config.json",
         crate::feature_stats::FILE,
+        CHECKSUMS,
         "state.json",
     ] {
         let p = from.join(name);
-        if name == crate::feature_stats::FILE && !p.exists() {
-            continue; // a checkpoint made before feature statistics were stored
+        if (name == crate::feature_stats::FILE || name == CHECKSUMS) && !p.exists() {
+            continue; // a checkpoint made before feature statistics or checksums were stored
         }
         files.push((name, std::fs::read(&p).map_err(|e| io(&p, e))?));
     }
@@ -196,7 +240,7 @@ pub fn load_model(dir: &Path, cfg: &ModelConfig, device: &Device) -> Result<UNet
         ));
     }
     let p = dir.join("model.bpk");
-    let bytes = std::fs::read(&p).map_err(|e| io(&p, e))?;
+    let bytes = read_checked(dir, "model.bpk")?;
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes))
         .map_err(|e| ck_err(&p, format!("corrupt or truncated weights: {e}")))?;
     UNet::new(cfg, device)
@@ -207,7 +251,7 @@ pub fn load_model(dir: &Path, cfg: &ModelConfig, device: &Device) -> Result<UNet
 /// The optimizer state of checkpoint `dir`.
 pub fn load_optimizer(dir: &Path, optim: ModuleOptimizer) -> Result<ModuleOptimizer> {
     let p = dir.join("optimizer.bpk");
-    let bytes = std::fs::read(&p).map_err(|e| io(&p, e))?;
+    let bytes = read_checked(dir, "optimizer.bpk")?;
     optim
         .from_bytes(Bytes::from_bytes_vec(bytes))
         .map_err(|e| ck_err(&p, format!("corrupt or truncated optimizer state: {e}")))

@@ -32,6 +32,9 @@ pub struct ModelConfig {
     pub feature_dim: usize,
     /// ... unless given per level here (fine to coarse; missing levels use `feature_dim`).
     pub feature_dims: Vec<usize>,
+    /// Divide every pixel's feature vector by its L2 norm (the network's output, for the loss and
+    /// the tracker alike).
+    pub normalize: bool,
 }
 
 impl Default for ModelConfig {
@@ -41,6 +44,7 @@ impl Default for ModelConfig {
             widths: vec![8, 16, 32, 64],
             feature_dim: 16,
             feature_dims: vec![],
+            normalize: false,
         }
     }
 }
@@ -85,8 +89,20 @@ pub struct LossConfig {
     pub margin: f32,
     /// eps in H = J^T J + eps I.
     pub gn_eps: f32,
-    /// Radius (level pixels) of the random start x_s around the true match, per level fine to coarse.
+    /// Radius (level pixels) of the random start x_s around the true match, per level fine to
+    /// coarse (with `gn_start_percentile`: the smallest radius of each level).
     pub gn_start_radius: Vec<f32>,
+    /// When > 0, each level's radius is this percentile of the training pairs' start offsets
+    /// (`|u_b - u_a|` of their correspondences: a start from identity) on that level, between
+    /// `gn_start_radius` and `gn_start_cap_px` (`data::start_radii`).
+    pub gn_start_percentile: f32,
+    pub gn_start_cap_px: f32,
+    /// Leave out the Gauss-Newton samples whose target or start derivative stencil lies outside
+    /// the map (their samples are clamped into it, so their J is wrong).
+    pub gn_mask_border: bool,
+    /// Weight of each level's Gauss-Newton term, fine to coarse (missing entries weigh 1), on top
+    /// of `level_weights`.
+    pub gn_level_weights: Vec<f32>,
     /// Step h of the central differences J = (F(x+h) - F(x-h)) / 2h, level pixels.
     pub derivative_step: f32,
     /// Weight of each level's loss, fine to coarse (missing entries weigh 1).
@@ -104,6 +120,10 @@ impl Default for LossConfig {
             margin: 1.0,
             gn_eps: 0.01,
             gn_start_radius: vec![2.0, 2.0, 3.0, 3.0],
+            gn_start_percentile: 0.0,
+            gn_start_cap_px: 8.0,
+            gn_mask_border: false,
+            gn_level_weights: vec![],
             derivative_step: 1.0,
             level_weights: vec![],
             negative_min_distance: 2.0,
@@ -266,7 +286,126 @@ impl TrainConfig {
     }
 
     /// Checks the values that would otherwise fail deep inside training.
+    /// Every number within bounds that keep a run's memory and time finite, the key named in the
+    /// message; the relations between keys are checked by [`TrainConfig::validate`] after this.
+    fn check_bounds(&self) -> std::result::Result<(), String> {
+        use relockit_core::config_file::check_range;
+        let (m, l, d, o, r) = (&self.model, &self.loss, &self.data, &self.optim, &self.run);
+        let mut checks: Vec<(String, f64, f64, f64)> = vec![
+            ("model.in_channels".into(), m.in_channels as f64, 1.0, 3.0),
+            ("model.feature_dim".into(), m.feature_dim as f64, 1.0, 512.0),
+            (
+                "loss.contrastive_weight".into(),
+                l.contrastive_weight.into(),
+                0.0,
+                1e3,
+            ),
+            ("loss.gn_weight".into(), l.gn_weight.into(), 0.0, 1e3),
+            ("loss.margin".into(), l.margin.into(), 0.0, 1e3),
+            ("loss.gn_eps".into(), l.gn_eps.into(), 0.0, 1e3),
+            (
+                "loss.gn_start_percentile".into(),
+                l.gn_start_percentile.into(),
+                0.0,
+                100.0,
+            ),
+            (
+                "loss.gn_start_cap_px".into(),
+                l.gn_start_cap_px.into(),
+                0.0,
+                256.0,
+            ),
+            (
+                "loss.derivative_step".into(),
+                l.derivative_step.into(),
+                0.0,
+                16.0,
+            ),
+            (
+                "loss.negative_min_distance".into(),
+                l.negative_min_distance.into(),
+                0.0,
+                1e3,
+            ),
+            ("data.batch_pairs".into(), d.batch_pairs as f64, 1.0, 256.0),
+            ("data.positives".into(), d.positives as f64, 1.0, 65536.0),
+            ("data.negatives".into(), d.negatives as f64, 1.0, 65536.0),
+            (
+                "data.intra_fraction".into(),
+                d.intra_fraction.into(),
+                0.0,
+                1.0,
+            ),
+            (
+                "data.max_intra_offset".into(),
+                d.max_intra_offset as f64,
+                0.0,
+                1000.0,
+            ),
+            ("data.min_matches".into(), d.min_matches as f64, 0.0, 1e6),
+            ("data.val_pairs".into(), d.val_pairs as f64, 0.0, 1e5),
+            ("data.prefetch".into(), d.prefetch as f64, 0.0, 64.0),
+            ("data.crop".into(), d.crop as f64, 0.0, 4096.0),
+            ("optim.lr".into(), o.lr, 0.0, 10.0),
+            ("optim.warmup_steps".into(), o.warmup_steps as f64, 0.0, 1e8),
+            (
+                "optim.final_lr_fraction".into(),
+                o.final_lr_fraction,
+                0.0,
+                1.0,
+            ),
+            ("optim.beta_1".into(), o.beta_1.into(), 0.0, 1.0),
+            ("optim.beta_2".into(), o.beta_2.into(), 0.0, 1.0),
+            ("optim.epsilon".into(), o.epsilon.into(), 0.0, 1.0),
+            (
+                "optim.grad_clip_norm".into(),
+                o.grad_clip_norm.into(),
+                0.0,
+                1e6,
+            ),
+            ("run.steps".into(), r.steps as f64, 1.0, 1e8),
+            (
+                "run.checkpoint_every".into(),
+                r.checkpoint_every as f64,
+                1.0,
+                1e8,
+            ),
+            (
+                "run.visualize_every".into(),
+                r.visualize_every as f64,
+                0.0,
+                1e8,
+            ),
+        ];
+        for (i, w) in m.widths.iter().enumerate() {
+            checks.push((format!("model.widths[{i}]"), *w as f64, 1.0, 1024.0));
+        }
+        if m.widths.len() > 8 {
+            return Err(format!(
+                "model.widths has {} levels, at most 8",
+                m.widths.len()
+            ));
+        }
+        for (i, w) in m.feature_dims.iter().enumerate() {
+            checks.push((format!("model.feature_dims[{i}]"), *w as f64, 1.0, 512.0));
+        }
+        for (name, list, hi) in [
+            ("loss.gn_start_radius", &l.gn_start_radius, 64.0),
+            ("loss.gn_level_weights", &l.gn_level_weights, 1e3),
+            ("loss.level_weights", &l.level_weights, 1e3),
+        ] {
+            for (i, v) in list.iter().enumerate() {
+                checks.push((format!("{name}[{i}]"), (*v).into(), 0.0, hi));
+            }
+        }
+        for (key, v, lo, hi) in checks {
+            check_range(&key, v, lo, hi)?;
+        }
+        Ok(())
+    }
+
     pub fn validate(&self) -> std::result::Result<(), String> {
+        self.check_bounds()?;
         let m = &self.model;
         if m.widths.is_empty() || m.widths.contains(&0) {
             return Err("model.widths must list at least one positive width".into());
@@ -284,6 +423,9 @@ impl TrainConfig {
                 l.gn_start_radius.len(),
                 m.levels()
             ));
+        }
+        if l.gn_start_cap_px <= 0.0 {
+            return Err("loss.gn_start_cap_px must be positive".into());
         }
         if !(l.gn_eps > 0.0 && l.derivative_step > 0.0 && l.margin > 0.0) {
             return Err("loss.gn_eps, loss.derivative_step and loss.margin must be > 0".into());
@@ -316,6 +458,15 @@ impl TrainConfig {
     pub fn level_weight(&self, level: usize) -> f32 {
         self.loss.level_weights.get(level).copied().unwrap_or(1.0)
     }
+
+    /// Weight of level `l`'s Gauss-Newton term (on top of [`Self::level_weight`]).
+    pub fn gn_level_weight(&self, level: usize) -> f32 {
+        self.loss
+            .gn_level_weights
+            .get(level)
+            .copied()
+            .unwrap_or(1.0)
+    }
 }
 
 #[cfg(test)]
@@ -334,6 +485,63 @@ mod tests {
             .expect_err("must be refused")
             .to_string();
         assert!(err.contains("gn_start_radius"), "{err}");
+    }
+
+    /// Every numeric key of the training config (from the struct, so a new key is covered) set to
+    /// NaN, infinity, -1, 0 and 1e12: refused with a message naming the key, or one real training
+    /// step of that config on a small synthetic batch runs in bounded time without a panic.
+    #[test]
+    fn every_numeric_training_key_is_checked_or_bounded() {
+        use relockit_core::config_file::{
+            HOSTILE_NUMBERS, KeyStep, key_name, numeric_keys, with_number,
+        };
+        let doc = toml::Value::try_from(TrainConfig::default()).expect("as TOML");
+        let keys = numeric_keys(&doc);
+        assert!(keys.len() > 20, "{} keys", keys.len());
+        let mut problems = Vec::new();
+        for path in &keys {
+            let name = key_name(path);
+            let leaf = path
+                .iter()
+                .rev()
+                .find_map(|s| match s {
+                    KeyStep::Key(k) => Some(k.clone()),
+                    KeyStep::Index(_) => None,
+                })
+                .unwrap_or_default();
+            for v in HOSTILE_NUMBERS {
+                let text = toml::to_string(&with_number(&doc, path, v)).expect("serialise");
+                let cfg = match TrainConfig::from_toml(&text, "train.toml") {
+                    Err(e) => {
+                        if !e.to_string().contains(&leaf) {
+                            problems.push(format!("{name} = {v}: refused without naming it: {e}"));
+                        }
+                        continue;
+                    }
+                    Ok(c) => c,
+                };
+                // (Named first: an allocation abort would end the process with no other word.)
+                eprintln!("bounded run: {name} = {v}");
+                let (tx, rx) = std::sync::mpsc::channel();
+                std::thread::spawn(move || {
+                    let r = std::panic::catch_unwind(|| {
+                        let size = 1u32 << cfg.model.levels().clamp(3, 6);
+                        crate::bench::time_steps(&cfg, size, 1, &burn::tensor::Device::flex())
+                            .map(|_| ())
+                    });
+                    let _ = tx.send(r);
+                });
+                match rx.recv_timeout(std::time::Duration::from_secs(60)) {
+                    Err(_) => problems.push(format!("{name} = {v}: no answer in 60 s (a hang)")),
+                    Ok(Err(_)) => problems.push(format!("{name} = {v}: panicked")),
+                    Ok(Ok(Err(e))) if !e.to_string().contains(&leaf) => problems.push(format!(
+                        "{name} = {v}: accepted, then failed without naming it: {e}"
+                    )),
+                    Ok(Ok(_)) => {}
+                }
+            }
+        }
+        assert!(problems.is_empty(), "{}", problems.join("\n"));
     }
 
     #[test]

@@ -66,6 +66,7 @@ pub fn load_split(
         })?
         .iter()
         .collect();
+    check_alignment_complete(ds, alignment_dir, &seqs)?;
     let mut entries = Vec::new();
     let dirs = std::fs::read_dir(alignment_dir).map_err(|e| {
         Error::Data(format!(
@@ -118,6 +119,46 @@ pub fn load_split(
     })
 }
 
+/// Refuses an alignment that lacks a sequence pair of the split's sequences `seqs` (every
+/// sequence of the reference weather with each other drive of its route) or holds one that is
+/// incomplete (`relockit_core::outputs::alignment::verify`): training on part of the labels
+/// without a word would change the experiment.
+fn check_alignment_complete(
+    ds: &Dataset,
+    alignment_dir: &Path,
+    seqs: &BTreeSet<&String>,
+) -> Result<()> {
+    let m = &ds.manifest;
+    let mut problems = Vec::new();
+    for r in m
+        .sequences
+        .iter()
+        .filter(|s| s.weather == m.reference_weather && seqs.contains(&s.name))
+    {
+        for q in m
+            .sequences
+            .iter()
+            .filter(|q| q.route == r.route && q.name != r.name && seqs.contains(&q.name))
+        {
+            let dir = alignment_dir.join(format!("{}__{}", r.name, q.name));
+            if !dir.is_dir() {
+                problems.push(format!("{} is missing", dir.display()));
+            } else if let Err(e) = relockit_core::outputs::alignment::verify(&dir) {
+                problems.push(format!("{} is incomplete: {e}", dir.display()));
+            }
+        }
+    }
+    if problems.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Data(format!(
+        "the alignment {} is incomplete ({} sequence pairs): {}; run `relockit align-sequences --all` for the benchmark again",
+        alignment_dir.display(),
+        problems.len(),
+        problems.join("; ")
+    )))
+}
+
 /// The random stream of training step `step` (and of validation batch `step` with `val`).
 pub fn step_rng(seed: u64, step: usize, val: bool) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ if val { 0x5641_4c49_4441_5445 } else { 0 });
@@ -131,6 +172,9 @@ pub struct HostLevel {
     pub a_pos: Vec<f32>,
     pub b_pts: Vec<f32>,
     pub start_to_true: Vec<f32>,
+    /// `[B, 1, N]`: 1 where the Gauss-Newton sample counts (its target and its start's
+    /// derivative stencil inside the map, or masking off), else 0.
+    pub gn_mask: Vec<f32>,
     pub a_neg: Vec<f32>,
     pub b_neg: Vec<f32>,
 }
@@ -186,6 +230,7 @@ impl HostBatch {
                     a_pos: cut(&l.a_pos),
                     b_pts: cut(&l.b_pts),
                     start_to_true: cut(&l.start_to_true),
+                    gn_mask: cut(&l.gn_mask),
                     a_neg: cut(&l.a_neg),
                     b_neg: cut(&l.b_neg),
                 })
@@ -204,6 +249,7 @@ impl HostBatch {
             a_pos: t(&l.a_pos, 1, n),
             b_pts: t(&l.b_pts, 6, n),
             start_to_true: t(&l.start_to_true, 1, n),
+            gn_mask: Tensor::from_data(TensorData::new(l.gn_mask.clone(), [b, 1, n]), device),
             a_neg: t(&l.a_neg, 1, m),
             b_neg: t(&l.b_neg, 1, m),
         }
@@ -267,6 +313,16 @@ pub fn image_to_chw(rgb: &image::RgbImage, channels: usize) -> Vec<f32> {
     out
 }
 
+/// Whether a Gauss-Newton sample's target `u_b` and its start `x_s` with the derivative stencil
+/// (`x_s +- step` along both axes) lie inside a `w x h` level map (pixel centres `0..=w - 1`):
+/// outside, `sample` clamps the positions into the map and J is wrong.
+pub fn gn_sample_inside(ub: (f32, f32), xs: (f32, f32), step: f32, (w, h): (f32, f32)) -> bool {
+    let inside = |(x, y): (f32, f32), margin: f32| {
+        x >= margin && y >= margin && x <= w - 1.0 - margin && y <= h - 1.0 - margin
+    };
+    inside(ub, 0.0) && inside(xs, step)
+}
+
 /// Level-`l` pixel position of a level-0 one (pixel centres at integers).
 fn to_level(u: f32, level: usize) -> f32 {
     (u + 0.5) / (1u32 << level) as f32 - 0.5
@@ -279,6 +335,88 @@ pub struct BatchSpec {
     pub loss: LossConfig,
     pub levels: usize,
     pub channels: usize,
+    /// The Gauss-Newton start radius of each level, level pixels ([`start_radii`]).
+    pub gn_radius: Vec<f32>,
+}
+
+impl BatchSpec {
+    /// The spec of a run: `gn_radius` resolved by [`start_radii`] (`offsets`: the training
+    /// pairs' start offsets, level-0 pixels).
+    pub fn new(
+        data: &DataConfig,
+        loss: &LossConfig,
+        levels: usize,
+        channels: usize,
+        offsets: &[f32],
+    ) -> BatchSpec {
+        BatchSpec {
+            data: data.clone(),
+            loss: loss.clone(),
+            levels,
+            channels,
+            gn_radius: start_radii(loss, levels, offsets),
+        }
+    }
+
+    /// The Gauss-Newton start radius of level `l`.
+    pub fn gn_radius(&self, l: usize) -> f32 {
+        self.gn_radius
+            .get(l)
+            .or(self.gn_radius.last())
+            .copied()
+            .unwrap_or(1.0)
+    }
+}
+
+/// Each level's Gauss-Newton start radius, level pixels: `loss.gn_start_radius`, or with
+/// `loss.gn_start_percentile > 0` that percentile of the training pairs' start offsets
+/// (`offsets`, level-0 pixels) on each level (`/ 2^l`), at least `gn_start_radius[l]` and at most
+/// `gn_start_cap_px`. The benchmark starts every pair from identity, so a point's start offset in
+/// the query image is `|u_b - u_a|` of its correspondence: the loss then trains each level from
+/// starts as far as the tracker's own.
+pub fn start_radii(loss: &LossConfig, levels: usize, offsets: &[f32]) -> Vec<f32> {
+    let q = if loss.gn_start_percentile > 0.0 && !offsets.is_empty() {
+        let mut o: Vec<f32> = offsets.iter().copied().filter(|v| v.is_finite()).collect();
+        o.sort_by(f32::total_cmp);
+        let k = ((loss.gn_start_percentile / 100.0) * (o.len() - 1) as f32).round() as usize;
+        o.get(k.min(o.len().saturating_sub(1))).copied()
+    } else {
+        None
+    };
+    (0..levels)
+        .map(|l| {
+            let given = loss
+                .gn_start_radius
+                .get(l)
+                .or(loss.gn_start_radius.last())
+                .copied()
+                .unwrap_or(1.0);
+            match q {
+                Some(q) => (q / (1u32 << l) as f32).clamp(given, loss.gn_start_cap_px.max(given)),
+                None => given,
+            }
+        })
+        .collect()
+}
+
+/// The start offsets `|u_b - u_a|` (level-0 pixels) of up to `max_pairs` inter-sequence pairs of
+/// `set` spread over it, up to 256 correspondences each: what a start from identity asks of a
+/// point.
+pub fn start_offsets(set: &PairSet, max_pairs: usize) -> Result<Vec<f32>> {
+    let n = set.inter.len();
+    let k = n.min(max_pairs);
+    let mut out = Vec::new();
+    for i in 0..k {
+        let e = &set.entries[set.inter[i * n / k]];
+        let rows = relockit_core::npy::read_npy_f32::<4>(&e.file)?;
+        let stride = rows.len().div_ceil(256).max(1);
+        out.extend(
+            rows.iter()
+                .step_by(stride)
+                .map(|r| (r[2] - r[0]).hypot(r[3] - r[1])),
+        );
+    }
+    Ok(out)
 }
 
 /// Builds the batch of `pairs` (indices into `set`), drawing matches, starts and negatives from
@@ -343,8 +481,9 @@ pub fn make_batch(
         for (l, out) in levels.iter_mut().enumerate() {
             let (wl, hl) = ((w >> l) as f32, (h >> l) as f32);
             let norm = |x: f32, y: f32| [2.0 * x / (wl - 1.0) - 1.0, 2.0 * y / (hl - 1.0) - 1.0];
-            let radius = spec.loss.gn_start_radius[l];
+            let radius = spec.gn_radius(l);
             let step = spec.loss.derivative_step;
+
             let mut b_rows: [Vec<f32>; 6] = Default::default();
             let mut level_b = Vec::with_capacity(n);
             for r in &chosen {
@@ -357,6 +496,9 @@ pub fn make_batch(
                 let ang = rng.random::<f32>() * std::f32::consts::TAU;
                 let (xs, ys) = (ub + rad * ang.cos(), vb + rad * ang.sin());
                 out.start_to_true.extend([ub - xs, vb - ys]);
+                let counts = !spec.loss.gn_mask_border
+                    || gn_sample_inside((ub, vb), (xs, ys), step, (wl, hl));
+                out.gn_mask.push(if counts { 1.0 } else { 0.0 });
                 let pts = [
                     (ub, vb),
                     (xs, ys),
@@ -528,6 +670,40 @@ mod tests {
     use super::*;
 
     /// Crops keep exactly the matches inside both windows, shifted by the windows' origins.
+    #[test]
+    fn border_samples_are_masked() {
+        let size = (16.0, 16.0);
+        // Well inside.
+        assert!(gn_sample_inside((8.0, 8.0), (9.5, 7.0), 1.0, size));
+        // The start's stencil reaches x = -0.5: clamped, masked.
+        assert!(!gn_sample_inside((2.0, 8.0), (0.5, 8.0), 1.0, size));
+        // Exactly one step from the border: the stencil ends on the first pixel centre.
+        assert!(gn_sample_inside((2.0, 8.0), (1.0, 8.0), 1.0, size));
+        // The stencil past the last pixel centre (15) in y.
+        assert!(!gn_sample_inside((8.0, 14.0), (8.0, 14.5), 1.0, size));
+        // The target itself outside.
+        assert!(!gn_sample_inside((-0.3, 8.0), (3.0, 8.0), 1.0, size));
+    }
+
+    /// Start radii from the offsets' percentile, halved per level, between the given radius and
+    /// the cap; without a percentile the given radii.
+    #[test]
+    fn start_radii_follow_the_offsets() {
+        let offsets: Vec<f32> = (0..=100).map(|i| i as f32).collect();
+        let mut loss = LossConfig {
+            gn_start_radius: vec![2.0, 2.0, 3.0, 3.0],
+            ..LossConfig::default()
+        };
+        assert_eq!(start_radii(&loss, 4, &offsets), vec![2.0, 2.0, 3.0, 3.0]);
+        loss.gn_start_percentile = 40.0;
+        loss.gn_start_cap_px = 16.0;
+        // 40 px at level 0: 40, 20, 10, 5 -> capped at 16, then 16, 10, 5.
+        assert_eq!(start_radii(&loss, 4, &offsets), vec![16.0, 16.0, 10.0, 5.0]);
+        loss.gn_start_percentile = 4.0;
+        // 4 px: 4, 2, 1, 0.5 -> at least the given radii.
+        assert_eq!(start_radii(&loss, 4, &offsets), vec![4.0, 2.0, 3.0, 3.0]);
+    }
+
     #[test]
     fn crops_shift_matches_with_their_windows() {
         let (w, h, crop) = (40u32, 30u32, 16u32);

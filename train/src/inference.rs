@@ -47,8 +47,20 @@ impl FeatureNet {
         }
     }
 
-    /// The pyramid of an RGB image, fine to coarse.
+    /// The pyramid of an RGB image, fine to coarse (L2-normalised per pixel with
+    /// `model.normalize`).
     pub fn pyramid(&self, rgb: &image::RgbImage) -> Result<Vec<HostLevel>> {
+        let mut levels = self.raw_pyramid(rgb)?;
+        if self.config.model.normalize {
+            for l in &mut levels {
+                crate::model::l2_normalize_host(&mut l.data, l.channels);
+            }
+        }
+        Ok(levels)
+    }
+
+    /// The network's own output, before any normalisation.
+    fn raw_pyramid(&self, rgb: &image::RgbImage) -> Result<Vec<HostLevel>> {
         let (w, h) = rgb.dimensions();
         check_input_size(w, h, self.config.model.levels()).map_err(Error::Data)?;
         let c = self.config.model.in_channels;

@@ -26,6 +26,8 @@ pub struct LevelTargets {
     pub b_pts: Tensor<4>,
     /// `[B, 1, N, 2]`: u_b - x_s in level pixels.
     pub start_to_true: Tensor<4>,
+    /// `[B, 1, N]`: 1 for the Gauss-Newton samples that count, 0 for the masked ones.
+    pub gn_mask: Tensor<3>,
     /// `[B, 1, M, 2]`: u_a and v of the non-matches.
     pub a_neg: Tensor<4>,
     pub b_neg: Tensor<4>,
@@ -43,9 +45,14 @@ pub struct LevelLoss {
 impl LevelLoss {
     /// `contrastive_weight * (L_pos + L_neg) + gn_weight * L_gn`, per the loss mode.
     pub fn total(&self, cfg: &LossConfig) -> Tensor<1> {
+        self.total_with(cfg, 1.0)
+    }
+
+    /// [`Self::total`] with the Gauss-Newton term weighted by `gn_level_weight` too.
+    pub fn total_with(&self, cfg: &LossConfig, gn_level_weight: f32) -> Tensor<1> {
         use crate::config::LossMode;
         let contrastive = (self.positive.clone() + self.negative.clone()) * cfg.contrastive_weight;
-        let gn = self.gn.clone() * cfg.gn_weight;
+        let gn = self.gn.clone() * (cfg.gn_weight * gn_level_weight);
         match cfg.mode {
             LossMode::Both => contrastive + gn,
             LossMode::Contrastive => contrastive,
@@ -162,11 +169,13 @@ pub fn level_loss(fa: Tensor<4>, fb: Tensor<4>, t: &LevelTargets, cfg: &LossConf
         + h12 * ex.clone() * ey.clone() * 2.0
         + h22 * ey.clone().powi_scalar(2))
         * 0.5;
-    let gn = (quad + (2.0 * std::f32::consts::PI).ln() - det.log() * 0.5).mean();
-    let gn_distance = (ex.powi_scalar(2) + ey.powi_scalar(2))
-        .sqrt()
-        .mean()
-        .detach();
+    // The mean over the samples that count (`gn_mask`; none: 0).
+    let mask = t.gn_mask.clone();
+    let counted = mask.clone().sum().clamp_min(1.0);
+    let e = quad + (2.0 * std::f32::consts::PI).ln() - det.log() * 0.5;
+    let gn = (e * mask.clone()).sum() / counted.clone();
+    let gn_distance = ((ex.powi_scalar(2) + ey.powi_scalar(2)).sqrt() * mask).sum() / counted;
+    let gn_distance = gn_distance.detach();
     LevelLoss {
         positive,
         negative,
@@ -315,6 +324,7 @@ mod tests {
             a_pos: grid(&[vec![ua]], w, h, dev),
             b_pts: grid(&b_rows, w, h, dev),
             start_to_true: off,
+            gn_mask: Tensor::ones([1, 1, 1], dev),
             a_neg: grid(&[vec![ua; negs.len()]], w, h, dev),
             b_neg: grid(&[negs.to_vec()], w, h, dev),
         }
@@ -434,6 +444,7 @@ mod tests {
             a_pos: grid(&[pos.clone()], w, h, dev),
             b_pts: grid(&b_rows, w, h, dev),
             start_to_true: Tensor::from_data(TensorData::new(off, [1, 1, n, 2]), dev),
+            gn_mask: Tensor::ones([1, 1, n], dev),
             a_neg: grid(&[pos], w, h, dev),
             b_neg: grid(&[negs], w, h, dev),
         }

@@ -276,6 +276,25 @@ impl UNet {
     }
 }
 
+/// Every pixel's feature vector divided by its L2 norm (`[B, D, H, W]`, over D; `model.normalize`),
+/// differentiable.
+pub fn l2_normalize(f: Tensor<4>) -> Tensor<4> {
+    let norm = (f.clone().powi_scalar(2).sum_dim(1) + 1e-12).sqrt();
+    f / norm
+}
+
+/// [`l2_normalize`] of one planar `[D, H, W]` map on the host.
+pub fn l2_normalize_host(data: &mut [f32], channels: usize) {
+    let n = data.len() / channels.max(1);
+    for p in 0..n {
+        let sq: f32 = (0..channels).map(|c| data[c * n + p].powi(2)).sum();
+        let inv = 1.0 / (sq + 1e-12).sqrt();
+        for c in 0..channels {
+            data[c * n + p] *= inv;
+        }
+    }
+}
+
 /// Checks that an image of `width` x `height` fits a network with `levels` levels.
 pub fn check_input_size(width: u32, height: u32, levels: usize) -> Result<(), String> {
     let m = 1u32 << (levels.saturating_sub(1));
@@ -292,6 +311,24 @@ pub fn check_input_size(width: u32, height: u32, levels: usize) -> Result<(), St
 mod tests {
     use super::*;
 
+    /// The host and the tensor normalisation agree, and give unit vectors.
+    #[test]
+    fn l2_normalisation_gives_unit_features() {
+        let device = Device::flex();
+        let v: Vec<f32> = (0..2 * 3 * 4)
+            .map(|i| (i as f32 * 0.7).sin() * 3.0)
+            .collect();
+        let t = Tensor::<4>::from_data(TensorData::new(v.clone(), [1, 2, 3, 4]), &device);
+        let ours: Vec<f32> = l2_normalize(t).into_data().try_to_vec().expect("f32");
+        let mut host = v;
+        l2_normalize_host(&mut host, 2);
+        for p in 0..12 {
+            let norm = host[p].hypot(host[12 + p]);
+            assert!((norm - 1.0).abs() < 1e-5, "{norm}");
+            assert!((ours[p] - host[p]).abs() < 1e-6 && (ours[12 + p] - host[12 + p]).abs() < 1e-6);
+        }
+    }
+
     #[test]
     fn pyramid_shapes_follow_the_levels() {
         let device = Device::flex();
@@ -301,6 +338,7 @@ mod tests {
             widths: vec![4, 8, 8],
             feature_dim: 5,
             feature_dims: vec![5, 6],
+            normalize: false,
         };
         let net = UNet::new(&cfg, &device);
         let out = net.forward(Tensor::zeros([2, 3, 16, 24], &device));
@@ -334,6 +372,7 @@ mod tests {
             widths: vec![5, 12, 9],
             feature_dim: 11,
             feature_dims: vec![11, 6],
+            normalize: false,
         };
         let net = UNet::new(&cfg, &device);
         let cpu = net.cpu_net().expect("plain layers");

@@ -174,12 +174,17 @@ fn pyramid_loss(
     let (mut pos, mut neg, mut gn, mut dist) = (0.0, 0.0, 0.0, 0.0);
     let levels = pyramid.len();
     for (l, f) in pyramid.into_iter().enumerate() {
+        let f = if cfg.model.normalize {
+            crate::model::l2_normalize(f)
+        } else {
+            f
+        };
         let fa = f.clone().slice(s![0..b, .., .., ..]);
         let fb = f.slice(s![b..2 * b, .., .., ..]);
         let t = batch.targets(l, device);
         let terms = level_loss(fa, fb, &t, &cfg.loss);
         let w = cfg.level_weight(l);
-        let level_total = terms.total(&cfg.loss) * w;
+        let level_total = terms.total_with(&cfg.loss, cfg.gn_level_weight(l)) * w;
         total = Some(match total {
             Some(acc) => acc + level_total,
             None => level_total,
@@ -489,12 +494,26 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let ds = Dataset::open(&opts.benchmark)?;
     let train_set = data::load_split(&ds, &opts.alignment, &cfg.run.train_split, &cfg.data)?;
     let val_set = data::load_split(&ds, &opts.alignment, &cfg.run.val_split, &cfg.data)?;
-    let spec = BatchSpec {
-        data: cfg.data.clone(),
-        loss: cfg.loss.clone(),
-        levels: cfg.model.levels(),
-        channels: cfg.model.in_channels,
+    let offsets = if cfg.loss.gn_start_percentile > 0.0 {
+        data::start_offsets(&train_set, 64)?
+    } else {
+        Vec::new()
     };
+    let spec = BatchSpec::new(
+        &cfg.data,
+        &cfg.loss,
+        cfg.model.levels(),
+        cfg.model.in_channels,
+        &offsets,
+    );
+    (opts.say)(&format!(
+        "Gauss-Newton start radius per level (level pixels, fine to coarse): {}",
+        spec.gn_radius
+            .iter()
+            .map(|r| format!("{r:.1}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    ));
     let checkpoints = check_run_folder(opts)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| relockit_core::Error::io(&opts.out, e))?;
     let config_json = resolved_config(opts)?;
@@ -672,8 +691,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         *window = (0.0, 0);
         outputs::write_metrics(&opts.out, metrics)?;
         outputs::write_validation(&opts.out, &val_rows)?;
-        let stats =
-            crate::feature_stats::measure(&valid, &stat_images, cfg.model.in_channels, &plain)?;
+        let stats = crate::feature_stats::measure(&valid, &stat_images, &cfg.model, &plain)?;
         let dir = checkpoint::save(&opts.out, model, optim, &config_json, &state, &stats)?;
         if best.is_none_or(|(_, m)| metric < m) {
             *best = Some((step, metric));

@@ -44,6 +44,9 @@ pub enum AlignPath {
     Bridged,
     /// No solution passed the checks: "could not align".
     Failed,
+    /// The renderer's exact pose, no registration (exact-truth labels, `correspondences_from =
+    /// "ground_truth"`).
+    Truth,
 }
 
 impl AlignPath {
@@ -54,6 +57,7 @@ impl AlignPath {
             AlignPath::Global => "global",
             AlignPath::Bridged => "bridged",
             AlignPath::Failed => "failed",
+            AlignPath::Truth => "truth",
         }
     }
 }

@@ -1,13 +1,21 @@
 //! What `evaluate` writes, as typed files:
 //!
 //! ```text
-//! OUT/<method>/results.csv    ResultRow per pair (failed pairs: converged = false, errors = inf)
+//! OUT/<method>/results.csv    ResultRow per pair (failed pairs: converged = false, errors of the start)
 //! OUT/<method>/inputs.json    Inputs: what the rows were made with (resume keeps them only if equal)
 //! OUT/summary.json            Summary: per method and weather pair, Score
 //! ```
 //!
 //! AUC is the area under the cumulative translation-error curve on 0..1 m divided by 1 m: the mean
 //! over pairs of `1 - min(error, 1 m)`.
+//!
+//! Two conventions score a failed track (a pair whose tracker says it did not converge), and the
+//! summary holds both:
+//! - **failed = start pose** (the headline, DSO's): a tracker that gives up returns the pose it
+//!   started from, as DSO's `trackNewCoarse` keeps the predicted pose when every try failed, so a
+//!   failed pair scores its start's error (here the identity start: the start distance);
+//! - **failed = infinite error** ([`Score::strict_auc`]): a failed pair scores 0, whatever the
+//!   pose; a method's result then depends on how readily it declares failure.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -16,6 +24,9 @@ use serde::{Deserialize, Serialize};
 
 use super::table::{BadLine, Row, read_csv_rows, read_json, write_csv, write_json};
 use crate::Result;
+
+/// The start of a row's `reason` when the pair's inputs could not be read.
+pub const UNREADABLE: &str = "unreadable input: ";
 
 /// Thresholds of the summary, metres.
 pub const THRESHOLDS_M: [f64; 5] = [0.05, 0.1, 0.25, 0.5, 1.0];
@@ -36,13 +47,16 @@ pub struct ResultRow {
     /// The distance of the start (identity) from the truth: `|t|` of the true `refcam_from_querycam`.
     pub start_distance_m: f64,
     pub converged: bool,
-    /// Errors of the tracked `refcam_from_querycam` (infinite for a failed pair).
+    /// Errors of the `refcam_from_querycam` the method returned: for a failed pair the start
+    /// (identity), so the start's errors (NaN without a truth).
     pub translation_error_m: f64,
     pub rotation_error_deg: f64,
     pub inliers: usize,
     pub in_view: usize,
     pub points: usize,
     pub iterations: usize,
+    /// Pyramid levels tracked (direct methods; 0 for the others).
+    pub levels: usize,
     pub ms: f64,
     /// The fingerprint of the reference points tracked (`RefPoints::fingerprint`, level 0):
     /// equal for every direct method of a pair; empty for the others.
@@ -68,6 +82,7 @@ impl Row for ResultRow {
         "in_view",
         "points",
         "iterations",
+        "levels",
         "ms",
         "point_set",
         "reason",
@@ -75,8 +90,16 @@ impl Row for ResultRow {
 }
 
 impl ResultRow {
-    /// The row of pair `index` (`p`) before tracking: failed, infinite errors, no reason yet.
+    /// The row of pair `index` (`p`) before tracking: failed, the start's errors, no reason yet.
     pub fn untracked(index: usize, p: &crate::pairs::Pair, weather_pair: String) -> ResultRow {
+        let start = crate::pose::Pose::identity();
+        let (translation_error_m, rotation_error_deg) =
+            p.refcam_from_querycam.map_or((f64::NAN, f64::NAN), |t| {
+                (
+                    crate::pose::translation_error(&start, &t),
+                    crate::pose::rotation_error_deg(&start, &t),
+                )
+            });
         ResultRow {
             index,
             ref_sequence: p.ref_sequence.clone(),
@@ -90,21 +113,44 @@ impl ResultRow {
                 .refcam_from_querycam
                 .map_or(f64::NAN, |t| t.translation.vector.norm()),
             converged: false,
-            translation_error_m: f64::INFINITY,
-            rotation_error_deg: f64::INFINITY,
+            translation_error_m,
+            rotation_error_deg,
             inliers: 0,
             in_view: 0,
             points: 0,
             iterations: 0,
+            levels: 0,
             ms: 0.0,
             point_set: String::new(),
             reason: String::new(),
         }
     }
 
-    /// This pair's share of the AUC: `1 - min(error, 1 m)`.
+    /// This pair's share of the AUC, failed = start pose: `1 - min(error, 1 m)` (0 for a NaN
+    /// error, a pair without truth).
     pub fn auc_term(&self) -> f64 {
-        1.0 - self.translation_error_m.min(1.0)
+        let e = self.translation_error_m;
+        if e.is_nan() { 0.0 } else { 1.0 - e.min(1.0) }
+    }
+
+    /// The error under the convention failed = infinite error.
+    pub fn strict_error_m(&self) -> f64 {
+        if self.converged {
+            self.translation_error_m
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// This pair's share of the AUC, failed = infinite error.
+    pub fn strict_auc_term(&self) -> f64 {
+        if self.converged { self.auc_term() } else { 0.0 }
+    }
+
+    /// Whether the pair's inputs could not be read (a missing or corrupt image or depth map, a
+    /// file of the wrong size): no score, and it is tried again on resume.
+    pub fn unreadable(&self) -> bool {
+        !self.converged && self.reason.starts_with(UNREADABLE)
     }
 
     /// Whether this row is the one of pair `p` (the split or the subset may have changed).
@@ -123,9 +169,15 @@ impl ResultRow {
 pub struct Score {
     pub pairs: usize,
     pub failed: usize,
-    /// Fraction of pairs under each of [`THRESHOLDS_M`].
+    /// Fraction of pairs under each of [`THRESHOLDS_M`] (failed = start pose).
     pub under: Vec<f64>,
+    /// AUC 0..1 m, failed = start pose (the headline).
     pub auc: f64,
+    /// The same under the convention failed = infinite error.
+    #[serde(default)]
+    pub strict_under: Vec<f64>,
+    #[serde(default)]
+    pub strict_auc: f64,
     pub median_ms: f64,
     /// Fraction of pairs that ended closer to the truth than their start, and (converged) farther.
     #[serde(default)]
@@ -148,23 +200,21 @@ impl Score {
 /// The scores of a list of results.
 pub fn score(results: &[&ResultRow]) -> Score {
     let n = results.len().max(1) as f64;
-    let under = THRESHOLDS_M
-        .iter()
-        .map(|t| {
-            results
-                .iter()
-                .filter(|r| r.translation_error_m <= *t)
-                .count() as f64
-                / n
-        })
-        .collect();
-    let auc = results.iter().map(|r| r.auc_term()).sum::<f64>() / n;
+    let under_by = |err: &dyn Fn(&ResultRow) -> f64| -> Vec<f64> {
+        THRESHOLDS_M
+            .iter()
+            .map(|t| results.iter().filter(|r| err(r) <= *t).count() as f64 / n)
+            .collect()
+    };
+    let mean = |f: &dyn Fn(&ResultRow) -> f64| results.iter().map(|r| f(r)).sum::<f64>() / n;
     let share = |f: &dyn Fn(&ResultRow) -> bool| results.iter().filter(|r| f(r)).count() as f64 / n;
     Score {
         pairs: results.len(),
         failed: results.iter().filter(|r| !r.converged).count(),
-        under,
-        auc,
+        under: under_by(&|r| r.translation_error_m),
+        auc: mean(&ResultRow::auc_term),
+        strict_under: under_by(&ResultRow::strict_error_m),
+        strict_auc: mean(&ResultRow::strict_auc_term),
         median_ms: crate::stats::median(results.iter().map(|r| r.ms).collect()),
         closer: share(&|r| r.translation_error_m < r.start_distance_m),
         farther: share(&|r| r.converged && r.translation_error_m > r.start_distance_m),
@@ -208,7 +258,8 @@ impl Default for Bootstrap {
     }
 }
 
-/// AUC of `a` minus AUC of `b` on the same pairs, with its 95 % block-bootstrap interval.
+/// AUC of `a` minus AUC of `b` on the same pairs, with its 95 % block-bootstrap interval, under
+/// both failure conventions (the headline failed = start pose; `strict_*`: failed = infinite error).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Comparison {
     pub a: String,
@@ -216,6 +267,12 @@ pub struct Comparison {
     pub difference: f64,
     pub low: f64,
     pub high: f64,
+    #[serde(default)]
+    pub strict_difference: f64,
+    #[serde(default)]
+    pub strict_low: f64,
+    #[serde(default)]
+    pub strict_high: f64,
 }
 
 /// Compares every two methods (`a` before `b` in name order) on the pairs both have, by index.
@@ -225,23 +282,29 @@ pub fn compare(all: &BTreeMap<String, Vec<ResultRow>>, boot: Bootstrap) -> Vec<C
     for (i, a) in names.iter().enumerate() {
         for b in &names[i + 1..] {
             let bmap: BTreeMap<usize, &ResultRow> = all[*b].iter().map(|r| (r.index, r)).collect();
-            let mut d: Vec<(usize, f64)> = all[*a]
+            let mut both: Vec<(usize, &ResultRow, &ResultRow)> = all[*a]
                 .iter()
-                .filter_map(|r| {
-                    bmap.get(&r.index)
-                        .map(|q| (r.index, r.auc_term() - q.auc_term()))
-                })
+                .filter_map(|r| bmap.get(&r.index).map(|q| (r.index, r, *q)))
+                .filter(|(_, r, q)| !r.unreadable() && !q.unreadable())
                 .collect();
-            d.sort_by_key(|x| x.0);
-            let d: Vec<f64> = d.into_iter().map(|x| x.1).collect();
-            let (lo, hi) =
-                crate::stats::block_bootstrap_mean(&d, boot.block, boot.resamples, boot.seed);
+            both.sort_by_key(|x| x.0);
+            let interval = |term: fn(&ResultRow) -> f64| {
+                let d: Vec<f64> = both.iter().map(|(_, r, q)| term(r) - term(q)).collect();
+                let (lo, hi) =
+                    crate::stats::block_bootstrap_mean(&d, boot.block, boot.resamples, boot.seed);
+                (crate::stats::mean(&d), lo, hi)
+            };
+            let (difference, low, high) = interval(ResultRow::auc_term);
+            let (strict_difference, strict_low, strict_high) = interval(ResultRow::strict_auc_term);
             out.push(Comparison {
                 a: (*a).clone(),
                 b: (*b).clone(),
-                difference: crate::stats::mean(&d),
-                low: lo,
-                high: hi,
+                difference,
+                low,
+                high,
+                strict_difference,
+                strict_low,
+                strict_high,
             });
         }
     }
@@ -300,6 +363,9 @@ pub struct Summary {
     /// How far the pairs start from the truth.
     #[serde(default)]
     pub start_distance: DistanceSpread,
+    /// method -> the most pyramid levels it tracked on a pair (direct methods).
+    #[serde(default)]
+    pub levels_tracked: BTreeMap<String, usize>,
 }
 
 impl Summary {
@@ -328,6 +394,9 @@ pub struct Inputs {
     pub config: serde_json::Value,
     /// The fingerprint of the feature network's weights (feature methods).
     pub model: Option<String>,
+    /// The `(huber, cutoff)` thresholds tracked with per level, fine to coarse (feature methods:
+    /// from the checkpoint's `feature_stats.json` unless configured; empty for the others).
+    pub thresholds: Vec<(f64, f64)>,
 }
 
 impl Inputs {
@@ -348,6 +417,9 @@ impl Inputs {
         }
         if self.model != other.model {
             d.push("model");
+        }
+        if self.thresholds != other.thresholds {
+            d.push("feature thresholds (feature_stats.json)");
         }
         d
     }
@@ -459,6 +531,7 @@ mod tests {
             in_view: 12,
             points: 20,
             iterations: 7,
+            levels: 3,
             ms: 1.5,
             point_set: "00ff".into(),
             reason: reason.into(),
@@ -487,30 +560,42 @@ mod tests {
         assert_eq!(bad[0].0, 3, "{bad:?}");
     }
 
+    /// Failed = start pose scores a failed pair at its start (0.2 m: AUC term 0.8); failed =
+    /// infinite error scores it 0, and a failed pair that happened to end near the truth 0 too.
     #[test]
     fn scores_by_hand() {
+        let failed = |index, error| ResultRow {
+            converged: false,
+            ..row(index, error, "x")
+        };
         let rows = [
             row(0, 0.05, ""),
             row(1, 0.3, ""),
-            row(2, f64::INFINITY, "x"),
+            failed(2, 0.2),
+            failed(3, 0.01),
         ];
         let refs: Vec<&ResultRow> = rows.iter().collect();
         let s = score(&refs);
-        assert_eq!(s.pairs, 3);
-        assert_eq!(s.failed, 1);
-        assert!((s.auc - (0.95 + 0.7 + 0.0) / 3.0).abs() < 1e-12);
-        assert!((s.under_at(0.05) - 1.0 / 3.0).abs() < 1e-12);
-        assert!((s.under_at(0.5) - 2.0 / 3.0).abs() < 1e-12);
-        // Start 0.2 m away: 0.05 ends closer, 0.3 farther, the failed pair neither.
-        assert!((s.closer - 1.0 / 3.0).abs() < 1e-12 && (s.farther - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!(s.pairs, 4);
+        assert_eq!(s.failed, 2);
+        assert!((s.auc - (0.95 + 0.7 + 0.8 + 0.99) / 4.0).abs() < 1e-12);
+        assert!((s.strict_auc - (0.95 + 0.7) / 4.0).abs() < 1e-12);
+        assert!((s.under_at(0.05) - 2.0 / 4.0).abs() < 1e-12);
+        assert!((s.strict_under[0] - 1.0 / 4.0).abs() < 1e-12);
+        assert!((s.under_at(0.5) - 4.0 / 4.0).abs() < 1e-12);
+        assert!((s.strict_under[3] - 2.0 / 4.0).abs() < 1e-12);
+        // Start 0.2 m away: 0.05 and 0.01 end closer, 0.3 farther (converged), the failed pair
+        // at its start neither.
+        assert!((s.closer - 2.0 / 4.0).abs() < 1e-12 && (s.farther - 1.0 / 4.0).abs() < 1e-12);
         let summary = Summary {
             split: "test".into(),
-            pairs: 3,
+            pairs: 4,
             scores: [("gray".to_string(), [("all".to_string(), s)].into())].into(),
             by_distance: BTreeMap::new(),
             comparisons: Vec::new(),
             bootstrap: Bootstrap::default(),
             start_distance: DistanceSpread::of(&[0.2, 0.7, 1.5, 2.5, f64::NAN]),
+            levels_tracked: [("gray".to_string(), 3)].into(),
         };
         assert_eq!(summary.start_distance.bins.len(), 4);
         assert_eq!(summary.start_distance.median, 1.5);

@@ -302,6 +302,39 @@ pub fn find_libllvm() -> Option<(u32, PathBuf)> {
     best
 }
 
+/// Installs Debian's `libllvm19` with apt when this process is root on a system with apt-get (the
+/// way `scripts/test.sh` does), saying so; `RELOCKIT_NO_APT=1` turns it off. True when apt
+/// succeeded.
+fn install_libllvm19() -> bool {
+    if std::env::var_os("RELOCKIT_NO_APT").is_some() {
+        return false;
+    }
+    let root = std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+    let apt = std::path::Path::new("/usr/bin/apt-get").exists();
+    if !(root && apt) {
+        return false;
+    }
+    eprintln!(
+        "libLLVM 19 or newer is missing (Mitsuba's fast llvm_ad_rgb variant needs it): installing Debian's libllvm19 with apt-get (RELOCKIT_NO_APT=1 skips this)"
+    );
+    let run = |args: &[&str]| {
+        std::process::Command::new("apt-get")
+            .args(args)
+            .env("DEBIAN_FRONTEND", "noninteractive")
+            .stdout(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    let ok = run(&["update", "-qq"]) && run(&["install", "-y", "-qq", "libllvm19"]);
+    if !ok {
+        eprintln!("apt-get could not install libllvm19; rendering with the slower scalar_rgb");
+    }
+    ok
+}
+
 /// `llvm_ad_rgb` with libLLVM >= 19 (older ones abort inside Dr.Jit), else `scalar_rgb`.
 fn pick_variant() -> (String, String, Vec<(String, String)>) {
     if let Ok(v) = std::env::var("RELOCKIT_MITSUBA_VARIANT") {
@@ -320,7 +353,11 @@ fn pick_variant() -> (String, String, Vec<(String, String)>) {
             Vec::new(),
         );
     }
-    match find_libllvm() {
+    let mut found = find_libllvm();
+    if found.as_ref().is_none_or(|(major, _)| *major < 19) && install_libllvm19() {
+        found = find_libllvm();
+    }
+    match found {
         Some((major, path)) if major >= 19 => (
             "llvm_ad_rgb".into(),
             format!("found libLLVM {major} at {}", path.display()),

@@ -5,13 +5,13 @@
 //! Where Slurm cannot be started (not root, no packages) the test says why and skips; with
 //! `RELOCKIT_REQUIRE_SLURM=1` (CI) it fails instead.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{assert_ok, relockit};
+use crate::common::{assert_ok, relockit};
 
 /// The smoke town at 64x64 pixels, 4 spp and two weathers: every stage has work, in minutes.
 fn small_scene(dir: &Path) -> PathBuf {

@@ -2,7 +2,7 @@
 //! surfaces they hit, accumulated scans reproduce the street, pairs project consistently with
 //! the rendered depth, and bad pairs files are named.
 
-mod common;
+use crate::common;
 
 use nalgebra::{Point2, Vector3};
 use relockit_core::dataset::Dataset;

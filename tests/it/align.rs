@@ -2,7 +2,7 @@
 //! the renderer's exact truth to a bound, correspondences are valid `.npy`, and bad inputs (a
 //! corrupt scan, a short odometry, sequences on different routes) fail clearly.
 
-mod common;
+use crate::common;
 
 use relockit_core::dataset::Dataset;
 use relockit_core::npy::read_npy_f32;
@@ -361,7 +361,9 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("do not share a route"), "{err}");
 
-    // A corrupt scan is named.
+    // A corrupt scan is named (the finished pair removed first: a re-run resumes it unread).
+    let done = bench.join("alignment/r__clear_noon__r__wet_noon");
+    std::fs::remove_dir_all(&done).expect("remove the finished pair");
     let scan = ds.layout.lidar_scan("r__wet_noon", "pushbroom", 3);
     let bytes = std::fs::read(&scan).expect("scan");
     std::fs::write(&scan, &bytes[..bytes.len() / 2]).expect("truncate");

@@ -3,7 +3,7 @@
 //! mode with three different channels recovers the same motion, and bad input is refused with a
 //! clear message.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -78,7 +78,7 @@ fn gray_tracking_recovers_a_known_motion_and_knows_when_it_failed() {
     let r = track(
         &p.reference,
         &p.query,
-        Mode::Gray,
+        &Mode::Gray,
         &Isometry3::identity(),
         &cfg,
     );
@@ -93,7 +93,7 @@ fn gray_tracking_recovers_a_known_motion_and_knows_when_it_failed() {
         Vector3::new(0.08, -0.04, 0.1),
         Vector3::new(0.0, 0.02, 0.01),
     );
-    let r = track(&p.reference, &p.query, Mode::Gray, &(kick * p.truth), &cfg);
+    let r = track(&p.reference, &p.query, &Mode::Gray, &(kick * p.truth), &cfg);
     let (te, re) = errors(&r.refcam_from_querycam, &p.truth);
     assert!(
         r.converged && te < 0.02 && re < 0.1,
@@ -101,13 +101,20 @@ fn gray_tracking_recovers_a_known_motion_and_knows_when_it_failed() {
     );
     // Far outside: no confident wrong answer.
     let far = Isometry3::new(Vector3::new(4.0, 0.5, -3.0), Vector3::new(0.0, 0.9, 0.0));
-    let r = track(&p.reference, &p.query, Mode::Gray, &(far * p.truth), &cfg);
+    let r = track(&p.reference, &p.query, &Mode::Gray, &(far * p.truth), &cfg);
     let (te, _) = errors(&r.refcam_from_querycam, &p.truth);
     assert!(
         !r.converged || te < 0.05,
         "a confident wrong answer: {te} m, {r:?}"
     );
     assert!(!r.converged, "far start reported as converged: {r:?}");
+    // DSO's failure semantics: a failed track answers with the pose it started from.
+    let start = (far * p.truth).inverse();
+    assert!(
+        (r.refcam_from_querycam.translation.vector - start.translation.vector).norm() < 1e-12
+            && r.refcam_from_querycam.rotation.angle_to(&start.rotation) < 1e-12,
+        "a failed track must return its start: {r:?}"
+    );
 }
 
 /// A 3-channel "network": channels that are different functions of the image (its gray value, a
@@ -144,12 +151,12 @@ fn features_with_several_channels_recover_a_known_motion() {
     // (the scale a model's feature statistics would give: sqrt(3) times gray's spread).
     let cfg = TrackConfig::default();
     let features = Mode::Features(
-        cfg.feature_thresholds(Some(3f64.sqrt()))
+        cfg.feature_thresholds(&[3f64.sqrt()])
             .expect("scaled thresholds"),
     );
     assert_eq!(
         features,
-        Mode::Features(Thresholds {
+        Mode::features(Thresholds {
             huber: cfg.huber_gray * 3f64.sqrt(),
             cutoff: cfg.cutoff_gray * 3f64.sqrt()
         })
@@ -168,7 +175,7 @@ fn features_with_several_channels_recover_a_known_motion() {
     let r = track(
         &reference,
         &feats(&p.query_rgb),
-        features,
+        &features,
         &Isometry3::identity(),
         &cfg,
     );
@@ -195,7 +202,7 @@ fn features_with_several_channels_recover_a_known_motion() {
     let r2 = track(
         &reference,
         &shifted(&p.query_rgb),
-        features,
+        &features,
         &Isometry3::identity(),
         &cfg,
     );
@@ -211,7 +218,7 @@ fn features_with_several_channels_recover_a_known_motion() {
     let r3 = track(
         &shared,
         &feats(&p.query_rgb),
-        features,
+        &features,
         &Isometry3::identity(),
         &cfg,
     );

@@ -2,7 +2,7 @@
 //! a killed run resumed = an uninterrupted run; shards merge into the same dataset; the recording
 //! passes `rerun rrd verify`; every weather preset renders and changes appearance only.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

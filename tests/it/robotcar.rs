@@ -3,7 +3,7 @@
 //! Bayer GBRG centre images) and imported back round-trips poses, points and images; damaged
 //! inputs are named; the imported sequences align with `align-sequences`.
 
-mod common;
+use crate::common;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use relockit_core::dataset::Dataset;

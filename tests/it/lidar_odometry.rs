@@ -2,7 +2,7 @@
 //! truth: the drift stays within a bound, a scan with almost no points does not make it diverge,
 //! and `relockit lidar-odometry` writes a TUM trajectory with one pose per scan.
 
-mod common;
+use crate::common;
 
 use nalgebra::{Isometry3, Vector3};
 use relockit_align::odometry::{LidarOdometry, OdometryConfig, drift};

@@ -3,7 +3,7 @@
 //! (another config, corrupt weights, correspondences outside the image, an empty split) fails
 //! with an error naming what to fix.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;
@@ -114,6 +114,30 @@ fn a_few_steps_reduce_the_loss_and_features_are_written() {
     assert!(run.join("best/model.bpk").is_file());
     common::rrd_verify(&run.join("recording.rrd"));
 
+    // Defect 10 of the reliability round: weights damaged in place after they were written
+    // (400 bytes set to 0xFF) are refused by their checksum, not loaded.
+    let damaged = dir.path().join("damaged");
+    copy_tree(&run.join("best"), &damaged);
+    let mut bytes = std::fs::read(damaged.join("model.bpk")).expect("read");
+    let (at, n) = (bytes.len() / 2, 400.min(bytes.len() / 4));
+    for b in &mut bytes[at..at + n] {
+        *b = 0xFF;
+    }
+    std::fs::write(damaged.join("model.bpk"), bytes).expect("write");
+    let out = common::relockit()
+        .arg("features")
+        .arg(&damaged)
+        .arg(bench.join("sequences/v__clear_noon/front/rgb/000000.png"))
+        .arg("--out")
+        .arg(dir.path().join("damaged-features"))
+        .output()
+        .expect("features");
+    let e = stderr(&out);
+    assert!(
+        !out.status.success() && e.contains("checksum") && e.contains("model.bpk"),
+        "{e}"
+    );
+
     // `features` on a benchmark image: numpy-shaped pyramid and a PCA picture.
     let img = bench.join("sequences/v__clear_noon/front/rgb/000000.png");
     let fdir = dir.path().join("features");
@@ -135,6 +159,43 @@ fn a_few_steps_reduce_the_loss_and_features_are_written() {
     }
     let pca = image::open(fdir.join("pca.png")).expect("pca.png");
     assert_eq!((pca.width(), pca.height()), (96, 40));
+
+    // Every level's feature scale is stored with the checkpoint, and the tracker tracks every
+    // level the network was trained on (3; DSO's rule gives 1 level for 48x40 images) with each
+    // level's own thresholds, which the evaluation records with its rows.
+    let stats: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("best/feature_stats.json")).expect("feature_stats"),
+    )
+    .expect("json");
+    let scales: Vec<f64> = stats["levels"]
+        .as_array()
+        .expect("levels")
+        .iter()
+        .map(|l| l["scale"].as_f64().expect("scale"))
+        .collect();
+    assert_eq!(scales.len(), 3, "{stats}");
+    assert!(scales.iter().all(|s| *s > 0.0), "{scales:?}");
+    let eval = dir.path().join("eval");
+    let o = common::relockit()
+        .arg("evaluate")
+        .arg(bench)
+        .args(["--split", "val", "--limit", "3", "--out"])
+        .arg(&eval)
+        .arg("--method")
+        .arg(format!("features:{}", run.join("best").display()))
+        .output()
+        .expect("evaluate");
+    common::assert_ok(&o);
+    let s = relockit_core::outputs::evaluation::read_summary(&eval).expect("summary");
+    assert_eq!(s.levels_tracked.get("features-run"), Some(&3), "{s:?}");
+    let inputs = relockit_core::outputs::evaluation::read_inputs(&eval, "features-run")
+        .expect("inputs.json");
+    let gray = relockit_track::direct::TrackConfig::default().gray_thresholds();
+    assert_eq!(inputs.thresholds.len(), 3);
+    for ((huber, cutoff), scale) in inputs.thresholds.iter().zip(&scales) {
+        assert!((huber - gray.huber * scale).abs() < 1e-9 * huber.max(1.0));
+        assert!((cutoff - gray.cutoff * scale).abs() < 1e-9 * cutoff.max(1.0));
+    }
 }
 
 /// Early stopping in the real trainer, with a scripted score per checkpoint: the run stops once
@@ -324,11 +385,14 @@ fn resume_after_a_kill_gives_the_weights_of_an_uninterrupted_run() {
         &["--no-recording", "--steps", "2"],
     ));
     let victim = cut.join("checkpoints/step-000002");
-    std::fs::copy(
-        small.join("checkpoints/step-000002/model.bpk"),
-        victim.join("model.bpk"),
-    )
-    .expect("copy");
+    // The other model's weights with their own checksums: a whole checkpoint of another model.
+    for f in ["model.bpk", relockit_train::checkpoint::CHECKSUMS] {
+        std::fs::copy(
+            small.join("checkpoints/step-000002").join(f),
+            victim.join(f),
+        )
+        .expect("copy");
+    }
     let feat = |ck: &Path| {
         common::relockit()
             .arg("features")
@@ -395,9 +459,16 @@ fn bad_data_is_named() {
                 .is_some_and(|n| n.to_string_lossy().starts_with("v__"))
         })
         .expect("val alignment");
+    // Every correspondence's query pixel moved out of the image (the files' shapes kept, so the
+    // alignment itself is complete).
     for row in relockit_core::outputs::alignment::read_index(&vdir).expect("index") {
         let file = row.path_in(&vdir).expect("inside");
-        relockit_core::npy::write_npy_f32(&file, &[[10.0f32, 10.0, 300.0, 12.0]]).expect("write");
+        let rows: Vec<[f32; 4]> = relockit_core::npy::read_npy_f32::<4>(&file)
+            .expect("read")
+            .into_iter()
+            .map(|r| [r[0], r[1], 300.0, r[3]])
+            .collect();
+        relockit_core::npy::write_npy_f32(&file, &rows).expect("write");
     }
     let out = common::relockit()
         .args(["train", "--no-progress", "--no-recording", "--config"])
@@ -445,6 +516,39 @@ fn bad_data_is_named() {
     let e = stderr(&out);
     assert!(
         !out.status.success() && e.contains("no split 'validation'"),
+        "{e}"
+    );
+    // Defect 9 of the reliability round: an alignment with a sequence pair's index removed is
+    // refused with the pair named, not trained on in part.
+    let partial = dir.path().join("partial");
+    copy_tree(&bench.join("alignment"), &partial);
+    let tdir = std::fs::read_dir(&partial)
+        .expect("read_dir")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("t__"))
+        })
+        .expect("train alignment");
+    std::fs::remove_file(tdir.join("index.csv")).expect("remove index.csv");
+    let out = common::relockit()
+        .args(["train", "--no-progress", "--no-recording", "--config"])
+        .arg(&cfg)
+        .arg(bench)
+        .arg("--alignment")
+        .arg(&partial)
+        .arg("--out")
+        .arg(dir.path().join("r5"))
+        .output()
+        .expect("train");
+    let e = stderr(&out);
+    let name = tdir
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .to_string();
+    assert!(
+        !out.status.success() && e.contains("is incomplete") && e.contains(&name),
         "{e}"
     );
     // A typo in the config file.

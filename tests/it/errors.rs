@@ -1,7 +1,7 @@
 //! Failures are clear and leave the output consistent: a dying Mitsuba worker, a missing scene file,
 //! a scene file with a typo.
 
-mod common;
+use crate::common;
 
 use std::os::unix::fs::PermissionsExt;
 

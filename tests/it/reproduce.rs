@@ -3,13 +3,13 @@
 //! files that must be named and redone; the report is checked for sanity (every method tracked
 //! every pair, monotone curves, an alignment row per sequence pair).
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{assert_ok, relockit};
+use crate::common::{assert_ok, relockit};
 
 /// `relockit reproduce smoke` into `out`, 20 training steps per model, 40 selection pairs.
 fn reproduce(out: &Path) -> std::process::Command {

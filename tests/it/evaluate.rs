@@ -1,9 +1,9 @@
 //! `relockit evaluate` end to end on a tiny generated benchmark: every pair gets a row, the
 //! summary's fractions grow with the threshold, plots and the recording are written, a re-run
-//! resumes, a pair with a corrupt reference depth is counted as failed while the rest goes on, and
-//! a checkpoint that does not load is a clear error.
+//! resumes, a pair with a corrupt reference depth is an error naming it (never a score) while the
+//! rest goes on, and a checkpoint that does not load is a clear error.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -51,24 +51,32 @@ fn evaluation_scores_every_pair_and_resumes() {
 
     let out = dir.path().join("eval");
     let o = evaluate(&bench, &out, &[]);
-    common::assert_ok(&o);
+    // An input that cannot be read is an error, never a score: the other pairs are tracked and
+    // written, the broken one is named and left out of the summary.
+    assert!(!o.status.success(), "a corrupt depth map must fail the run");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("1 pairs of gray could not be read") && err.contains("depth"),
+        "{err}"
+    );
     let (rows, bad) =
         relockit_core::outputs::evaluation::read_results(&out, "gray").expect("results");
     assert!(bad.is_empty(), "{bad:?}");
     assert_eq!(rows.len(), n, "a row per pair");
     assert!(
-        rows.iter().any(|r| !r.converged
-            && r.index == 0
-            && r.translation_error_m == f64::INFINITY
-            && r.reason.contains("depth")),
+        rows.iter()
+            .any(|r| r.unreadable() && r.index == 0 && r.reason.contains("depth")),
         "{rows:?}"
     );
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
             .expect("json");
     let all = &summary["scores"]["gray"]["all"];
-    assert_eq!(all["pairs"].as_u64(), Some(n as u64));
-    assert!(all["failed"].as_u64().expect("failed") >= 1);
+    assert_eq!(
+        all["pairs"].as_u64(),
+        Some(n as u64 - 1),
+        "the unreadable pair is not scored"
+    );
     let under: Vec<f64> = all["under"]
         .as_array()
         .expect("under")
@@ -79,9 +87,15 @@ fn evaluation_scores_every_pair_and_resumes() {
         under.windows(2).all(|w| w[1] >= w[0]),
         "fractions must grow with the threshold: {under:?}"
     );
+    let strict: Vec<f64> = all["strict_under"]
+        .as_array()
+        .expect("strict_under")
+        .iter()
+        .map(|v| v.as_f64().expect("f64"))
+        .collect();
     assert!(
-        under[4] <= 1.0 - 1.0 / n as f64 + 1e-9,
-        "the failed pair must not count as tracked"
+        strict.iter().zip(&under).all(|(s, u)| s <= u),
+        "failed = inf is never above failed = start: {strict:?} {under:?}"
     );
     for f in [
         "summary.md",
@@ -101,15 +115,15 @@ fn evaluation_scores_every_pair_and_resumes() {
 
     // A re-run keeps the pairs already scored, and tries again the one whose input was broken.
     let o = evaluate(&bench, &out, &[]);
-    common::assert_ok(&o);
+    assert!(!o.status.success(), "still broken");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains(&format!("{} of {n} pairs already done", n - 1))
-            && err.contains("1 pairs that could not be prepared"),
+            && err.contains("1 pairs whose inputs could not be read"),
         "{err}"
     );
-    // The resumed run's recording still holds the error of every pair scored before, and the
-    // query view a pair (here only pairs of the earlier run could be drawn).
+    // The resumed run's recording still holds the error of every pair, and the query view a
+    // pair (here only pairs of the earlier run could be drawn).
     let logged = relockit_core::viewer::entity_rows(&out.join("recording.rrd")).expect("rrd");
     let (rows, _) = relockit_core::outputs::evaluation::read_results(&out, "gray").expect("rows");
     let finite = rows

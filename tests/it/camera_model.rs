@@ -2,7 +2,7 @@
 //! emissive markers at known 3D points land on the pixels `core`'s projection predicts, and the
 //! rendered z-depth agrees with an independent parry3d ray cast against the exported meshes.
 
-mod common;
+use crate::common;
 
 use nalgebra::Point2;
 use relockit_core::dataset::Dataset;
