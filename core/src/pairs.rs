@@ -124,7 +124,8 @@ pub fn read_pairs(path: &Path, manifest: &Manifest, layout: &Layout) -> Result<V
                 return Err(bad(format!("{role} camera {cam:?} is not in the rig")));
             }
             let img = layout.rgb(seq, cam, fr);
-            if !img.is_file() {
+            // A lidar-only benchmark (`generate-benchmark --lidar-only`) has no images to check.
+            if manifest.renderer.name != crate::dataset::NO_RENDERER && !img.is_file() {
                 return Err(bad(format!("{role} image {} is missing", img.display())));
             }
         }

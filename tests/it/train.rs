@@ -487,7 +487,8 @@ fn bad_data_is_named() {
         "{e}"
     );
 
-    // An empty split: an alignment folder with nothing in it, and a split the benchmark lacks.
+    // An alignment folder with nothing in it (each missing sequence pair named), and a split the
+    // benchmark lacks.
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).expect("mkdir");
     let out = common::relockit()
@@ -503,7 +504,7 @@ fn bad_data_is_named() {
     let e = stderr(&out);
     assert!(
         !out.status.success()
-            && e.contains("split 'train' has no pairs")
+            && e.contains("t__clear_noon__t__soft_rain_noon is missing")
             && e.contains("align-sequences"),
         "{e}"
     );
@@ -530,7 +531,8 @@ fn bad_data_is_named() {
                 .is_some_and(|n| n.to_string_lossy().starts_with("t__"))
         })
         .expect("train alignment");
-    std::fs::remove_file(tdir.join("index.csv")).expect("remove index.csv");
+    std::fs::remove_file(relockit_core::outputs::alignment::index_path(&tdir))
+        .expect("remove index.csv");
     let out = common::relockit()
         .args(["train", "--no-progress", "--no-recording", "--config"])
         .arg(&cfg)
