@@ -120,7 +120,7 @@ pub enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
         /// `default` (2-core CPU, minutes) or `paper` (GPU).
-        #[arg(long, default_value = "default")]
+        #[arg(long, default_value = "default", value_parser = ["default", "paper"])]
         preset: String,
         /// Loss: both (GN-Net), contrastive (the paper's ablation) or gn.
         #[arg(long, value_enum)]
@@ -135,7 +135,7 @@ pub enum Command {
         #[arg(long)]
         resume: bool,
         /// Compute device: cpu, or cuda in a build with `--features cuda`.
-        #[arg(long, default_value = "cpu")]
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
         device: String,
         /// Do not write OUT/recording.rrd.
         #[arg(long)]
@@ -179,7 +179,7 @@ pub enum Command {
         #[arg(long, default_value = "features")]
         out: PathBuf,
         /// Inference device: cpu, or cuda in a build with `--features cuda`.
-        #[arg(long, default_value = "cpu")]
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
         device: String,
     },
     /// XFeat's keypoints of an image, as the learned indirect baseline (`--method xfeat`) detects
@@ -216,7 +216,7 @@ pub enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
         /// Feature network device: cpu, or cuda in a build with `--features cuda`.
-        #[arg(long, default_value = "cpu")]
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
         device: String,
     },
     /// The relocalization-tracking benchmark: every pair of a split, every method, from identity;
@@ -253,7 +253,7 @@ pub enum Command {
         #[arg(long, default_value = "0/1")]
         shard: Shard,
         /// Feature network device: cpu, or cuda in a build with `--features cuda`.
-        #[arg(long, default_value = "cpu")]
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
         device: String,
     },
     /// The whole experiment for a preset (smoke, medium, paper): generate, align, train GN-Net and
@@ -277,7 +277,7 @@ pub enum Command {
         #[arg(long, alias = "tune-pairs", default_value_t = 200)]
         select_pairs: usize,
         /// Training and feature device: cpu, or cuda in a build with `--features cuda`.
-        #[arg(long, default_value = "cpu")]
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
         device: String,
         /// No progress bars.
         #[arg(long)]
@@ -429,7 +429,7 @@ pub enum BenchCommand {
         frames: Vec<usize>,
         /// Denoiser qualities to compare (comma-separated among fast, balanced, high; default:
         /// the scene's `[render] denoise_quality`).
-        #[arg(long, value_delimiter = ',')]
+        #[arg(long, value_delimiter = ',', value_parser = ["fast", "balanced", "high"])]
         quality: Vec<String>,
         /// Samples per pixel of the reference render the PSNR is measured against.
         #[arg(long, default_value_t = 512)]
@@ -466,7 +466,7 @@ pub enum BenchCommand {
     /// Time training steps (forward + backward + Adam) on synthetic images of a preset's size.
     Train {
         /// `default` or `paper`.
-        #[arg(long, default_value = "default")]
+        #[arg(long, default_value = "default", value_parser = ["default", "paper"])]
         preset: String,
         /// A training config file instead of the preset.
         #[arg(long)]
@@ -478,7 +478,7 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 5)]
         steps: usize,
         /// Training device: cpu, or cuda in a build with `--features cuda`.
-        #[arg(long, default_value = "cpu")]
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
         device: String,
         /// Image sides for the inference timing (one image, forward only, no autodiff).
         #[arg(long, value_delimiter = ',', default_value = "256,512")]

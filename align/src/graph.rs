@@ -23,275 +23,24 @@
 //! of its own takes the solution's pose when its sigma is within `max_sigma_m` / `max_sigma_deg`
 //! ("bridged"), between registered pairs or past the last one alike (the sigma grows with the
 //! odometry's travel from them); otherwise it stays "could not align", with its sigma in the reason.
+//!
+//! The settings are `graph/config.rs`; the block-tridiagonal solve `graph/chain.rs`.
 
-use nalgebra::{Isometry3, Matrix3, Matrix6, SMatrix, SVector, Vector3, Vector6};
-use serde::{Deserialize, Serialize};
+use nalgebra::{Matrix3, Matrix6, SMatrix, Vector6};
 
 use crate::accumulate::SequenceScans;
-use crate::icp::IcpResult;
-use crate::register::FrameResult;
+pub use crate::verdict::Candidate;
+use crate::verdict::FrameResult;
 use relockit_core::outputs::alignment::AlignPath;
 use relockit_core::pose::{Pose, rotation_error_deg};
 use relockit_core::solver::apply_left;
 
-/// The sequence-level solution's settings (`[graph]` of the alignment config).
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct GraphConfig {
-    /// Solve the pose graph (off: every pair stands on its own registration).
-    pub enabled: bool,
-    /// The odometries' error model, that of the simulated odometry (`gen/src/odometry.rs`) with
-    /// its defaults: each frame step's translation is off by this fraction of its length per
-    /// axis (white) ...
-    pub odometry_translation_noise: f64,
-    /// ... and its rotation by this many degrees per metre of the step, per axis ...
-    pub odometry_rotation_noise_deg_per_m: f64,
-    /// ... and all translations are scaled by `1 + b`, `b` a random walk over the distance
-    /// driven starting with this standard deviation ...
-    pub odometry_scale_bias: f64,
-    /// ... and walking this much per square-root metre. The scale errors of both sequences are
-    /// unknowns of the solution, so a gap or an open end is carried by odometry with its scale
-    /// estimated from the registered pairs.
-    pub odometry_scale_walk_per_sqrt_m: f64,
-    /// Floors of the odometry's error between consecutive pairs (per axis).
-    pub odometry_translation_floor_m: f64,
-    pub odometry_rotation_floor_deg: f64,
-    /// A candidate registration enters when it is this close to the solution without it, and
-    /// that solution's sigma at its pair is within `gate_m`.
-    pub gate_m: f64,
-    pub gate_deg: f64,
-    /// The rotation std per axis a candidate's rotation enters with, degrees (its ICP's
-    /// covariance is not used for the rotation: the rotation of a sparse or corridor
-    /// registration was measured several times its sigma off); 0 = its rotation stays out.
-    pub candidate_sigma_deg: f64,
-    /// A pair without an accepted registration takes the solution's pose when its standard
-    /// deviation (RMS norm of the translation / rotation parts) is within these: between two
-    /// registered pairs or past the last one (the odometry carries it, scale included).
-    pub max_sigma_m: f64,
-    pub max_sigma_deg: f64,
-    /// A registered pair takes the solution too (its registration combined with its neighbours'
-    /// through the odometry, and the solution's covariance) instead of its own registration.
-    pub smooth_registered: bool,
-}
-
-impl Default for GraphConfig {
-    fn default() -> Self {
-        GraphConfig {
-            enabled: true,
-            odometry_translation_noise: 0.01,
-            odometry_rotation_noise_deg_per_m: 0.02,
-            odometry_scale_bias: 0.01,
-            odometry_scale_walk_per_sqrt_m: 0.0005,
-            odometry_translation_floor_m: 0.001,
-            odometry_rotation_floor_deg: 0.002,
-            gate_m: 0.05,
-            gate_deg: 0.3,
-            candidate_sigma_deg: 0.07,
-            max_sigma_m: 0.05,
-            max_sigma_deg: 0.2,
-            smooth_registered: true,
-        }
-    }
-}
-
-impl GraphConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        for (k, v, lo, hi) in [
-            (
-                "graph.odometry_translation_noise",
-                self.odometry_translation_noise,
-                0.0,
-                1.0,
-            ),
-            (
-                "graph.odometry_scale_bias",
-                self.odometry_scale_bias,
-                1e-6,
-                1.0,
-            ),
-            (
-                "graph.odometry_scale_walk_per_sqrt_m",
-                self.odometry_scale_walk_per_sqrt_m,
-                1e-9,
-                1.0,
-            ),
-            (
-                "graph.odometry_translation_floor_m",
-                self.odometry_translation_floor_m,
-                1e-6,
-                1.0,
-            ),
-            (
-                "graph.odometry_rotation_noise_deg_per_m",
-                self.odometry_rotation_noise_deg_per_m,
-                0.0,
-                10.0,
-            ),
-            (
-                "graph.odometry_rotation_floor_deg",
-                self.odometry_rotation_floor_deg,
-                1e-6,
-                10.0,
-            ),
-            ("graph.gate_m", self.gate_m, 0.0, 10.0),
-            ("graph.gate_deg", self.gate_deg, 0.0, 180.0),
-            (
-                "graph.candidate_sigma_deg",
-                self.candidate_sigma_deg,
-                0.0,
-                10.0,
-            ),
-            ("graph.max_sigma_m", self.max_sigma_m, 0.0, 10.0),
-            ("graph.max_sigma_deg", self.max_sigma_deg, 0.0, 180.0),
-        ] {
-            relockit_core::config_file::check_range(k, v, lo, hi)?;
-        }
-        Ok(())
-    }
-}
-
-/// A refinement that failed only its fitness or translation-constraint check: its pose and
-/// information, the graph's candidate measurement (`FrameResult::candidate`).
-#[derive(Clone, Debug)]
-pub struct Candidate {
-    pub pose: Pose,
-    /// Information of the left perturbation, weak translation directions removed.
-    pub information: Matrix6<f64>,
-    /// The removed translation directions (unit vectors, reference vehicle frame).
-    pub weak: Vec<Vector3<f64>>,
-}
-
-impl Candidate {
-    /// From a refinement's ICP result (its covariance as the ICP gave it) and the covariance
-    /// `floor` added to it; translation directions constrained less than `min_constraint` (the
-    /// normalised eigenvalue `IcpResult::translation_constraint` uses) carry no information.
-    /// `None` without a covariance.
-    pub fn from_icp(
-        res: &IcpResult,
-        min_constraint: f64,
-        floor: &Matrix6<f64>,
-    ) -> Option<Candidate> {
-        let raw = res.covariance?;
-        let t: Matrix3<f64> = raw.try_inverse()?.fixed_view::<3, 3>(0, 0).into_owned();
-        let info = (raw + floor).try_inverse()?;
-        let eig = nalgebra::SymmetricEigen::new(t);
-        let smallest = eig.eigenvalues.min();
-        // Eigenvalues of the information scale with the normalised ones by one factor.
-        let scale = if smallest > 0.0 && res.translation_constraint > 0.0 {
-            res.translation_constraint / smallest
-        } else {
-            0.0
-        };
-        let mut p = Matrix6::identity();
-        let mut weak = Vec::new();
-        for i in 0..3 {
-            if eig.eigenvalues[i] * scale < min_constraint {
-                let u = eig.eigenvectors.column(i).into_owned();
-                weak.push(u);
-                let mut u6 = Vector6::zeros();
-                u6.fixed_rows_mut::<3>(0).copy_from(&u);
-                p -= u6 * u6.transpose();
-            }
-        }
-        let information = p * info * p;
-        Some(Candidate {
-            pose: res.target_from_source,
-            information: (information + information.transpose()) * 0.5,
-            weak,
-        })
-    }
-}
-
-impl Candidate {
-    /// How far the candidate is from `pose` in translation, along the directions it constrains.
-    fn gap(&self, pose: &Pose) -> f64 {
-        let mut d = self.pose.translation.vector - pose.translation.vector;
-        for u in &self.weak {
-            d -= u * u.dot(&d);
-        }
-        d.norm()
-    }
-}
-
-/// The 6x6 diagonal with `t` on the three translation entries and `r` on the three rotation ones.
-pub(crate) fn diagonal(t: f64, r: f64) -> Matrix6<f64> {
-    Matrix6::from_diagonal(&Vector6::new(t, t, t, r, r, r))
-}
-
-/// The 6-vector `[translation; rotation scaled axis]` of a near-identity pose.
-fn vee(e: &Isometry3<f64>) -> Vector6<f64> {
-    let mut v = Vector6::zeros();
-    v.fixed_rows_mut::<3>(0).copy_from(&e.translation.vector);
-    v.fixed_rows_mut::<3>(3)
-        .copy_from(&e.rotation.scaled_axis());
-    v
-}
-
-/// The adjoint of `a` for the left perturbation `[v; w]`: `a exp(d) = exp(Ad d) a`.
-fn adjoint(a: &Isometry3<f64>) -> Matrix6<f64> {
-    let r = a.rotation.to_rotation_matrix().into_inner();
-    let mut m = Matrix6::zeros();
-    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    m.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
-    m.fixed_view_mut::<3, 3>(0, 3)
-        .copy_from(&(a.translation.vector.cross_matrix() * r));
-    m
-}
-
-/// A pair's unknowns: the left perturbation of its pose (6) and the scale errors of the
-/// reference and the query odometry at it.
-const N: usize = 8;
-/// A block of the chain's normal equations.
-pub type Block = SMatrix<f64, N, N>;
-/// A pair's part of a vector of unknowns.
-pub type Part = SVector<f64, N>;
-
-/// The solution of a chain and the diagonal blocks of its inverse.
-pub type ChainSolution = (Vec<Part>, Vec<Block>);
-
-/// Solves the symmetric positive definite block-tridiagonal system `H x = b` (`diag[k] = H_kk`,
-/// `sub[k] = H_{k+1,k}`) by block Cholesky; returns `x` and the diagonal blocks of `H^-1`.
-pub fn solve_chain(diag: &[Block], sub: &[Block], b: &[Part]) -> Option<ChainSolution> {
-    let n = diag.len();
-    // H = L L^T, L block lower bidiagonal: D_k on the diagonal, E_k = L_{k+1,k} below it.
-    let mut dinv: Vec<Block> = Vec::with_capacity(n);
-    let mut e: Vec<Block> = Vec::with_capacity(n.saturating_sub(1));
-    for k in 0..n {
-        let mut a = diag[k];
-        if k > 0 {
-            a -= e[k - 1] * e[k - 1].transpose();
-        }
-        let d = a.cholesky()?.l();
-        let di = d.try_inverse()?;
-        if k + 1 < n {
-            e.push(sub[k] * di.transpose());
-        }
-        dinv.push(di);
-    }
-    // L y = b, then L^T x = y.
-    let mut y: Vec<Part> = Vec::with_capacity(n);
-    for k in 0..n {
-        let mut r = b[k];
-        if k > 0 {
-            r -= e[k - 1] * y[k - 1];
-        }
-        y.push(dinv[k] * r);
-    }
-    let mut x = vec![Part::zeros(); n];
-    let mut s = vec![Block::zeros(); n];
-    for k in (0..n).rev() {
-        let mut r = y[k];
-        let mut inner = Block::identity();
-        if k + 1 < n {
-            r -= e[k].transpose() * x[k + 1];
-            inner += e[k].transpose() * s[k + 1] * e[k];
-        }
-        x[k] = dinv[k].transpose() * r;
-        // Sigma_kk = D^-T (I + E^T Sigma_{k+1,k+1} E) D^-1.
-        s[k] = dinv[k].transpose() * inner * dinv[k];
-    }
-    Some((x, s))
-}
+mod chain;
+mod config;
+pub(crate) use chain::diagonal;
+pub use chain::{Block, ChainSolution, N, Part, solve_chain};
+use chain::{adjoint, vee};
+pub use config::GraphConfig;
 
 /// One pair of the chain: its frames and what it measured of itself.
 struct Node {
@@ -624,46 +373,9 @@ pub fn apply(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{DMatrix, DVector, Translation3, UnitQuaternion};
+    use crate::icp::IcpResult;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
     use relockit_core::pose::translation_error;
-
-    fn random_block(seed: u64) -> Block {
-        Block::from_fn(|i, j| (((seed * 31 + (i * N + j) as u64 * 17) % 97) as f64) / 97.0 - 0.5)
-    }
-
-    #[test]
-    fn the_chain_solve_equals_the_dense_one() {
-        let n = 5;
-        let sub: Vec<Block> = (0..n - 1).map(|k| random_block(k as u64 + 1)).collect();
-        let diag: Vec<Block> = (0..n)
-            .map(|k| {
-                let g = random_block(k as u64 + 11);
-                g * g.transpose() + Block::identity() * 4.0
-            })
-            .collect();
-        let b: Vec<Part> = (0..n)
-            .map(|k| Part::from_fn(|i, _| (k * N + i) as f64 * 0.1 - 1.0))
-            .collect();
-        let mut h = DMatrix::<f64>::zeros(N * n, N * n);
-        let mut rhs = DVector::<f64>::zeros(N * n);
-        for k in 0..n {
-            h.view_mut((N * k, N * k), (N, N)).copy_from(&diag[k]);
-            rhs.rows_mut(N * k, N).copy_from(&b[k]);
-            if k + 1 < n {
-                h.view_mut((N * k + N, N * k), (N, N)).copy_from(&sub[k]);
-                h.view_mut((N * k, N * k + N), (N, N))
-                    .copy_from(&sub[k].transpose());
-            }
-        }
-        let inv = h.clone().try_inverse().expect("invertible");
-        let dense = &inv * &rhs;
-        let (x, s) = solve_chain(&diag, &sub, &b).expect("positive definite");
-        for k in 0..n {
-            let dx = (x[k] - dense.rows(N * k, N)).norm();
-            let ds = (s[k] - inv.view((N * k, N * k), (N, N))).norm();
-            assert!(dx < 1e-9 && ds < 1e-9, "block {k}: {dx} {ds}");
-        }
-    }
 
     /// Scans of a straight drive along x with odometry `odom_from_vehicle`: frames `step` m apart.
     fn drive(n: usize, step: f64) -> SequenceScans {

@@ -28,6 +28,7 @@ pub mod refine;
 pub mod register;
 pub mod robotcar;
 pub mod synthetic;
+pub mod verdict;
 pub mod windows;
 
 /// Errors of the alignment stage; each names the file or the step.

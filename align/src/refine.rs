@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::accumulate::SequenceScans;
 use crate::grid::voxel_downsample;
 use crate::icp::{IcpConfig, IcpResult, IcpStage, icp};
-use crate::register::{FrameResult, Limits, judge};
+use crate::verdict::{FrameResult, Limits, judge};
 use relockit_core::outputs::alignment::AlignPath;
 
 /// How the window's solution is refined.

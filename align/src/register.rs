@@ -3,27 +3,13 @@
 
 use nalgebra::{Matrix6, Vector3};
 use relockit_core::outputs::alignment::{AlignPath, Solution};
-use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
+use relockit_core::pose::Pose;
 
 use crate::config::AlignConfig;
 use crate::icp::{IcpResult, icp};
 use crate::ransac::global_register;
-
-/// The result of one frame pair; `solution.pose` is `refvehicle_from_queryvehicle`.
-#[derive(Clone, Debug)]
-pub struct FrameResult {
-    pub ref_frame: usize,
-    pub query_frame: usize,
-    pub solution: Solution,
-    /// A failed pair's pose that failed only because the window does not pin the translation
-    /// (a corridor): a starting point for the refinement, never an answer by itself.
-    pub unconstrained: Option<(AlignPath, Pose)>,
-    /// The accepted pose's covariance (`IcpResult::covariance`, reference vehicle frame).
-    pub covariance: Option<Matrix6<f64>>,
-    /// A refinement that failed only its fitness or translation-constraint check: a measurement
-    /// the sequence-level solution may use where it agrees with its neighbours (`graph`).
-    pub candidate: Option<crate::graph::Candidate>,
-}
+pub use crate::verdict::FrameResult;
+use crate::verdict::{Limits, judge};
 
 /// What registering one window pair gave: the solution, and for a pair that failed only the
 /// translation-constraint check, the pose that failed it (`FrameResult::unconstrained`).
@@ -71,50 +57,6 @@ fn check_with(
         &limits,
         prior.map(|p| (p, cfg.max_jump_m, cfg.max_jump_deg, "the chained guess")),
     )
-}
-
-/// The checks an ICP solution must pass beyond converging.
-pub(crate) struct Limits {
-    pub min_fitness: f64,
-    pub max_rmse_m: f64,
-    pub min_translation_constraint: f64,
-}
-
-/// Judges an ICP solution against `limits` and, with `prior = (pose, metres, degrees, what)`,
-/// how far it may move from `pose`; `Err` says which check failed.
-pub(crate) fn judge(
-    res: &IcpResult,
-    limits: &Limits,
-    prior: Option<(&Pose, f64, f64, &str)>,
-) -> Result<(), String> {
-    if res.fitness < limits.min_fitness {
-        return Err(format!(
-            "fitness {:.2} < {}",
-            res.fitness, limits.min_fitness
-        ));
-    }
-    if res.inlier_rmse > limits.max_rmse_m {
-        return Err(format!(
-            "inlier RMSE {:.3} m > {}",
-            res.inlier_rmse, limits.max_rmse_m
-        ));
-    }
-    if res.translation_constraint < limits.min_translation_constraint {
-        return Err(format!(
-            "translation unconstrained ({:.4})",
-            res.translation_constraint
-        ));
-    }
-    if let Some((p, max_m, max_deg, what)) = prior {
-        let (t, r) = (
-            translation_error(p, &res.target_from_source),
-            rotation_error_deg(p, &res.target_from_source),
-        );
-        if t > max_m || r > max_deg {
-            return Err(format!("moved {t:.2} m / {r:.1} deg from {what}"));
-        }
-    }
-    Ok(())
 }
 
 /// Registers the query cloud to the reference cloud: ICP from `guess` if given and valid, else

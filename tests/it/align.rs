@@ -395,3 +395,69 @@ fn lidar_alignment_agrees_with_the_exact_truth() {
         "{err}"
     );
 }
+
+/// A one-sided street (the town's edge: buildings on one side only) of identical buildings with
+/// lamps at a fixed spacing and nothing else along it, where the alignment cost along the street
+/// has minima one spacing apart: every pair is aligned right or refused (as ambiguous, or
+/// unconstrained), never accepted far off. Lidar only, so it is quick.
+#[test]
+fn a_periodic_one_sided_street_never_gives_an_accepted_pair_far_off() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let body = r#"name = "periodic"
+seed = 5
+weathers = ["clear_noon", "wet_noon"]
+
+[town]
+blocks = [2, 1]
+block_size_m = [44.0, 44.0]
+building_depth_m = [8.0, 8.0]
+building_width_m = [12.0, 12.0]
+building_height_m = [10.0, 10.0]
+lights_per_100m = 10.0
+trees_per_100m = 0.0
+parked_cars_per_100m = 0.0
+clutter_per_100m = 0.0
+facade_textures = 1
+texture_px_per_m = 4.0
+
+[render]
+width = 32
+height = 32
+spp = 1
+
+[[routes]]
+name = "edge"
+split = "test"
+waypoints = [[0, 0], [0, 1]]
+start_m = 8.0
+length_m = 28.0
+"#;
+    let scene = common::write_scene(dir.path(), body);
+    let bench = dir.path().join("bench");
+    common::assert_ok(&common::generate(&scene, &bench, &["--lidar-only"]));
+    common::assert_ok(&align(&bench, &["--all"]));
+    let rows = alignment::read_poses(&bench.join("alignment/edge__clear_noon__edge__wet_noon"))
+        .expect("poses");
+    assert!(!rows.is_empty());
+    let mut accepted = 0;
+    for r in &rows {
+        if r.path == alignment::AlignPath::Failed {
+            continue;
+        }
+        let Some(err) = r.translation_error_m else {
+            continue;
+        };
+        accepted += 1;
+        assert!(
+            err <= 0.1,
+            "frames {} / {}: accepted {err:.3} m off ({})",
+            r.ref_frame,
+            r.query_frame,
+            r.reason
+        );
+    }
+    eprintln!(
+        "{accepted} of {} camera pairs accepted, none over 0.1 m",
+        rows.len()
+    );
+}

@@ -252,7 +252,7 @@ fn denoising_moves_images_toward_the_reference() {
     // Refused with the name and what there is: a camera the rig lacks, an unknown quality.
     for (args, named) in [
         (["--cameras", "rear"], ["no camera 'rear'", "front"]),
-        (["--quality", "best"], ["--quality best", "fast"]),
+        (["--quality", "best"], ["'best' for '--quality", "fast"]),
     ] {
         let bad = common::relockit()
             .args(["bench", "render"])

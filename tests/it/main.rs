@@ -10,6 +10,7 @@ mod docs;
 mod errors;
 mod evaluate;
 mod generate_benchmark;
+mod house;
 mod lidar_odometry;
 mod reliability;
 mod reproduce;

@@ -9,7 +9,10 @@
 //! | `points.rs` | which reference pixels are tracked, with which depth |
 //! | `direct.rs` | the tracker: LM on SE(3) (+ affine brightness) per level, coarse to fine |
 //! | `indirect.rs` | the indirect baseline: FAST + BRIEF, ratio-test matching, DLT-RANSAC PnP + LM |
-//! | `evaluate.rs` | the benchmark: every pair of a split, every method, scores |
+//! | `evaluate.rs` | the benchmark: every pair of a split, every method (resume, shards) |
+//! | `evaluate/pair.rs` | one pair: its inputs prepared for its method, tracked, scored |
+//! | `evaluate/cache.rs` | each image through the feature network once, within a memory cap |
+//! | `evaluate/summary.rs` | the scores per weather pair and start distance, `summary.md` |
 //! | `plot.rs` | the cumulative-error plot |
 //! | `recording.rs` | the evaluation's Rerun recording |
 

@@ -17,6 +17,10 @@
 //!   sampled as `align_corners = false`).
 //! - Images are resized (bilinear) to the nearest smaller multiple of 32 as XFeat does, and the
 //!   keypoints scaled back.
+//!
+//! Long because: it is one network and its detector, ported together so that each layer sits
+//! beside the weights it reads; its tests (the last 120 lines) check the strided convolution,
+//! the resize, the cubic weights and the heatmap layout against direct computations.
 
 use std::collections::BTreeMap;
 use std::path::Path;
