@@ -26,7 +26,10 @@ pub(super) fn preset(name: &str) -> Result<Preset> {
             name: "smoke",
             scene: "smoke.toml",
             train_preset: "default",
-            steps: 300,
+            // Chosen by smoke's validation ablation (docs/RESULTS.md; `scripts/ablation.sh
+            // runs/smoke`): at 300 steps GN-Net's validation AUC was still rising (0.281, below
+            // gray's 0.391); at 1500 it is 0.760 / 0.879 (seeds 0 / 1), a run of a few minutes.
+            steps: 1500,
             crop: None,
             checkpoint_every: None,
             patience: 0,
