@@ -64,22 +64,22 @@ declare -A TRACKER=(
   [t3-trained-levels-per-level-thresholds]=''
   [t4-plus-energy-test]=$'energy_test = true'
 )
-for name in $(printf '%s\n' "${!TRACKER[@]}" | sort); do
-  cfg="$A/configs/$name.toml"
-  printf '%s\n' "${TRACKER[$name]}" >"$cfg"
-  out="$A/eval/$name"
-  cmd="$RELOCKIT evaluate $BENCH --split val --every $EVERY --method features:$(chosen gn) --method features:$(chosen contrastive) --config $cfg --out $out"
+# Runs evaluation command $2 (writing into $3) and prints its rows as row $1.
+evaluation_rows() {
+  local name=$1 cmd=$2 out=$3
   $cmd >"$A/$name.log" 2>&1 || { tail -n 20 "$A/$name.log" >&2; exit 1; }
   while read -r m auc strict failed pairs; do
     row "$name" "$m" "$auc" "$strict" "$failed / $pairs" "$cmd"
   done < <(aucs "$out/summary.json")
+}
+for name in $(printf '%s\n' "${!TRACKER[@]}" | sort); do
+  cfg="$A/configs/$name.toml"
+  printf '%s\n' "${TRACKER[$name]}" >"$cfg"
+  out="$A/eval/$name"
+  evaluation_rows "$name" "$RELOCKIT evaluate $BENCH --split val --every $EVERY --method features:$(chosen gn) --method features:$(chosen contrastive) --config $cfg --out $out" "$out"
 done
 out="$A/eval/reference"
-cmd="$RELOCKIT evaluate $BENCH --split val --every $EVERY --method identity --method gray --out $out"
-$cmd >"$A/reference.log" 2>&1 || { tail -n 20 "$A/reference.log" >&2; exit 1; }
-while read -r m auc strict failed pairs; do
-  row "reference" "$m" "$auc" "$strict" "$failed / $pairs" "$cmd"
-done < <(aucs "$out/summary.json")
+evaluation_rows reference "$RELOCKIT evaluate $BENCH --split val --every $EVERY --method identity --method gray --out $out" "$out"
 
 echo
 echo "Training rows (one change from the preset; best checkpoint by validation tracking AUC):"

@@ -14,17 +14,7 @@ fn documents() -> Vec<PathBuf> {
         .map(|f| root.join(f))
         .filter(|p| p.is_file())
         .collect();
-    let mut stack = vec![root.join("docs")];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).expect("docs/").flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.extension().is_some_and(|x| x == "md") {
-                out.push(p);
-            }
-        }
-    }
+    out.extend(common::files_with_extension(&root.join("docs"), "md"));
     for c in ["core", "gen", "align", "train", "track"] {
         let p = root.join(c).join("README.md");
         if p.is_file() {
