@@ -141,7 +141,7 @@ fn the_readme_is_a_guide_and_no_document_names_a_machines_folders() {
     }
     for doc in documents() {
         let text = std::fs::read_to_string(&doc).expect("read");
-        for bad in ["/work/", "/home/", "/root/", "../shared/"] {
+        for bad in ["/work/", "/home/", "/root/", "/tmp/", "../shared/"] {
             assert!(!text.contains(bad), "{} names {bad}", doc.display());
         }
     }
