@@ -51,8 +51,12 @@ for m, by in s["scores"].items():
 EOF
 }
 
-row() { printf '| %s | %s | %s | %s | %s | `%s` |\n' "$@"; }
-row7() { printf '| %s | %s | %s | %s | %s | %s | `%s` |\n' "$@"; }
+# A Markdown table row of the arguments, the last one (the command) as code.
+row() {
+  printf '|'
+  printf ' %s |' "${@:1:$#-1}"
+  printf ' `%s` |\n' "${@: -1}"
+}
 
 echo "Tracker rows (AUC 0..1 m on validation: failed = start pose | failed = inf):"
 echo
@@ -158,5 +162,5 @@ for section, values in base.items():
   read -r _ _ strict failed pairs < <(aucs "$summary" | head -n 1)
   change="$(printf '%b' "$body" | tr '\n' ' ' | sed 's/ *$//')"
   [ "$steps" = "$STEPS" ] || change="${change:+$change, }$steps steps"
-  row7 "$name" "--loss $loss${change:+, $change}" "$step" "$(printf '%.3f' "$auc")" "$strict" "$failed / $pairs" "$cmd"
+  row "$name" "--loss $loss${change:+, $change}" "$step" "$(printf '%.3f' "$auc")" "$strict" "$failed / $pairs" "$cmd"
 done
