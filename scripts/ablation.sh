@@ -121,6 +121,9 @@ VARIANTS=(
   "gn-weight-1-coarse-steps-1500-seed1|both|1|1500|[loss]\ngn_weight = 1.0\ngn_level_weights = [1.0, 1.0, 2.0, 4.0]"
   "steps-1500-seed1|both|1|1500|"
   "contrastive-steps-1500-seed1|contrastive|1|1500|"
+  # The pose-level loss (beyond the paper: features trained through the tracker's own steps).
+  "pose-steps-1500|pose|0|1500|"
+  "pose-weight-1-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0"
 )
 for v in "${VARIANTS[@]}"; do
   IFS='|' read -r name loss seed steps body <<<"$v"

@@ -52,8 +52,8 @@ pub enum Command {
     /// ambiguous along a repeating street), write the estimated inter-sequence poses with their
     /// sigmas, their error against the exact truth, and pixel correspondences for training.
     AlignSequences {
-        /// Benchmark folder (or give --reference-dir and --query-dir for sequences in the generic format).
-        #[arg(required_unless_present = "reference_dir")]
+        /// Benchmark folder (default: ./benchmark if it holds one, else the newest `reproduce` run's, runs/NAME/benchmark); or give --reference-dir and --query-dir for sequences in the
+        /// generic format.
         benchmark: Option<PathBuf>,
         /// Reference sequence.
         #[arg(long, required_unless_present_any = ["all", "reference_dir"])]
@@ -107,13 +107,13 @@ pub enum Command {
     /// Checkpoints go to OUT/checkpoints, the best one (on the validation split) to OUT/best;
     /// `--resume` continues a killed run exactly.
     Train {
-        /// Benchmark folder.
-        #[arg(default_value = "benchmark")]
-        benchmark: PathBuf,
+        /// Benchmark folder (default: ./benchmark if it holds one, else the newest `reproduce` run's, runs/NAME/benchmark).
+        benchmark: Option<PathBuf>,
         /// Alignment folder with the correspondences (default: BENCHMARK/alignment).
         #[arg(long)]
         alignment: Option<PathBuf>,
-        /// Run folder (default: BENCHMARK/training/gn, .../contrastive or .../gn-only by loss).
+        /// Run folder (default: BENCHMARK/training/gn, .../contrastive, .../gn-only or .../pose
+        /// by loss).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Training config (TOML; only the values to change), instead of --preset.
@@ -122,7 +122,8 @@ pub enum Command {
         /// `default` (2-core CPU, minutes) or `paper` (GPU).
         #[arg(long, default_value = "default", value_parser = ["default", "paper"])]
         preset: String,
-        /// Loss: both (GN-Net), contrastive (the paper's ablation) or gn.
+        /// Loss: both (GN-Net), contrastive (the paper's ablation), gn, or pose (contrastive
+        /// and the pose-level Gauss-Newton loss through the tracker's steps).
         #[arg(long, value_enum)]
         loss: Option<relockit_train::config::LossMode>,
         /// Optimizer steps (overrides the config).
@@ -157,9 +158,10 @@ pub enum Command {
     /// is `RELOCKIT_RERUN`, a `rerun` on the PATH or the one in relockit's cache, installed there
     /// (rerun-sdk 0.36.3 from PyPI) when there is none.
     View {
-        /// A relockit output folder (a benchmark, a training run, an evaluation, `runs/PRESET`): every `.rrd` under it.
-        #[arg(default_value = "benchmark")]
-        folder: PathBuf,
+        /// A relockit output folder (a benchmark, a training run, an evaluation, `runs/PRESET`):
+        /// every `.rrd` under it (default: ./benchmark if it holds a benchmark, else the newest
+        /// `reproduce` run, runs/NAME, as a whole).
+        folder: Option<PathBuf>,
         /// Only print the viewer command.
         #[arg(long)]
         print: bool,
@@ -200,9 +202,8 @@ pub enum Command {
     /// Track one pair of a split from identity with one method (direct on gray or features, or
     /// indirect with ORB or XFeat) and print the result as JSON.
     Track {
-        /// The benchmark folder (`generate-benchmark --out`, or `runs/PRESET/benchmark`).
-        #[arg(default_value = "benchmark")]
-        benchmark: PathBuf,
+        /// The benchmark folder (default: ./benchmark if it holds one, else the newest `reproduce` run's, runs/NAME/benchmark).
+        benchmark: Option<PathBuf>,
         /// The split whose pairs file is read (`pairs/SPLIT.csv`): train, val or test.
         #[arg(long, default_value = "test")]
         split: String,
@@ -225,9 +226,8 @@ pub enum Command {
     /// Re-running resumes: pairs already in a method's results.csv are kept while its inputs.json
     /// (tracker config, network, benchmark, pairs) is unchanged.
     Evaluate {
-        /// The benchmark folder (`generate-benchmark --out`, or `runs/PRESET/benchmark`).
-        #[arg(default_value = "benchmark")]
-        benchmark: PathBuf,
+        /// The benchmark folder (default: ./benchmark if it holds one, else the newest `reproduce` run's, runs/NAME/benchmark).
+        benchmark: Option<PathBuf>,
         /// The split to evaluate (`pairs/SPLIT.csv`): train, val or test.
         #[arg(long, default_value = "test")]
         split: String,
@@ -351,8 +351,7 @@ pub enum Command {
     /// (`odom_from_vehicle` at the scan times) and prints the time per scan and, for a generated
     /// sequence, the drift against the ground truth (KITTI's relative translation error).
     LidarOdometry {
-        /// Benchmark folder (or give --dir for a sequence in the generic format).
-        #[arg(required_unless_present = "dir")]
+        /// Benchmark folder (default: ./benchmark if it holds one, else the newest `reproduce` run's, runs/NAME/benchmark); or give --dir for a sequence in the generic format.
         benchmark: Option<PathBuf>,
         /// Sequence of the benchmark.
         #[arg(long, required_unless_present = "dir")]
@@ -471,6 +470,9 @@ pub enum BenchCommand {
         /// A training config file instead of the preset.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Loss (overrides the config's): both (GN-Net), contrastive, gn or pose.
+        #[arg(long, value_enum)]
+        loss: Option<relockit_train::config::LossMode>,
         /// Image side in pixels (default: 128 for `default`, 512 for `paper`).
         #[arg(long)]
         size: Option<u32>,

@@ -7,6 +7,7 @@ mod align;
 mod bench;
 mod cli;
 mod generate;
+mod locate;
 mod reproduce;
 mod slurm;
 mod towns;
@@ -50,6 +51,7 @@ fn run(cli: &Cli) -> Result<()> {
             select_pairs,
             patience,
         } => {
+            let benchmark = &locate::benchmark(benchmark.as_deref())?;
             let cfg = train::resolve_config(preset, config.as_deref(), *loss, *steps, *seed)?;
             let out = out
                 .clone()
@@ -106,7 +108,14 @@ fn run(cli: &Cli) -> Result<()> {
             method,
             config,
             device,
-        } => track::track_one(benchmark, split, *pair, method, config.as_deref(), device),
+        } => track::track_one(
+            &locate::benchmark(benchmark.as_deref())?,
+            split,
+            *pair,
+            method,
+            config.as_deref(),
+            device,
+        ),
         Command::Evaluate {
             benchmark,
             split,
@@ -118,7 +127,7 @@ fn run(cli: &Cli) -> Result<()> {
             shard,
             device,
         } => track::evaluate(
-            benchmark,
+            &locate::benchmark(benchmark.as_deref())?,
             split,
             methods,
             config.as_deref(),
@@ -135,10 +144,13 @@ fn run(cli: &Cli) -> Result<()> {
             folder,
             print,
             screenshot,
-        } => match screenshot {
-            Some(dir) => view::screenshots(folder, dir),
-            None => view::view(folder, *print),
-        },
+        } => {
+            let folder = locate::view_folder(folder.as_deref())?;
+            match screenshot {
+                Some(dir) => view::screenshots(&folder, dir),
+                None => view::view(&folder, *print),
+            }
+        }
         Command::Import {
             what:
                 ImportCommand::Robotcar {
@@ -159,7 +171,11 @@ fn run(cli: &Cli) -> Result<()> {
             config,
             no_progress,
         } => align::lidar_odometry(
-            benchmark.as_deref(),
+            match dir {
+                Some(_) => None,
+                None => Some(locate::benchmark(benchmark.as_deref())?),
+            }
+            .as_deref(),
             sequence.as_deref(),
             lidar,
             dir.as_deref(),
@@ -249,6 +265,7 @@ fn run(cli: &Cli) -> Result<()> {
                 BenchCommand::Train {
                     preset,
                     config,
+                    loss,
                     size,
                     steps,
                     device,
@@ -260,7 +277,7 @@ fn run(cli: &Cli) -> Result<()> {
         } => {
             relockit_train::model::use_backend_conv(*backend_conv);
             relockit_train::model::use_burn_autodiff(*burn_autodiff);
-            let cfg = train::resolve_config(preset, config.as_deref(), None, None, None)?;
+            let cfg = train::resolve_config(preset, config.as_deref(), *loss, None, None)?;
             let size = size.unwrap_or(if preset == "paper" { 512 } else { 128 });
             train::bench(&cfg, size, *steps, device, inference_sizes, *json)
         }
@@ -322,7 +339,7 @@ fn run(cli: &Cli) -> Result<()> {
             export_windows,
             ..
         } => align::align_benchmark(
-            benchmark.as_deref(),
+            Some(locate::benchmark(benchmark.as_deref())?.as_path()),
             reference.as_deref(),
             query.as_deref(),
             match (*all, shard) {

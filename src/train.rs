@@ -46,6 +46,7 @@ pub fn default_out(benchmark: &Path, mode: LossMode) -> PathBuf {
         LossMode::Both => "gn",
         LossMode::Contrastive => "contrastive",
         LossMode::Gn => "gn-only",
+        LossMode::Pose => "pose",
     };
     benchmark.join("training").join(name)
 }
@@ -153,8 +154,15 @@ pub fn bench(
         println!("{v}");
         return Ok(());
     }
+    let loss = match cfg.loss.mode {
+        LossMode::Pose => format!(
+            "loss pose: {} points, {} steps per level",
+            cfg.loss.pose_points, cfg.loss.pose_iterations
+        ),
+        m => format!("loss {m:?}").to_lowercase(),
+    };
     println!(
-        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, device {device}, {threads} threads, {}):",
+        "train step ({} pairs of {size}x{size}, widths {:?}, D = {} (per level {:?}), {} matches + {} non-matches per pair, {loss}, device {device}, {threads} threads, {}):",
         cfg.data.batch_pairs,
         cfg.model.widths,
         cfg.model.feature_dim,

@@ -61,6 +61,13 @@ pub struct RefineConfig {
     /// of medium `test_b`'s translation errors were within 2 sigma at 0.002).
     pub sigma_floor_m: f64,
     pub sigma_floor_deg: f64,
+    /// The refined pose's covariance (floor included) is divided by `fitness^exponent`: the
+    /// ICP's covariance counts every correspondence as independent, and the local maps' points
+    /// that found no partner within reach are where its error hides. At 2 (each sigma times
+    /// 1/fitness), calibrated on the random towns 1001-1004 and smoke (8,892 camera pairs), 99.7 %
+    /// of the translation errors are within 2 sigma and none beyond 3.7; at 0, 98.8 % and 6 beyond
+    /// 5 sigma (up to 7.0; low-fitness pins at the start of a one-sided street).
+    pub sigma_fitness_exponent: f64,
     /// A refined pose is accepted only when it is the only minimum of the local maps' cost along
     /// their weakest direction (a street that repeats along itself has several).
     pub ambiguity: crate::ambiguity::AmbiguityConfig,
@@ -110,6 +117,7 @@ impl Default for RefineConfig {
             keep_window: false,
             sigma_floor_m: 0.004,
             sigma_floor_deg: 0.04,
+            sigma_fitness_exponent: 2.0,
             ambiguity: crate::ambiguity::AmbiguityConfig::default(),
         }
     }
@@ -140,6 +148,12 @@ impl RefineConfig {
             ("refine.max_move_deg", self.max_move_deg, 0.0, 180.0),
             ("refine.sigma_floor_m", self.sigma_floor_m, 0.0, 1.0),
             ("refine.sigma_floor_deg", self.sigma_floor_deg, 0.0, 10.0),
+            (
+                "refine.sigma_fitness_exponent",
+                self.sigma_fitness_exponent,
+                0.0,
+                4.0,
+            ),
             (
                 "refine.max_move_unconstrained_m",
                 self.max_move_unconstrained_m,
@@ -242,10 +256,17 @@ fn refine_with_candidate(
     cfg: &RefineConfig,
 ) -> Result<IcpResult, (String, Option<Box<crate::graph::Candidate>>)> {
     let raw = icp(query, reference, window, &cfg.icp);
+    // Scaled by 1/fitness^exponent (see `sigma_fitness_exponent`); a failed ICP's fitness may
+    // be 0, and its result is refused below anyway.
+    let inflate = raw.fitness.max(0.05).powf(-cfg.sigma_fitness_exponent);
     let floor = crate::graph::diagonal(
         cfg.sigma_floor_m.powi(2),
         cfg.sigma_floor_deg.to_radians().powi(2),
-    );
+    ) * inflate;
+    let raw = IcpResult {
+        covariance: raw.covariance.map(|c| c * inflate),
+        ..raw
+    };
     let r = IcpResult {
         covariance: raw.covariance.map(|c| c + floor),
         ..raw.clone()

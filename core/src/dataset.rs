@@ -358,7 +358,8 @@ impl Dataset {
         Ok(Dataset { layout, manifest })
     }
 
-    fn camera(&self, cam: &str) -> Result<&RigCamera> {
+    /// A camera of the rig by name (an error naming the manifest when there is none).
+    pub fn camera(&self, cam: &str) -> Result<&RigCamera> {
         self.manifest.rig().camera(cam).ok_or_else(|| {
             Error::format(
                 self.layout.manifest(),

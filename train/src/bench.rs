@@ -44,6 +44,24 @@ pub fn synthetic_batch(cfg: &TrainConfig, size: u32, seed: u64) -> HostBatch {
             b_neg: grid(b * m * 2),
         })
         .collect();
+    // Loss mode `pose`: random points at 4-20 m with random true projections, as many as the
+    // config draws (the arithmetic does not depend on where they are).
+    let pose = if cfg.loss.mode == crate::config::LossMode::Pose {
+        let f = s as f64 * 0.5;
+        let k = [f, f, 0.5 * (s as f64 - 1.0), 0.5 * (s as f64 - 1.0)];
+        let mut px = || rng.random_range(0.0..(s - 1) as f64);
+        (0..b)
+            .map(|_| crate::pose_loss::PosePair {
+                ka: k,
+                kb: k,
+                points: (0..cfg.loss.pose_points)
+                    .map(|_| [px(), px(), 4.0 + 16.0 * px() / s as f64, px(), px()])
+                    .collect(),
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     HostBatch {
         images_a,
         images_b,
@@ -52,6 +70,7 @@ pub fn synthetic_batch(cfg: &TrainConfig, size: u32, seed: u64) -> HostBatch {
         negatives: m,
         levels,
         pairs: (0..b).collect(),
+        pose,
     }
 }
 

@@ -74,6 +74,10 @@ pub enum LossMode {
     Contrastive,
     /// Gauss-Newton only.
     Gn,
+    /// Contrastive + `pose_weight` * the pose-level Gauss-Newton loss (`pose_loss.rs`: features
+    /// trained through the tracker's own steps from identity), and the per-pixel Gauss-Newton
+    /// term at `pose_gn_weight` (0 by default).
+    Pose,
 }
 
 /// The two losses of GN-Net (see `loss.rs` for the equations).
@@ -109,6 +113,24 @@ pub struct LossConfig {
     pub level_weights: Vec<f32>,
     /// Negatives are at least this far from the true match, level pixels.
     pub negative_min_distance: f32,
+    /// Mode `pose`: weight of the pose-level loss beside the contrastive terms.
+    pub pose_weight: f32,
+    /// Mode `pose`: weight of the per-pixel Gauss-Newton term beside it (0: left out).
+    pub pose_gn_weight: f32,
+    /// Mode `pose`: points per pair, drawn from its correspondences where image a's depth is
+    /// smooth (its 2x2 neighbourhood within 5 %).
+    pub pose_points: usize,
+    /// Mode `pose`: damped Gauss-Newton steps per level, coarse to fine from identity.
+    pub pose_iterations: usize,
+    /// Mode `pose`: damping lambda of `H + lambda diag(H)` (DSO's Levenberg-Marquardt form).
+    pub pose_lambda: f32,
+    /// Mode `pose`: Huber threshold of the residuals, times the step's median residual norm.
+    pub pose_huber: f32,
+    /// Mode `pose`: `c` of the score `rho(e) = c ln(1 + e / c)` of a point's reprojection error
+    /// `e` against its true projection, level-0 pixels.
+    pub pose_scale_px: f32,
+    /// Mode `pose`: weight of each level's pose term, fine to coarse (missing entries weigh 1).
+    pub pose_level_weights: Vec<f32>,
 }
 
 impl Default for LossConfig {
@@ -127,6 +149,14 @@ impl Default for LossConfig {
             derivative_step: 1.0,
             level_weights: vec![],
             negative_min_distance: 2.0,
+            pose_weight: 0.1,
+            pose_gn_weight: 0.0,
+            pose_points: 256,
+            pose_iterations: 4,
+            pose_lambda: 0.1,
+            pose_huber: 1.0,
+            pose_scale_px: 4.0,
+            pose_level_weights: vec![],
         }
     }
 }
@@ -327,6 +357,33 @@ impl TrainConfig {
                 0.0,
                 1e3,
             ),
+            ("loss.pose_weight".into(), l.pose_weight.into(), 0.0, 1e3),
+            (
+                "loss.pose_gn_weight".into(),
+                l.pose_gn_weight.into(),
+                0.0,
+                1e3,
+            ),
+            (
+                "loss.pose_points".into(),
+                l.pose_points as f64,
+                6.0,
+                65536.0,
+            ),
+            (
+                "loss.pose_iterations".into(),
+                l.pose_iterations as f64,
+                1.0,
+                100.0,
+            ),
+            ("loss.pose_lambda".into(), l.pose_lambda.into(), 0.0, 1e6),
+            ("loss.pose_huber".into(), l.pose_huber.into(), 0.0, 1e6),
+            (
+                "loss.pose_scale_px".into(),
+                l.pose_scale_px.into(),
+                0.01,
+                1e4,
+            ),
             ("data.batch_pairs".into(), d.batch_pairs as f64, 1.0, 256.0),
             ("data.positives".into(), d.positives as f64, 1.0, 65536.0),
             ("data.negatives".into(), d.negatives as f64, 1.0, 65536.0),
@@ -393,6 +450,7 @@ impl TrainConfig {
             ("loss.gn_start_radius", &l.gn_start_radius, 64.0),
             ("loss.gn_level_weights", &l.gn_level_weights, 1e3),
             ("loss.level_weights", &l.level_weights, 1e3),
+            ("loss.pose_level_weights", &l.pose_level_weights, 1e3),
         ] {
             for (i, v) in list.iter().enumerate() {
                 checks.push((format!("{name}[{i}]"), (*v).into(), 0.0, hi));

@@ -53,6 +53,8 @@ pub struct HostBatch {
     pub levels: Vec<HostLevel>,
     /// Indices into the pair set.
     pub pairs: Vec<usize>,
+    /// Loss mode `pose`: each pair's points and intrinsics (empty otherwise).
+    pub pose: Vec<crate::pose_loss::PosePair>,
 }
 
 impl HostBatch {
@@ -97,6 +99,11 @@ impl HostBatch {
                     b_neg: cut(&l.b_neg),
                 })
                 .collect(),
+            pose: if self.pose.is_empty() {
+                Vec::new()
+            } else {
+                self.pose[pairs.clone()].to_vec()
+            },
             pairs: self.pairs[pairs].to_vec(),
         }
     }
@@ -238,6 +245,7 @@ pub fn make_batch(
     let mut images_b = Vec::new();
     let mut size: Option<(u32, u32)> = None;
     let mut levels = vec![HostLevel::default(); spec.levels];
+    let mut pose = Vec::new();
     for &pi in pairs {
         let e = &set.entries[pi];
         let (ia, wa, ha) = read_image(ds, &e.a, spec.channels)?;
@@ -250,25 +258,38 @@ pub fn make_batch(
         }
         let mut rows = read_matches(&e.file, wa, ha)?;
         let (mut ia, mut ib) = (ia, ib);
+        let (mut id_a, mut id_b) = (&e.a, &e.b);
         if rng.random_bool(0.5) {
             for r in &mut rows {
                 *r = [r[2], r[3], r[0], r[1]];
             }
             std::mem::swap(&mut ia, &mut ib);
+            std::mem::swap(&mut id_a, &mut id_b);
         }
         let crop = spec.data.crop;
-        let (ia, ib, rows, w, h) = if crop > 0 && (crop < wa || crop < ha) {
+        let (ia, ib, rows, w, h, origins) = if crop > 0 && (crop < wa || crop < ha) {
             if crop > wa || crop > ha {
                 return Err(Error::Data(format!(
                     "data.crop = {crop} is larger than the {wa}x{ha} images of {}",
                     e.file.display()
                 )));
             }
-            let (ca, cb, rows) = crop_pair(&ia, &ib, spec.channels, (wa, ha), &rows, crop, rng);
-            (ca, cb, rows, crop, crop)
+            let (ca, cb, rows, oa, ob) =
+                crop_pair(&ia, &ib, spec.channels, (wa, ha), &rows, crop, rng);
+            (ca, cb, rows, crop, crop, (oa, ob))
         } else {
-            (ia, ib, rows, wa, ha)
+            (ia, ib, rows, wa, ha, ((0, 0), (0, 0)))
         };
+        if spec.loss.mode == crate::config::LossMode::Pose {
+            pose.push(pose_pair(
+                ds,
+                (id_a, id_b),
+                &rows,
+                origins,
+                spec.loss.pose_points,
+                rng,
+            )?);
+        }
         let (w0, h0) = *size.get_or_insert((w, h));
         if (w, h) != (w0, h0) {
             return Err(Error::Data(format!(
@@ -346,11 +367,94 @@ pub fn make_batch(
         negatives: m,
         levels,
         pairs: pairs.to_vec(),
+        pose,
     })
 }
 
+/// The pose loss's points of a pair (`ids`: image a's and b's, after the draw of the direction):
+/// up to `n` correspondences (`rows`, in the batch's pixels, `origins` the crop windows' corners)
+/// where image a's depth is smooth, with a's depth, and both cameras' intrinsics shifted by the
+/// windows. Fewer than 6 such points: none (the pair adds no pose term).
+fn pose_pair(
+    ds: &Dataset,
+    ids: (&(String, usize, String), &(String, usize, String)),
+    rows: &[[f32; 4]],
+    origins: ((u32, u32), (u32, u32)),
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<crate::pose_loss::PosePair> {
+    let (a, b) = ids;
+    let depth = ds.depth(&a.0, &a.2, a.1)?;
+    let k = |cam: &str, (ox, oy): (u32, u32)| -> Result<[f64; 4]> {
+        let c = ds.camera(cam)?.intrinsics;
+        Ok([c.fx, c.fy, c.cx - f64::from(ox), c.cy - f64::from(oy)])
+    };
+    let (ka, kb) = (k(&a.2, origins.0)?, k(&b.2, origins.1)?);
+    let mut points = Vec::with_capacity(n);
+    if !rows.is_empty() {
+        for _ in 0..4 * n {
+            if points.len() == n {
+                break;
+            }
+            let r = rows[rng.random_range(0..rows.len())];
+            let (u, v) = (
+                f64::from(r[0]) + f64::from(origins.0.0),
+                f64::from(r[1]) + f64::from(origins.0.1),
+            );
+            if let Some(z) = smooth_depth(&depth, u, v) {
+                points.push([
+                    f64::from(r[0]),
+                    f64::from(r[1]),
+                    z,
+                    f64::from(r[2]),
+                    f64::from(r[3]),
+                ]);
+            }
+        }
+    }
+    if points.len() < 6 {
+        points.clear();
+    }
+    Ok(crate::pose_loss::PosePair { ka, kb, points })
+}
+
+/// The bilinear depth at `(u, v)` where its four neighbours are valid and within 5 % of each
+/// other (not across an edge).
+fn smooth_depth(d: &relockit_core::depth::DepthMap, u: f64, v: f64) -> Option<f64> {
+    let (w, h) = (d.width as f64, d.height as f64);
+    if !(u >= 0.0 && v >= 0.0 && u <= w - 1.0 && v <= h - 1.0) || d.width < 2 || d.height < 2 {
+        return None;
+    }
+    let x0 = (u.floor() as u32).min(d.width - 2);
+    let y0 = (v.floor() as u32).min(d.height - 2);
+    let (fx, fy) = (u - f64::from(x0), v - f64::from(y0));
+    let z = [
+        d.at(x0, y0),
+        d.at(x0 + 1, y0),
+        d.at(x0, y0 + 1),
+        d.at(x0 + 1, y0 + 1),
+    ]
+    .map(f64::from);
+    let (lo, hi) = z
+        .iter()
+        .fold((f64::MAX, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
+    if !(lo > 0.0 && hi <= 1.05 * lo && hi.is_finite()) {
+        return None;
+    }
+    Some(
+        z[0] * (1.0 - fx) * (1.0 - fy)
+            + z[1] * fx * (1.0 - fy)
+            + z[2] * (1.0 - fx) * fy
+            + z[3] * fx * fy,
+    )
+}
+
+/// Both images' crop windows, the matches inside both (window pixels) and the windows' corners.
+type CroppedPair = (Vec<f32>, Vec<f32>, Vec<[f32; 4]>, (u32, u32), (u32, u32));
+
 /// `crop` x `crop` windows of both images around a random match (jittered by up to a quarter of
-/// the window, clamped to the image), and the matches inside both windows in window pixels.
+/// the window, clamped to the image), the matches inside both windows in window pixels, and the
+/// windows' top-left corners.
 fn crop_pair(
     a: &[f32],
     b: &[f32],
@@ -359,7 +463,7 @@ fn crop_pair(
     rows: &[[f32; 4]],
     crop: u32,
     rng: &mut ChaCha8Rng,
-) -> (Vec<f32>, Vec<f32>, Vec<[f32; 4]>) {
+) -> CroppedPair {
     let anchor = rows[rng.random_range(0..rows.len())];
     let jitter = crop as f32 / 4.0;
     let origin = |u: f32, v: f32, rng: &mut ChaCha8Rng| {
@@ -396,7 +500,7 @@ fn crop_pair(
             Some([ua, va, ub, vb])
         })
         .collect();
-    (cut(a, oa), cut(b, ob), kept)
+    (cut(a, oa), cut(b, ob), kept, oa, ob)
 }
 
 /// The pairs of training step `step`: intra pairs with probability `intra_fraction` (when there
@@ -523,7 +627,7 @@ mod tests {
             .collect();
         let mut rng = step_rng(1, 0, false);
         for _ in 0..20 {
-            let (ca, cb, kept) = crop_pair(&img, &img, 1, (w, h), &rows, crop, &mut rng);
+            let (ca, cb, kept, _, _) = crop_pair(&img, &img, 1, (w, h), &rows, crop, &mut rng);
             assert_eq!((ca.len(), cb.len()), (256, 256));
             assert!(!kept.is_empty());
             let origin = |c: &[f32]| ((c[0] as u32 % 1000) as f32, (c[0] as u32 / 1000) as f32);

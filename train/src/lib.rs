@@ -28,6 +28,7 @@ pub mod inference;
 pub mod loss;
 pub mod model;
 pub mod pca;
+pub mod pose_loss;
 pub mod recording;
 pub mod torch_pt;
 pub mod training;

@@ -57,6 +57,10 @@ impl LevelLoss {
             LossMode::Both => contrastive + gn,
             LossMode::Contrastive => contrastive,
             LossMode::Gn => gn,
+            // The pose term itself is added over all levels at once (`training/step.rs`).
+            LossMode::Pose => {
+                contrastive + self.gn.clone() * (cfg.pose_gn_weight * gn_level_weight)
+            }
         }
     }
 }

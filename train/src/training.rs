@@ -470,20 +470,30 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             gn_distance_px: terms.gn_distance,
             pairs_per_s,
         });
-        recorder.scalars(
-            step,
-            &[
-                ("loss/total", total),
-                ("loss/positive", terms.positive),
-                ("loss/negative", terms.negative),
-                ("loss/gn", terms.gn),
-                ("lr", lr),
-            ],
-        )?;
-        progress.set_message(format!(
-            "loss {total:.3} (pos {:.3} neg {:.3} gn {:.3})  {rate:.2} pairs/s",
-            terms.positive, terms.negative, terms.gn
-        ));
+        let pose_mode = cfg.loss.mode == crate::config::LossMode::Pose;
+        let mut scalars = vec![
+            ("loss/total", total),
+            ("loss/positive", terms.positive),
+            ("loss/negative", terms.negative),
+            ("loss/gn", terms.gn),
+            ("lr", lr),
+        ];
+        if pose_mode {
+            scalars.push(("loss/pose", terms.pose));
+            scalars.push(("loss/pose_error_px", terms.pose_error_px));
+        }
+        recorder.scalars(step, &scalars)?;
+        progress.set_message(if pose_mode {
+            format!(
+                "loss {total:.3} (pos {:.3} neg {:.3} pose {:.3}, {:.1} px after the steps)  {rate:.2} pairs/s",
+                terms.positive, terms.negative, terms.pose, terms.pose_error_px
+            )
+        } else {
+            format!(
+                "loss {total:.3} (pos {:.3} neg {:.3} gn {:.3})  {rate:.2} pairs/s",
+                terms.positive, terms.negative, terms.gn
+            )
+        });
         progress.inc();
         let done = step + 1;
         if done.is_multiple_of(cfg.run.checkpoint_every) || done == steps {

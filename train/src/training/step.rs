@@ -11,12 +11,119 @@ use crate::loss::level_loss;
 use crate::model::UNet;
 /// The loss terms of one forward pass, summed over levels with the level weights.
 pub struct Terms {
+    /// What the backward pass differentiates: with loss mode `pose`, the pose term enters as
+    /// `sum(F * dL/dF)` of its host-computed gradient, so its value is not the loss's (see
+    /// [`Terms::total_value`]).
     pub total: Tensor<1>,
     pub positive: f64,
     pub negative: f64,
     pub gn: f64,
     /// Mean over levels of mean |mu - u_b|, level pixels.
     pub gn_distance: f64,
+    /// Loss mode `pose`: the pose loss (mean over pairs), and the points' mean reprojection error
+    /// after the last step, level-0 pixels.
+    pub pose: f64,
+    pub pose_error_px: f64,
+    /// The loss's value minus `total`'s.
+    value_offset: f64,
+}
+
+impl Terms {
+    /// The loss's value.
+    pub fn total_value(&self) -> f64 {
+        value(self.total.clone().detach()) + self.value_offset
+    }
+}
+
+/// The pose loss of a batch (`pose_loss.rs`) on its level maps, and its gradient in the maps'
+/// layout (`[2B, D, H, W]` per level), already weighted by `pose_weight` and the pair mean.
+struct PoseTerms {
+    loss: f64,
+    error_px: f64,
+    grads: Vec<Vec<f32>>,
+    /// `sum(F * grad)` over all levels: the value the surrogate adds to `total`.
+    surrogate: f64,
+}
+
+fn pose_terms(pyramid: &[Tensor<4>], batch: &HostBatch, cfg: &TrainConfig) -> PoseTerms {
+    use crate::pose_loss::{Map, PoseSettings, pose_loss};
+    use rayon::prelude::*;
+    let b = batch.shape[0];
+    let host: Vec<(Vec<f32>, [usize; 4])> = pyramid
+        .iter()
+        .map(|f| {
+            let v = f
+                .clone()
+                .detach()
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("f32 level maps");
+            (v, f.dims())
+        })
+        .collect();
+    let l = &cfg.loss;
+    let settings = PoseSettings {
+        iterations: l.pose_iterations,
+        lambda: l.pose_lambda.into(),
+        huber: l.pose_huber.into(),
+        scale_px: l.pose_scale_px.into(),
+        level_weights: l.pose_level_weights.clone(),
+        step: l.derivative_step.into(),
+    };
+    let maps = |img: usize| -> Vec<Map<'_>> {
+        host.iter()
+            .map(|(v, [_, d, h, w])| {
+                let n = d * h * w;
+                Map {
+                    d: *d,
+                    h: *h,
+                    w: *w,
+                    values: &v[img * n..(img + 1) * n],
+                }
+            })
+            .collect()
+    };
+    let per: Vec<crate::pose_loss::PoseLoss> = (0..b)
+        .into_par_iter()
+        .map(|k| pose_loss(&maps(k), &maps(b + k), &batch.pose[k], &settings))
+        .collect();
+    let wt = f64::from(l.pose_weight) / b as f64;
+    let mut surrogate = 0.0;
+    let grads = host
+        .iter()
+        .enumerate()
+        .map(|(lv, (v, [_, d, h, w]))| {
+            let n = d * h * w;
+            let mut g = vec![0.0f32; v.len()];
+            for (k, p) in per.iter().enumerate() {
+                for (slot, src) in [(k, &p.grad_a[lv]), (b + k, &p.grad_b[lv])] {
+                    for (o, s) in g[slot * n..(slot + 1) * n].iter_mut().zip(src) {
+                        *o = (f64::from(*s) * wt) as f32;
+                    }
+                }
+            }
+            surrogate += v
+                .iter()
+                .zip(&g)
+                .map(|(x, y)| f64::from(*x) * f64::from(*y))
+                .sum::<f64>();
+            g
+        })
+        .collect();
+    let with_points: Vec<&crate::pose_loss::PoseLoss> = per
+        .iter()
+        .zip(&batch.pose)
+        .filter(|(_, p)| !p.points.is_empty())
+        .map(|(r, _)| r)
+        .collect();
+    let m = with_points.len().max(1) as f64;
+    PoseTerms {
+        loss: per.iter().map(|p| p.loss).sum::<f64>() / b.max(1) as f64,
+        error_px: with_points.iter().map(|p| p.final_error_px).sum::<f64>() / m,
+        grads,
+        surrogate,
+    }
 }
 
 fn value(t: Tensor<1>) -> f64 {
@@ -70,18 +177,33 @@ fn pyramid_loss(
     let mut total: Option<Tensor<1>> = None;
     let (mut pos, mut neg, mut gn, mut dist) = (0.0, 0.0, 0.0, 0.0);
     let levels = pyramid.len();
+    let pyramid: Vec<Tensor<4>> = pyramid
+        .into_iter()
+        .map(|f| {
+            if cfg.model.normalize {
+                crate::model::l2_normalize(f)
+            } else {
+                f
+            }
+        })
+        .collect();
+    let pose = (cfg.loss.mode == crate::config::LossMode::Pose && batch.pose.len() == b)
+        .then(|| pose_terms(&pyramid, batch, cfg));
     for (l, f) in pyramid.into_iter().enumerate() {
-        let f = if cfg.model.normalize {
-            crate::model::l2_normalize(f)
-        } else {
-            f
-        };
+        // The pose term's gradient enters through `sum(F * dL/dF)`.
+        let surrogate = pose.as_ref().map(|p| {
+            let g = Tensor::<4>::from_data(TensorData::new(p.grads[l].clone(), f.dims()), device);
+            (f.clone() * g).sum()
+        });
         let fa = f.clone().slice(s![0..b, .., .., ..]);
         let fb = f.slice(s![b..2 * b, .., .., ..]);
         let t = batch.targets(l, device);
         let terms = level_loss(fa, fb, &t, &cfg.loss);
         let w = cfg.level_weight(l);
-        let level_total = terms.total_with(&cfg.loss, cfg.gn_level_weight(l)) * w;
+        let mut level_total = terms.total_with(&cfg.loss, cfg.gn_level_weight(l)) * w;
+        if let Some(sg) = surrogate {
+            level_total = level_total + sg;
+        }
         total = Some(match total {
             Some(acc) => acc + level_total,
             None => level_total,
@@ -98,6 +220,11 @@ fn pyramid_loss(
         negative: neg / n,
         gn: gn / n,
         gn_distance: dist / n,
+        pose: pose.as_ref().map_or(0.0, |p| p.loss),
+        pose_error_px: pose.as_ref().map_or(0.0, |p| p.error_px),
+        value_offset: pose.as_ref().map_or(0.0, |p| {
+            f64::from(cfg.loss.pose_weight) * p.loss - p.surrogate
+        }),
     }
 }
 
@@ -109,6 +236,8 @@ pub struct StepTerms {
     pub negative: f64,
     pub gn: f64,
     pub gn_distance: f64,
+    pub pose: f64,
+    pub pose_error_px: f64,
 }
 
 impl StepTerms {
@@ -120,6 +249,8 @@ impl StepTerms {
             negative: terms.negative,
             gn: terms.gn,
             gn_distance: terms.gn_distance,
+            pose: terms.pose,
+            pose_error_px: terms.pose_error_px,
         }
     }
 
@@ -130,6 +261,8 @@ impl StepTerms {
         self.negative += w * other.negative;
         self.gn += w * other.gn;
         self.gn_distance += w * other.gn_distance;
+        self.pose += w * other.pose;
+        self.pose_error_px += w * other.pose_error_px;
     }
 }
 
@@ -192,7 +325,7 @@ fn gradients_on_cpu(
                 })
                 .collect();
             let terms = pyramid_loss(leaves.clone(), &part, cfg, device);
-            let total = value(terms.total.clone().detach());
+            let total = terms.total_value();
             let step_terms = StepTerms::of(&terms, total);
             let grads = (terms.total * share).backward();
             let mut d = [Vec::new(), Vec::new()];
@@ -244,7 +377,7 @@ fn gradients_of_parts(
         // would share one tape, and one part's backward would consume the other's.
         let local = model.valid().train();
         let terms = burn_forward(&local, part, cfg, device);
-        let total = value(terms.total.clone().detach());
+        let total = terms.total_value();
         let step_terms = StepTerms::of(&terms, total);
         let grads = GradientsParams::from_grads((terms.total * share(part)).backward(), &local);
         (grads, step_terms)
@@ -275,7 +408,7 @@ pub fn validate(
     for b in batches {
         let t = forward(model, b, cfg, device);
         metric += t.gn_distance;
-        loss += value(t.total);
+        loss += t.total_value();
     }
     let n = batches.len().max(1) as f64;
     (metric / n, loss / n)
