@@ -302,6 +302,10 @@ pub enum Command {
         /// needs a second alignment with `--correspondences-from ground_truth`).
         #[arg(long)]
         no_truth_run: bool,
+        /// Leave out the pose-loss model (`pose`, every seed: `train --loss pose`, features
+        /// trained through the tracker's own steps).
+        #[arg(long)]
+        no_pose_run: bool,
     },
     /// The `reproduce` pipeline as Slurm jobs chained by `--dependency=afterok`: generate (an
     /// array of --shards), check, align (array), train both models (on --gpu-partition when
@@ -342,6 +346,9 @@ pub enum Command {
         /// Leave out the exact-truth-label run, as for reproduce.
         #[arg(long)]
         no_truth_run: bool,
+        /// Leave out the pose-loss model, as for reproduce.
+        #[arg(long)]
+        no_pose_run: bool,
         /// Print the plan, the job scripts and the sbatch lines; submit nothing.
         #[arg(long)]
         dry_run: bool,

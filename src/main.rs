@@ -196,6 +196,7 @@ fn run(cli: &Cli) -> Result<()> {
             train_config,
             seeds,
             no_truth_run,
+            no_pose_run,
         } => reproduce::reproduce(&reproduce::Options {
             preset: preset.clone(),
             out: out
@@ -210,6 +211,7 @@ fn run(cli: &Cli) -> Result<()> {
             train_config: train_config.clone(),
             seeds: (*seeds).max(1),
             truth_run: !no_truth_run,
+            pose_run: !no_pose_run,
         }),
         Command::Slurm {
             preset,
@@ -223,6 +225,7 @@ fn run(cli: &Cli) -> Result<()> {
             train_config,
             seeds,
             no_truth_run,
+            no_pose_run,
             dry_run,
         } => slurm::slurm(&slurm::Options {
             target: preset.clone(),
@@ -236,6 +239,7 @@ fn run(cli: &Cli) -> Result<()> {
             train_config: train_config.clone(),
             seeds: (*seeds).max(1),
             truth_run: !no_truth_run,
+            pose_run: !no_pose_run,
             dry_run: *dry_run,
         }),
         Command::Features {

@@ -37,6 +37,8 @@ pub struct Options {
     /// Training seeds per model and the exact-truth-label run, as for `reproduce`.
     pub seeds: usize,
     pub truth_run: bool,
+    /// The pose-loss model, as for `reproduce`.
+    pub pose_run: bool,
     pub dry_run: bool,
 }
 
@@ -116,8 +118,9 @@ fn size_of(scene: &Path) -> Result<Size> {
 fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
     let (shards, gpu, select_pairs) =
         (opts.shards, opts.gpu_partition.is_some(), opts.select_pairs);
-    // Feature models: every seed of both, and GN-Net on exact-truth labels.
-    let models = 2 * opts.seeds + usize::from(opts.truth_run);
+    // Feature models: every seed of both (and of the pose-loss model), and GN-Net on exact-truth
+    // labels.
+    let models = (2 + usize::from(opts.pose_run)) * opts.seeds + usize::from(opts.truth_run);
     let label_sets = 1 + usize::from(opts.truth_run);
     let seeds = if opts.seeds == 1 {
         "one seed".to_owned()
@@ -128,7 +131,7 @@ fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
     let eval_tasks = shards.min(size.test_pairs).max(1);
     let feature = EVAL_FEATURE_CORE_S_PER_PAIR_256 * size.pixels / 65_536.0;
     let hours = |core_s: f64| Some(core_s / 3600.0);
-    vec![
+    let mut v = vec![
         Job {
             name: "generate",
             what: format!(
@@ -195,6 +198,20 @@ fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
             after: vec![2],
             core_hours: None,
         },
+    ];
+    if opts.pose_run {
+        v.push(Job {
+            name: "train-pose",
+            what: format!("train the pose-loss model (--loss pose), {seeds}"),
+            stage: Some(Stage::TrainPose),
+            tasks: 1,
+            gpu,
+            after: vec![2],
+            core_hours: None,
+        });
+    }
+    let select = v.len();
+    v.extend([
         Job {
             name: "select",
             what: format!(
@@ -205,7 +222,7 @@ fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
             stage: Some(Stage::Select),
             tasks: 1,
             gpu,
-            after: vec![3, 4],
+            after: (3..select).collect(),
             core_hours: None,
         },
         Job {
@@ -218,7 +235,7 @@ fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
             stage: Some(Stage::Evaluate),
             tasks: eval_tasks,
             gpu,
-            after: vec![5],
+            after: vec![select],
             core_hours: hours(
                 size.test_pairs as f64
                     * (EVAL_CLASSIC_CORE_S_PER_PAIR
@@ -233,10 +250,11 @@ fn jobs(size: &Size, opts: &Options) -> Vec<Job> {
             stage: None,
             tasks: 1,
             gpu: false,
-            after: vec![6],
+            after: vec![select + 1],
             core_hours: None,
         },
-    ]
+    ]);
+    v
 }
 
 fn quote(s: &str) -> String {
@@ -303,6 +321,9 @@ fn script(job: &Job, opts: &Options, target: &str, exe: &Path, out: &Path) -> St
     cmd.extend(["--seeds".into(), opts.seeds.to_string()]);
     if !opts.truth_run {
         cmd.push("--no-truth-run".into());
+    }
+    if !opts.pose_run {
+        cmd.push("--no-pose-run".into());
     }
     if let Some(f) = &opts.train_config {
         cmd.extend([

@@ -57,6 +57,7 @@ pub enum Stage {
     Align,
     TrainGn,
     TrainContrastive,
+    TrainPose,
     Select,
     Evaluate,
 }
@@ -69,6 +70,7 @@ impl Stage {
             Stage::Align => "align",
             Stage::TrainGn => "train-gn",
             Stage::TrainContrastive => "train-contrastive",
+            Stage::TrainPose => "train-pose",
             Stage::Select => "select",
             Stage::Evaluate => "evaluate",
         }
@@ -100,6 +102,8 @@ pub struct Options {
     pub seeds: usize,
     /// One more GN-Net run on correspondences from the renderer's exact truth (`gn-truth`).
     pub truth_run: bool,
+    /// The pose-loss model too (`pose`, `pose-seed1`, ...: `--loss pose`, every seed).
+    pub pose_run: bool,
 }
 
 /// One training run of the pipeline.
@@ -112,18 +116,23 @@ struct RunPlan {
     stage: Stage,
 }
 
-/// The runs: every seed of both models, then GN-Net on exact-truth labels.
+/// The runs: every seed of both models (and of the pose-loss model), then GN-Net on exact-truth
+/// labels.
 fn run_plans(opts: &Options) -> Vec<RunPlan> {
     use relockit_train::config::LossMode;
     let mut v = Vec::new();
-    for (loss, base, stage) in [
+    let mut models = vec![
         (LossMode::Both, "gn", Stage::TrainGn),
         (
             LossMode::Contrastive,
             "contrastive",
             Stage::TrainContrastive,
         ),
-    ] {
+    ];
+    if opts.pose_run {
+        models.push((LossMode::Pose, "pose", Stage::TrainPose));
+    }
+    for (loss, base, stage) in models {
         for seed in 0..opts.seeds.max(1) {
             v.push(RunPlan {
                 name: if seed == 0 {
@@ -288,7 +297,12 @@ pub fn reproduce(opts: &Options) -> Result<()> {
         }
         runs.push((plan.stage, run));
     }
-    if only.is_some_and(|s| matches!(s, Stage::TrainGn | Stage::TrainContrastive)) {
+    if only.is_some_and(|s| {
+        matches!(
+            s,
+            Stage::TrainGn | Stage::TrainContrastive | Stage::TrainPose
+        )
+    }) {
         return Ok(());
     }
     let runs: Vec<PathBuf> = runs.into_iter().map(|(_, r)| r).collect();

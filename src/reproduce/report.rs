@@ -173,14 +173,16 @@ pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
             )
         }
     );
-    let verdict = |lo: f64, hi: f64| {
-        if lo > 0.0 {
-            "above"
-        } else if hi < 0.0 {
-            "below"
-        } else {
-            "not separated"
-        }
+    let claim_row = |md: &mut String, claim: &str, a: &str, b: &str| {
+        let Some([(d, lo, hi), (sd, slo, shi)]) = difference(summary, a, b) else {
+            return;
+        };
+        let _ = writeln!(
+            md,
+            "| {claim} | {a} | {b} | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} | {sd:+.3} | [{slo:+.3}, {shi:+.3}] | {} |",
+            verdict(lo, hi),
+            verdict(slo, shi)
+        );
     };
     let gn_runs = rows
         .iter()
@@ -200,29 +202,50 @@ pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
             claims.push(("GN-Net above the indirect methods", b.to_owned()));
         }
         for (claim, b) in claims {
-            let Some([(d, lo, hi), (sd, slo, shi)]) = difference(summary, &a, &b) else {
-                continue;
-            };
-            let _ = writeln!(
-                md,
-                "| {claim} | {a} | {b} | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} | {sd:+.3} | [{slo:+.3}, {shi:+.3}] | {} |",
-                verdict(lo, hi),
-                verdict(slo, shi)
-            );
+            claim_row(&mut md, claim, &a, &b);
         }
     }
-    // What the lidar labels' error costs: the same run (seed 0) on exact-truth labels.
-    if let Some([(d, lo, hi), (sd, slo, shi)]) =
-        difference(summary, "features-gn-truth", "features-gn")
-    {
-        let _ = writeln!(
-            md,
-            "| (labels) exact-truth labels above the lidar labels | features-gn-truth | features-gn | {d:+.3} | [{lo:+.3}, {hi:+.3}] | {} | {sd:+.3} | [{slo:+.3}, {shi:+.3}] | {} |",
-            verdict(lo, hi),
-            verdict(slo, shi)
+    // Beyond the paper: the pose-level loss (features trained through the tracker's steps)
+    // against GN-Net of the same seed and against the best indirect baseline.
+    let pose_runs = rows
+        .iter()
+        .filter(|t| model_of(&t.run) == "pose")
+        .map(|t| t.run.clone());
+    for pose in pose_runs {
+        let suffix = pose.strip_prefix("pose").unwrap_or("");
+        let a = format!("features-{pose}");
+        claim_row(
+            &mut md,
+            "(beyond the paper) the pose loss above GN-Net",
+            &a,
+            &format!("features-gn{suffix}"),
+        );
+        claim_row(
+            &mut md,
+            "(beyond the paper) the pose loss above XFeat",
+            &a,
+            "xfeat",
         );
     }
+    // What the lidar labels' error costs: the same run (seed 0) on exact-truth labels.
+    claim_row(
+        &mut md,
+        "(labels) exact-truth labels above the lidar labels",
+        "features-gn-truth",
+        "features-gn",
+    );
     md
+}
+
+/// What a difference's 95 % interval says: `above` or `below` zero, or `not separated`.
+fn verdict(lo: f64, hi: f64) -> &'static str {
+    if lo > 0.0 {
+        "above"
+    } else if hi < 0.0 {
+        "below"
+    } else {
+        "not separated"
+    }
 }
 
 /// The model a run trains: its name without the `-seedN` suffix (`gn-seed1` -> `gn`).

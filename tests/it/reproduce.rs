@@ -71,6 +71,8 @@ fn check_report(out: &Path) {
         "configs/training-gn-truth.json",
         "configs/training-contrastive.json",
         "configs/training-contrastive-seed1.json",
+        "configs/training-pose.json",
+        "configs/training-pose-seed1.json",
         "configs/evaluation.json",
     ] {
         assert!(report.join(f).is_file(), "report file {f} missing");
@@ -89,6 +91,8 @@ fn check_report(out: &Path) {
             "features-gn",
             "features-gn-seed1",
             "features-gn-truth",
+            "features-pose",
+            "features-pose-seed1",
             "gray",
             "identity",
             "indirect",
@@ -103,7 +107,12 @@ fn check_report(out: &Path) {
     };
     // Every direct method of the evaluation tracked the same reference points, pair by pair.
     let gray = rows_of("gray");
-    for m in ["features-gn", "features-contrastive", "features-gn-truth"] {
+    for m in [
+        "features-gn",
+        "features-contrastive",
+        "features-pose",
+        "features-gn-truth",
+    ] {
         let rows = rows_of(m);
         assert_eq!(rows.len(), gray.len());
         for (a, b) in gray.iter().zip(&rows) {
@@ -133,8 +142,8 @@ fn check_report(out: &Path) {
         .map(|s| s["pairs"].as_u64().expect("pairs"))
         .sum();
     assert_eq!(in_bins, pairs as u64, "distance bins cover all pairs");
-    // Every pair of the nine methods.
-    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 36);
+    // Every pair of the eleven methods.
+    assert_eq!(t["comparisons"].as_array().expect("comparisons").len(), 55);
     assert!(t["start_distance"]["median"].as_f64().expect("median") > 0.0);
     for (m, by) in scores {
         let all = &by["all"];
@@ -179,7 +188,7 @@ fn check_report(out: &Path) {
     let chosen = r["checkpoint_selection"]["chosen"]
         .as_object()
         .expect("chosen checkpoints");
-    assert_eq!(chosen.len(), 5, "every run: {chosen:?}");
+    assert_eq!(chosen.len(), 7, "every run: {chosen:?}");
     for (m, step) in chosen {
         assert_eq!(
             step.as_u64(),
@@ -202,7 +211,7 @@ fn check_report(out: &Path) {
         assert!(a["translation_within_2_sigma"].is_f64(), "{a}");
     }
     let train = r["training"].as_array().expect("training rows");
-    assert_eq!(train.len(), 5);
+    assert_eq!(train.len(), 7);
     for t in train {
         assert_eq!(t["steps"].as_u64(), Some(20), "{t}");
         assert!(t["stopped_at"].is_null(), "smoke trains every step: {t}");
@@ -218,6 +227,7 @@ fn check_report(out: &Path) {
     assert_eq!(row("gn")["seed"].as_u64(), Some(0));
     assert_eq!(row("gn-seed1")["seed"].as_u64(), Some(1));
     assert_eq!(row("contrastive-seed1")["seed"].as_u64(), Some(1));
+    assert_eq!(row("pose-seed1")["seed"].as_u64(), Some(1));
     assert_eq!(row("gn")["labels"], "lidar");
     assert_eq!(row("gn-truth")["labels"], "exact truth");
     // The seeds start from different weights: different test results.
@@ -247,7 +257,11 @@ fn check_report(out: &Path) {
         "| GN-Net above gray direct tracking | features-gn-seed1 | gray |",
         "| the GN loss above contrastive-only | features-gn | features-contrastive |",
         "| GN-Net above the indirect methods | features-gn | xfeat |",
+        "| (beyond the paper) the pose loss above GN-Net | features-pose-seed1 | features-gn-seed1 |",
+        "| (beyond the paper) the pose loss above XFeat | features-pose | xfeat |",
+        "| train-pose-seed1 |",
         "| gn | 2 | gn ",
+        "| pose | 2 | pose ",
         "| gn-truth | 1 |",
         "chosen on the validation split",
         "By start distance",
@@ -409,6 +423,8 @@ fn check_layouts_in_the_viewer(bench: &Path) {
         "features-gn-seed1",
         "features-contrastive",
         "features-contrastive-seed1",
+        "features-pose",
+        "features-pose-seed1",
         "features-gn-truth",
     ]
     .iter()

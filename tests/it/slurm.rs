@@ -283,6 +283,7 @@ fn slurm_jobs_give_the_one_process_result() {
         "align-2-of-3",
         "train-gn",
         "train-contrastive",
+        "train-pose",
         "select",
         "evaluate-1-of-3",
     ] {
