@@ -122,7 +122,7 @@ VARIANTS=(
   "steps-1500-seed1|both|1|1500|"
   "contrastive-steps-1500-seed1|contrastive|1|1500|"
   # The pose-level loss (beyond the paper: features trained through the tracker's own steps).
-  "pose-steps-1500|pose|0|1500|"
+  "pose-steps-1500|pose|0|1500|[loss]\npose_weight = 0.1"
   "pose-weight-1-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0"
 )
 for v in "${VARIANTS[@]}"; do

@@ -60,28 +60,35 @@ fn nothing_found(what: &str) -> anyhow::Error {
     )
 }
 
-/// The benchmark folder: `given`, or by the rule above (relative to `cwd`).
-pub fn benchmark_in(cwd: &Path, given: Option<&Path>) -> Result<PathBuf> {
+/// `given`, else `./benchmark` when it holds a benchmark, else the newest `reproduce` run under
+/// `./runs` (relative to `cwd`): its benchmark (`whole_run` false) or the run folder itself.
+fn resolve(cwd: &Path, given: Option<&Path>, whole_run: bool) -> Result<PathBuf> {
     if let Some(p) = given {
         return Ok(p.to_path_buf());
     }
-    let plain = cwd.join(BENCHMARK);
-    if is_benchmark(&plain) {
+    if is_benchmark(&cwd.join(BENCHMARK)) {
         return Ok(PathBuf::from(BENCHMARK));
     }
-    match newest_run(&cwd.join(RUNS)) {
-        Some(run) => {
-            let rel = Path::new(RUNS)
-                .join(run.file_name().unwrap_or_default())
-                .join(BENCHMARK);
-            eprintln!(
-                "benchmark: {} (none given: the newest `reproduce` run under ./{RUNS})",
-                rel.display()
-            );
-            Ok(rel)
-        }
-        None => Err(nothing_found("benchmark folder")),
+    let (what, found) = if whole_run {
+        ("folder", "folder")
+    } else {
+        ("benchmark folder", "benchmark")
+    };
+    let run = newest_run(&cwd.join(RUNS)).ok_or_else(|| nothing_found(what))?;
+    let mut rel = Path::new(RUNS).join(run.file_name().unwrap_or_default());
+    if !whole_run {
+        rel.push(BENCHMARK);
     }
+    eprintln!(
+        "{found}: {} (none given: the newest `reproduce` run under ./{RUNS})",
+        rel.display()
+    );
+    Ok(rel)
+}
+
+/// The benchmark folder: `given`, or by the rule above (relative to `cwd`).
+pub fn benchmark_in(cwd: &Path, given: Option<&Path>) -> Result<PathBuf> {
+    resolve(cwd, given, false)
 }
 
 /// [`benchmark_in`] from the current directory.
@@ -92,23 +99,7 @@ pub fn benchmark(given: Option<&Path>) -> Result<PathBuf> {
 /// The folder whose recordings `view` opens: `given`, `./benchmark`, or the newest `reproduce`
 /// run as a whole (`runs/NAME`: its benchmark, alignments, trainings and evaluation).
 pub fn view_folder_in(cwd: &Path, given: Option<&Path>) -> Result<PathBuf> {
-    if let Some(p) = given {
-        return Ok(p.to_path_buf());
-    }
-    if is_benchmark(&cwd.join(BENCHMARK)) {
-        return Ok(PathBuf::from(BENCHMARK));
-    }
-    match newest_run(&cwd.join(RUNS)) {
-        Some(run) => {
-            let rel = Path::new(RUNS).join(run.file_name().unwrap_or_default());
-            eprintln!(
-                "folder: {} (none given: the newest `reproduce` run under ./{RUNS})",
-                rel.display()
-            );
-            Ok(rel)
-        }
-        None => Err(nothing_found("folder")),
-    }
+    resolve(cwd, given, true)
 }
 
 /// [`view_folder_in`] from the current directory.

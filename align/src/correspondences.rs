@@ -40,34 +40,7 @@ impl Default for CorrespondenceConfig {
 /// Bilinear depth at `uv`, or `None` if a neighbour is invalid or the four disagree by more than
 /// `ratio` (a depth edge).
 pub fn depth_at(d: &DepthMap, uv: &Point2<f64>, ratio: f64) -> Option<f64> {
-    if uv.x < 0.0
-        || uv.y < 0.0
-        || uv.x > f64::from(d.width) - 1.001
-        || uv.y > f64::from(d.height) - 1.001
-    {
-        return None;
-    }
-    let (x0, y0) = (uv.x.floor() as u32, uv.y.floor() as u32);
-    let (fx, fy) = (uv.x - f64::from(x0), uv.y - f64::from(y0));
-    let c = [
-        d.at(x0, y0),
-        d.at(x0 + 1, y0),
-        d.at(x0, y0 + 1),
-        d.at(x0 + 1, y0 + 1),
-    ]
-    .map(f64::from);
-    let (lo, hi) = c
-        .iter()
-        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
-    if lo <= 0.0 || hi - lo > ratio * lo {
-        return None;
-    }
-    Some(
-        c[0] * (1.0 - fx) * (1.0 - fy)
-            + c[1] * fx * (1.0 - fy)
-            + c[2] * (1.0 - fx) * fy
-            + c[3] * fx * fy,
-    )
+    d.bilinear(uv.x, uv.y, ratio)
 }
 
 fn gradient(img: &GrayImage, u: u32, v: u32) -> f64 {

@@ -23,6 +23,39 @@ impl DepthMap {
     pub fn at(&self, u: u32, v: u32) -> f32 {
         self.data[(v * self.width + u) as usize]
     }
+
+    /// Bilinear depth at `(u, v)`, or `None` if a neighbour is invalid, the point is outside the
+    /// map, or the four neighbours disagree by more than `ratio` of the nearest (a depth edge).
+    pub fn bilinear(&self, u: f64, v: f64, ratio: f64) -> Option<f64> {
+        if !(u >= 0.0
+            && v >= 0.0
+            && u <= f64::from(self.width) - 1.001
+            && v <= f64::from(self.height) - 1.001)
+        {
+            return None;
+        }
+        let (x0, y0) = (u.floor() as u32, v.floor() as u32);
+        let (fx, fy) = (u - f64::from(x0), v - f64::from(y0));
+        let c = [
+            self.at(x0, y0),
+            self.at(x0 + 1, y0),
+            self.at(x0, y0 + 1),
+            self.at(x0 + 1, y0 + 1),
+        ]
+        .map(f64::from);
+        let (lo, hi) = c
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+        if lo <= 0.0 || hi - lo > ratio * lo || !hi.is_finite() {
+            return None;
+        }
+        Some(
+            c[0] * (1.0 - fx) * (1.0 - fy)
+                + c[1] * fx * (1.0 - fy)
+                + c[2] * (1.0 - fx) * fy
+                + c[3] * fx * fy,
+        )
+    }
 }
 
 /// Quantises metres to the stored 16-bit values; depths that do not fit (or are not finite or not

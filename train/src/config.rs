@@ -113,7 +113,9 @@ pub struct LossConfig {
     pub level_weights: Vec<f32>,
     /// Negatives are at least this far from the true match, level pixels.
     pub negative_min_distance: f32,
-    /// Mode `pose`: weight of the pose-level loss beside the contrastive terms.
+    /// Mode `pose`: weight of the pose-level loss beside the contrastive terms (1, chosen on
+    /// smoke's validation split: AUC 0.851 against 0.603 at 0.1, 1500 steps, seed 0;
+    /// `scripts/ablation.sh runs/smoke 200 pose-steps-1500 pose-weight-1-steps-1500`).
     pub pose_weight: f32,
     /// Mode `pose`: weight of the per-pixel Gauss-Newton term beside it (0: left out).
     pub pose_gn_weight: f32,
@@ -149,7 +151,7 @@ impl Default for LossConfig {
             derivative_step: 1.0,
             level_weights: vec![],
             negative_min_distance: 2.0,
-            pose_weight: 0.1,
+            pose_weight: 1.0,
             pose_gn_weight: 0.0,
             pose_points: 256,
             pose_iterations: 4,

@@ -401,7 +401,8 @@ fn pose_pair(
                 f64::from(r[0]) + f64::from(origins.0.0),
                 f64::from(r[1]) + f64::from(origins.0.1),
             );
-            if let Some(z) = smooth_depth(&depth, u, v) {
+            // Not across a depth edge: the four neighbours within 5 %.
+            if let Some(z) = depth.bilinear(u, v, 0.05) {
                 points.push([
                     f64::from(r[0]),
                     f64::from(r[1]),
@@ -416,37 +417,6 @@ fn pose_pair(
         points.clear();
     }
     Ok(crate::pose_loss::PosePair { ka, kb, points })
-}
-
-/// The bilinear depth at `(u, v)` where its four neighbours are valid and within 5 % of each
-/// other (not across an edge).
-fn smooth_depth(d: &relockit_core::depth::DepthMap, u: f64, v: f64) -> Option<f64> {
-    let (w, h) = (d.width as f64, d.height as f64);
-    if !(u >= 0.0 && v >= 0.0 && u <= w - 1.0 && v <= h - 1.0) || d.width < 2 || d.height < 2 {
-        return None;
-    }
-    let x0 = (u.floor() as u32).min(d.width - 2);
-    let y0 = (v.floor() as u32).min(d.height - 2);
-    let (fx, fy) = (u - f64::from(x0), v - f64::from(y0));
-    let z = [
-        d.at(x0, y0),
-        d.at(x0 + 1, y0),
-        d.at(x0, y0 + 1),
-        d.at(x0 + 1, y0 + 1),
-    ]
-    .map(f64::from);
-    let (lo, hi) = z
-        .iter()
-        .fold((f64::MAX, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
-    if !(lo > 0.0 && hi <= 1.05 * lo && hi.is_finite()) {
-        return None;
-    }
-    Some(
-        z[0] * (1.0 - fx) * (1.0 - fy)
-            + z[1] * fx * (1.0 - fy)
-            + z[2] * (1.0 - fx) * fy
-            + z[3] * fx * fy,
-    )
 }
 
 /// Both images' crop windows, the matches inside both (window pixels) and the windows' corners.
