@@ -19,8 +19,13 @@ pub const BENCHMARK: &str = "benchmark";
 /// Where `reproduce` writes its runs (`runs/PRESET`).
 pub const RUNS: &str = "runs";
 
+/// The benchmark's manifest (`benchmark.json`) in `dir`.
+fn manifest(dir: &Path) -> PathBuf {
+    relockit_core::dataset::Layout::new(dir).manifest()
+}
+
 fn is_benchmark(dir: &Path) -> bool {
-    dir.join("benchmark.json").is_file()
+    manifest(dir).is_file()
 }
 
 fn modified(path: &Path) -> Option<SystemTime> {
@@ -36,7 +41,7 @@ fn newest_run(runs: &Path) -> Option<PathBuf> {
             continue;
         }
         let Some(t) = modified(&run.join("stages.json"))
-            .or_else(|| modified(&run.join(BENCHMARK).join("benchmark.json")))
+            .or_else(|| modified(&manifest(&run.join(BENCHMARK))))
         else {
             continue;
         };

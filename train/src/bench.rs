@@ -47,8 +47,7 @@ pub fn synthetic_batch(cfg: &TrainConfig, size: u32, seed: u64) -> HostBatch {
     // Loss mode `pose`: random points at 4-20 m with random true projections, as many as the
     // config draws (the arithmetic does not depend on where they are).
     let pose = if cfg.loss.mode == crate::config::LossMode::Pose {
-        let f = s as f64 * 0.5;
-        let k = [f, f, 0.5 * (s as f64 - 1.0), 0.5 * (s as f64 - 1.0)];
+        let k = relockit_core::camera::PinholeCamera::from_hfov(s as u32, s as u32, 90.0);
         let mut px = || rng.random_range(0.0..(s - 1) as f64);
         (0..b)
             .map(|_| crate::pose_loss::PosePair {

@@ -286,6 +286,7 @@ pub fn make_batch(
                 (id_a, id_b),
                 &rows,
                 origins,
+                (w, h),
                 spec.loss.pose_points,
                 rng,
             )?);
@@ -380,14 +381,23 @@ fn pose_pair(
     ids: (&(String, usize, String), &(String, usize, String)),
     rows: &[[f32; 4]],
     origins: ((u32, u32), (u32, u32)),
+    size: (u32, u32),
     n: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<crate::pose_loss::PosePair> {
     let (a, b) = ids;
     let depth = ds.depth(&a.0, &a.2, a.1)?;
-    let k = |cam: &str, (ox, oy): (u32, u32)| -> Result<[f64; 4]> {
+    // The batch's images: the crop windows (same size as the batch), or the whole images.
+    let (w, h) = size;
+    let k = |cam: &str, (ox, oy): (u32, u32)| -> Result<relockit_core::camera::PinholeCamera> {
         let c = ds.camera(cam)?.intrinsics;
-        Ok([c.fx, c.fy, c.cx - f64::from(ox), c.cy - f64::from(oy)])
+        Ok(relockit_core::camera::PinholeCamera {
+            width: w,
+            height: h,
+            cx: c.cx - f64::from(ox),
+            cy: c.cy - f64::from(oy),
+            ..c
+        })
     };
     let (ka, kb) = (k(&a.2, origins.0)?, k(&b.2, origins.1)?);
     let mut points = Vec::with_capacity(n);

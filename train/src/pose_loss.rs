@@ -29,7 +29,8 @@
 //! the loss is the same on every device: its gradient with respect to the maps goes back into the
 //! network through the training step (`training/step.rs`).
 
-use nalgebra::{Cholesky, Isometry3, Matrix6, Point3, SMatrix, Vector3, Vector6};
+use nalgebra::{Cholesky, Isometry3, Matrix6, Point2, Point3, SMatrix, Vector3, Vector6};
+use relockit_core::camera::PinholeCamera;
 
 /// One level's feature map of one image: `[D, H, W]`, channel-major.
 #[derive(Clone, Copy, Debug)]
@@ -41,12 +42,12 @@ pub struct Map<'a> {
 }
 
 /// The geometry of one training pair.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct PosePair {
-    /// Level-0 intrinsics `(fx, fy, cx, cy)` of image a and of image b, in the batch's pixels (a
-    /// crop shifts the principal point).
-    pub ka: [f64; 4],
-    pub kb: [f64; 4],
+    /// Level-0 cameras of image a and of image b, in the batch's pixels (a crop shifts the
+    /// principal point and sets the size).
+    pub ka: PinholeCamera,
+    pub kb: PinholeCamera,
     /// Points of image a: `(u_a, v_a, z_a, u_b, v_b)`, level-0 pixels and metres (z-depth).
     pub points: Vec<[f64; 5]>,
 }
@@ -77,19 +78,8 @@ pub struct PoseLoss {
     pub grad_b: Vec<Vec<f32>>,
 }
 
-/// Level-`l` intrinsics from level-0 ones (pixel centres at integers, as the data's `to_level`).
-fn level_k(k: &[f64; 4], l: usize) -> [f64; 4] {
-    let s = (1u32 << l) as f64;
-    [
-        k[0] / s,
-        k[1] / s,
-        (k[2] + 0.5) / s - 0.5,
-        (k[3] + 0.5) / s - 0.5,
-    ]
-}
-
-fn project(k: &[f64; 4], p: &Point3<f64>) -> Option<(f64, f64)> {
-    (p.z > 1e-6).then(|| (k[0] * p.x / p.z + k[2], k[1] * p.y / p.z + k[3]))
+fn project(k: &PinholeCamera, p: &Point3<f64>) -> Option<(f64, f64)> {
+    k.project(p).map(|uv| (uv.x, uv.y))
 }
 
 /// The 4 bilinear corners `(flat pixel index, weight)` of `(x, y)`, which must lie in
@@ -151,18 +141,13 @@ struct Points {
 
 impl Points {
     fn new(pair: &PosePair) -> Points {
-        let [fx, fy, cx, cy] = pair.ka;
         let mut p = Points {
             x: Vec::new(),
             ua: Vec::new(),
             ub: Vec::new(),
         };
         for r in &pair.points {
-            p.x.push(Point3::new(
-                (r[0] - cx) / fx * r[2],
-                (r[1] - cy) / fy * r[2],
-                r[2],
-            ));
+            p.x.push(pair.ka.unproject(&Point2::new(r[0], r[1]), r[2]));
             p.ua.push((r[0], r[1]));
             p.ub.push((r[3], r[4]));
         }
@@ -170,7 +155,7 @@ impl Points {
     }
 
     /// Mean `rho` of the reprojection errors under `pose` and the mean error (level-0 px).
-    fn score(&self, kb: &[f64; 4], pose: &Isometry3<f64>, c: f64) -> (f64, f64) {
+    fn score(&self, kb: &PinholeCamera, pose: &Isometry3<f64>, c: f64) -> (f64, f64) {
         // A point behind the camera counts as this far off (no gradient there).
         const BEHIND_PX: f64 = 1e3;
         let n = self.x.len().max(1) as f64;
@@ -202,7 +187,7 @@ fn step(
     gb: &mut [f32],
 ) -> (Isometry3<f64>, f64, Vec<f64>) {
     let d = a.d;
-    let kbl = level_k(&pair.kb, l);
+    let kbl = pair.kb.at_level(l as u32);
     let to_level = |(u, v): (f64, f64)| {
         let sc = (1u32 << l) as f64;
         ((u + 0.5) / sc - 0.5, (v + 0.5) / sc - 0.5)
@@ -242,15 +227,7 @@ fn step(
             gy[c] = (sp[c] - sm[c]) / (2.0 * h);
         }
         // Q = d pi / dP * [I | -[P]x].
-        let iz = 1.0 / p.z;
-        let dpi = SMatrix::<f64, 2, 3>::new(
-            kbl[0] * iz,
-            0.0,
-            -kbl[0] * p.x * iz * iz,
-            0.0,
-            kbl[1] * iz,
-            -kbl[1] * p.y * iz * iz,
-        );
+        let dpi = kbl.project_jacobian(&p);
         let mut lift = SMatrix::<f64, 3, 6>::zeros();
         lift.fixed_view_mut::<3, 3>(0, 0)
             .copy_from(&nalgebra::Matrix3::identity());
@@ -434,7 +411,14 @@ mod tests {
     /// A pair whose true pose moves the camera 0.3 m sideways and 0.2 m forward, turned 2 deg.
     fn pair(w: usize, h: usize) -> PosePair {
         let f = w as f64 * 0.6;
-        let k = [f, f, 0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0)];
+        let k = PinholeCamera {
+            width: w as u32,
+            height: h as u32,
+            fx: f,
+            fy: f,
+            cx: 0.5 * (w as f64 - 1.0),
+            cy: 0.5 * (h as f64 - 1.0),
+        };
         let truth = Isometry3::new(
             Vector3::new(0.3, -0.05, 0.2),
             Vector3::new(0.0, 2f64.to_radians(), 0.0),
@@ -444,7 +428,7 @@ mod tests {
             let u = 3.0 + (i * 7 % (w - 6)) as f64 + 0.3;
             let v = 3.0 + (i * 5 % (h - 6)) as f64 + 0.6;
             let z = 6.0 + (i % 5) as f64;
-            let x = Point3::new((u - k[2]) / k[0] * z, (v - k[3]) / k[1] * z, z);
+            let x = k.unproject(&Point2::new(u, v), z);
             let (ub, vb) = project(&k, &(truth * x)).expect("in front");
             points.push([u, v, z, ub, vb]);
         }
@@ -538,7 +522,7 @@ mod tests {
         };
         let plane = 8.0;
         let maps = |pose_of_cam: &Isometry3<f64>, l: usize| -> Vec<f32> {
-            let kl = level_k(&k, l);
+            let kl = k.at_level(l as u32);
             let (wl, hl) = (w >> l, h >> l);
             let inv = pose_of_cam.inverse();
             let mut v = Vec::with_capacity(d * wl * hl);
@@ -546,11 +530,7 @@ mod tests {
                 for y in 0..hl {
                     for x in 0..wl {
                         // The ray of pixel (x, y) in this camera, met with the plane z = 8 of a.
-                        let dir = Vector3::new(
-                            (x as f64 - kl[2]) / kl[0],
-                            (y as f64 - kl[3]) / kl[1],
-                            1.0,
-                        );
+                        let dir = kl.ray(&Point2::new(x as f64, y as f64));
                         let o = inv * Point3::origin();
                         let dv = inv.rotation * dir;
                         let t = (plane - o.z) / dv.z;
@@ -569,11 +549,7 @@ mod tests {
         let mut pair = p;
         for r in &mut pair.points {
             r[2] = plane;
-            let x = Point3::new(
-                (r[0] - k[2]) / k[0] * plane,
-                (r[1] - k[3]) / k[1] * plane,
-                plane,
-            );
+            let x = k.unproject(&Point2::new(r[0], r[1]), plane);
             let (u, v) = project(&k, &(truth * x)).expect("in front");
             r[3] = u;
             r[4] = v;
