@@ -63,10 +63,9 @@ pub struct RefineConfig {
     pub sigma_floor_deg: f64,
     /// The refined pose's covariance (floor included) is divided by `fitness^exponent`: the
     /// ICP's covariance counts every correspondence as independent, and the local maps' points
-    /// that found no partner within reach are where its error hides. At 2 (each sigma times
-    /// 1/fitness), calibrated on the random towns 1001-1004 and smoke (8,892 camera pairs), 99.7 %
-    /// of the translation errors are within 2 sigma and none beyond 3.7; at 0, 98.8 % and 6 beyond
-    /// 5 sigma (up to 7.0; low-fitness pins at the start of a one-sided street).
+    /// that found no partner within reach are where its error hides. 2 (each sigma times
+    /// 1/fitness) was chosen on the random towns 1001-1004, whose pairs beyond 5 sigma were
+    /// low-fitness 3D-lidar pins; `docs/benchmarks/towns.md` has the towns measured with it.
     pub sigma_fitness_exponent: f64,
     /// A refined pose is accepted only when it is the only minimum of the local maps' cost along
     /// their weakest direction (a street that repeats along itself has several).
