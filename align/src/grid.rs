@@ -61,40 +61,158 @@ pub(crate) fn neighbours27(k: Key) -> [Key; 27] {
     out
 }
 
-/// Voxel downsampling: one point per occupied voxel (the centroid), in a deterministic order.
-pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>> {
-    let mut cells: CellMap<(Vector3<f64>, usize)> = CellMap::default();
-    for p in points {
-        let e = cells.entry(key(p, size)).or_insert((Vector3::zeros(), 0));
-        e.0 += p;
-        e.1 += 1;
-    }
-    let mut keyed: Vec<(Key, Vector3<f64>)> = cells
-        .into_iter()
-        .map(|(k, (s, n))| (k, s / n as f64))
-        .collect();
-    keyed.sort_by_key(|(k, _)| *k);
-    keyed.into_iter().map(|(_, p)| p).collect()
+/// A voxel packed into one integer: 21 bits per axis, each offset by 2^20 so that the packed
+/// keys sort as the voxels do (lexicographically) within +-2^20 cells (+-100 km at 0.1 m).
+/// Beyond that the axes wrap and distant voxels may share a key; every query still checks each
+/// point's distance, so that costs time, never a wrong answer.
+fn packed(p: &Vector3<f64>, size: f64) -> u64 {
+    let (x, y, z) = key(p, size);
+    pack(x, y, z)
 }
 
-/// A spatial index over a point set.
+/// The packed key of voxel `(x, y, z)` (`packed`'s layout).
+fn pack(x: i64, y: i64, z: i64) -> u64 {
+    const BIAS: i64 = 1 << 20;
+    const MASK: u64 = (1 << 21) - 1;
+    let axis = |c: i64| ((c + BIAS) as u64) & MASK;
+    (axis(x) << 42) | (axis(y) << 21) | axis(z)
+}
+
+/// An open-addressing table from packed voxel keys to slots `0..len` (linear probing, at most
+/// half full): a lookup is one multiply and, for an empty voxel, usually one compare.
+struct CellTable {
+    keys: Vec<u64>,
+    slots: Vec<u32>,
+    shift: u32,
+    len: usize,
+}
+
+/// No packed key has its top bit set.
+const EMPTY: u64 = u64::MAX;
+
+impl CellTable {
+    fn with_capacity(n: usize) -> Self {
+        let bits = (2 * n.max(1)).next_power_of_two().trailing_zeros().max(4);
+        CellTable {
+            keys: vec![EMPTY; 1 << bits],
+            slots: vec![0; 1 << bits],
+            shift: 64 - bits,
+            len: 0,
+        }
+    }
+
+    #[inline]
+    fn home(&self, key: u64) -> usize {
+        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> self.shift) as usize
+    }
+
+    /// The slot of `key`, inserted as the next slot when absent (the table never fills: it
+    /// holds at most `n` keys in twice as many places).
+    fn slot_or_insert(&mut self, key: u64) -> (u32, bool) {
+        let mask = self.keys.len() - 1;
+        let mut i = self.home(key);
+        loop {
+            let k = self.keys[i];
+            if k == key {
+                return (self.slots[i], false);
+            }
+            if k == EMPTY {
+                self.keys[i] = key;
+                let s = self.len as u32;
+                self.slots[i] = s;
+                self.len += 1;
+                return (s, true);
+            }
+            i = (i + 1) & mask;
+        }
+    }
+
+    #[inline]
+    fn get(&self, key: u64) -> Option<u32> {
+        let mask = self.keys.len() - 1;
+        let mut i = self.home(key);
+        loop {
+            let k = self.keys[i];
+            if k == key {
+                return Some(self.slots[i]);
+            }
+            if k == EMPTY {
+                return None;
+            }
+            i = (i + 1) & mask;
+        }
+    }
+}
+
+/// Voxel downsampling: one point per occupied voxel (the centroid), in a deterministic order
+/// (the voxels' lexicographic order).
+pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>> {
+    let mut table = CellTable::with_capacity(points.len());
+    let mut cells: Vec<(u64, Vector3<f64>, u32)> = Vec::new();
+    for p in points {
+        let k = packed(p, size);
+        let (s, new) = table.slot_or_insert(k);
+        if new {
+            cells.push((k, *p, 1));
+        } else {
+            let c = &mut cells[s as usize];
+            c.1 += p;
+            c.2 += 1;
+        }
+    }
+    cells.sort_unstable_by_key(|c| c.0);
+    cells
+        .into_iter()
+        .map(|(_, s, n)| s / f64::from(n))
+        .collect()
+}
+
+/// A spatial index over a point set: the point indices grouped by voxel (ascending within
+/// each), found through a packed-key table.
 pub struct Grid<'a> {
     points: &'a [Vector3<f64>],
     size: f64,
-    cells: CellMap<Vec<u32>>,
+    table: CellTable,
+    /// Voxel `s`'s points are `ids[start[s]..start[s + 1]]`.
+    start: Vec<u32>,
+    ids: Vec<u32>,
 }
 
 impl<'a> Grid<'a> {
     /// Indexes `points` in cells of `size` metres (choose about the typical query radius).
     pub fn new(points: &'a [Vector3<f64>], size: f64) -> Grid<'a> {
-        let mut cells: CellMap<Vec<u32>> = CellMap::default();
-        for (i, p) in points.iter().enumerate() {
-            cells.entry(key(p, size)).or_default().push(i as u32);
+        let mut table = CellTable::with_capacity(points.len());
+        let mut of_point = Vec::with_capacity(points.len());
+        let mut count: Vec<u32> = Vec::new();
+        for p in points {
+            let (s, new) = table.slot_or_insert(packed(p, size));
+            if new {
+                count.push(0);
+            }
+            count[s as usize] += 1;
+            of_point.push(s);
+        }
+        // Counting sort of the points by voxel.
+        let mut start = Vec::with_capacity(count.len() + 1);
+        let mut total = 0u32;
+        start.push(0);
+        for c in &count {
+            total += c;
+            start.push(total);
+        }
+        let mut fill: Vec<u32> = start[..count.len()].to_vec();
+        let mut ids = vec![0u32; points.len()];
+        for (i, s) in of_point.into_iter().enumerate() {
+            let f = &mut fill[s as usize];
+            ids[*f as usize] = i as u32;
+            *f += 1;
         }
         Grid {
             points,
             size,
-            cells,
+            table,
+            start,
+            ids,
         }
     }
 
@@ -104,6 +222,7 @@ impl<'a> Grid<'a> {
 
     /// Calls `f` for every point within `radius` of `q`, visiting only the cells the sphere's
     /// bounding box overlaps (with cells as large as the radius, 8 instead of 27).
+    #[inline]
     fn visit(&self, q: &Vector3<f64>, radius: f64, mut f: impl FnMut(u32, f64)) {
         let r = Vector3::repeat(radius);
         let (lo, hi) = (key(&(q - r), self.size), key(&(q + r), self.size));
@@ -111,8 +230,9 @@ impl<'a> Grid<'a> {
         for x in lo.0..=hi.0 {
             for y in lo.1..=hi.1 {
                 for z in lo.2..=hi.2 {
-                    if let Some(ids) = self.cells.get(&(x, y, z)) {
-                        for &i in ids {
+                    if let Some(s) = self.table.get(pack(x, y, z)) {
+                        let (a, b) = (self.start[s as usize], self.start[s as usize + 1]);
+                        for &i in &self.ids[a as usize..b as usize] {
                             let d2 = (self.points[i as usize] - q).norm_squared();
                             if d2 <= r2 {
                                 f(i, d2);
@@ -139,7 +259,7 @@ impl<'a> Grid<'a> {
     pub fn within(&self, q: &Vector3<f64>, radius: f64) -> Vec<(usize, f64)> {
         let mut out = Vec::new();
         self.visit(q, radius, |i, d2| out.push((i as usize, d2)));
-        out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        out.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         out.into_iter().map(|(i, d2)| (i, d2.sqrt())).collect()
     }
 }

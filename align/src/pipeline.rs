@@ -19,13 +19,14 @@ pub use crate::output::AlignSummary;
 use crate::recording::AlignRecorder;
 use crate::refine::LocalMaps;
 use crate::register::{FrameResult, Registration, register_pair};
+use crate::windows::StageSeconds;
 use crate::{AlignError, Result};
 
 /// The two sequences' local maps of the refinement (`refine`), when it runs.
 type Local<'a> = (LocalMaps<'a>, LocalMaps<'a>);
 
 /// Registers one frame pair from `guess`, refines it with the local maps, logs it and says how it
-/// went.
+/// went; with where its time went.
 #[allow(clippy::too_many_arguments)]
 fn solve_frame_pair(
     (rf, qf): (usize, usize),
@@ -37,7 +38,8 @@ fn solve_frame_pair(
     recorder: &mut AlignRecorder,
     (k, n): (usize, usize),
     say: &dyn Fn(&str),
-) -> Result<FrameResult> {
+) -> Result<(FrameResult, StageSeconds)> {
+    let clock = std::time::Instant::now();
     let Registration {
         solution,
         unconstrained,
@@ -51,9 +53,14 @@ fn solve_frame_pair(
         covariance,
         candidate: None,
     };
+    let mut seconds = StageSeconds {
+        window: clock.elapsed().as_secs_f64(),
+        ..StageSeconds::default()
+    };
     if let Some((rl, ql)) = local {
-        crate::refine::apply(&mut r, rl, ql, &cfg.refine, guess);
+        seconds.refine = crate::refine::apply(&mut r, rl, ql, &cfg.refine, guess);
     }
+    let clock = std::time::Instant::now();
     let solution = &r.solution;
     let decision = format!(
         "{}{}",
@@ -82,7 +89,8 @@ fn solve_frame_pair(
             format!(" ({})", solution.reason)
         }
     ));
-    Ok(r)
+    seconds.log = clock.elapsed().as_secs_f64();
+    Ok((r, seconds))
 }
 
 fn pick_lidar(ds: &Dataset, cfg: &AlignConfig) -> Result<String> {
@@ -197,7 +205,7 @@ pub fn align_sequences(
             (None, None) => None,
         };
         let t0 = std::time::Instant::now();
-        let r = solve_frame_pair(
+        let (r, stages) = solve_frame_pair(
             (rf, qf),
             &rc,
             &qc,
@@ -211,6 +219,7 @@ pub fn align_sequences(
         if let (Some(dir), Some(truth)) = (export, &truth) {
             exported.push(crate::windows::Exported {
                 seconds: t0.elapsed().as_secs_f64(),
+                stages,
                 reference_points: rc.len(),
                 query_points: qc.len(),
             });
@@ -423,7 +432,7 @@ pub fn align_generic(
         };
         let rc = rs.accumulate(rf, cfg.window_m, cfg.accumulate_voxel_m);
         let qc = qs.accumulate(qf, cfg.window_m, cfg.accumulate_voxel_m);
-        let r = solve_frame_pair(
+        let (r, _) = solve_frame_pair(
             (rf, qf),
             &rc,
             &qc,

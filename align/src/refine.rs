@@ -299,6 +299,17 @@ fn refine_with_candidate(
     Ok(r)
 }
 
+/// Where a refinement's time went, seconds (`window_NNNN/relockit.json`, `bench/open3d_align.py`).
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct RefineSeconds {
+    /// Building both local maps (scan-to-map ICP of the 3D scans within the span).
+    pub local_maps: f64,
+    /// The local-map-to-local-map ICP.
+    pub icp: f64,
+    /// The uniqueness test along the weakest direction.
+    pub ambiguity: f64,
+}
+
 /// Refines a frame pair's solution in place from the two local maps: an accepted window solution
 /// is replaced by the refined pose, or, when the local maps cannot confirm it, the pair fails
 /// (unless `keep_window`); a pair that failed only because its window left the
@@ -312,7 +323,8 @@ pub fn apply(
     query: &LocalMaps,
     cfg: &RefineConfig,
     guess: Option<(Isometry3<f64>, AlignPath)>,
-) {
+) -> RefineSeconds {
+    let mut seconds = RefineSeconds::default();
     // A corridor window's position along the street is arbitrary; the chained guess's is off
     // by the odometry's drift since the last solution: it is the better start.
     let (start, corridor, from_guess) = match (r.solution.pose, r.unconstrained, guess) {
@@ -320,10 +332,15 @@ pub fn apply(
         (None, Some((path, _)), Some((g, AlignPath::Chained))) => (g, Some(path), false),
         (None, Some((path, p)), _) => (p, Some(path), false),
         (None, None, Some((p, path))) => (p, Some(path), true),
-        (None, None, None) => return,
+        (None, None, None) => return seconds,
     };
+    let clock = std::time::Instant::now();
     let (rm, qm) = (reference.around(r.ref_frame), query.around(r.query_frame));
+    seconds.local_maps = clock.elapsed().as_secs_f64();
+    let clock = std::time::Instant::now();
     let refined = refine_with_candidate(&rm, &qm, &start, corridor.is_some(), cfg);
+    seconds.icp = clock.elapsed().as_secs_f64();
+    let clock = std::time::Instant::now();
     let refined = refined.map_err(|(why, candidate)| {
         r.candidate = candidate.map(|c| *c);
         why
@@ -344,6 +361,7 @@ pub fn apply(
             None => Ok(res),
         }
     });
+    seconds.ambiguity = clock.elapsed().as_secs_f64();
     match (refined, corridor) {
         (Ok(res), None) => {
             r.solution.pose = Some(res.target_from_source);
@@ -386,6 +404,7 @@ pub fn apply(
             );
         }
     }
+    seconds
 }
 
 #[cfg(test)]

@@ -6,7 +6,7 @@
 //! DIR/window_NNNN/reference.ply   the reference window, in its frame's vehicle coordinates
 //!                 query.ply       the query window, in its frame's vehicle coordinates
 //!                 truth.txt       refvehicle_from_queryvehicle, 4x4 (when the benchmark has truth)
-//!                 relockit.json   frames, path, reason, seconds, pose and its error
+//!                 relockit.json   frames, path, reason, seconds (in all and per stage), pose and its error
 //! ```
 
 use std::path::Path;
@@ -69,6 +69,8 @@ struct WindowResult<'a> {
     reason: &'a str,
     /// Registration time of this window (accumulation excluded), seconds.
     seconds: f64,
+    /// `seconds` per stage.
+    stage_seconds: StageSeconds,
     reference_points: usize,
     query_points: usize,
     /// `refvehicle_from_queryvehicle`, row-major 4x4, when aligned.
@@ -100,11 +102,23 @@ fn window_dir(dir: &Path, k: usize) -> std::path::PathBuf {
     dir.join(format!("window_{k:04}"))
 }
 
-/// What `export_result` needs of a window beyond its result: registration seconds and the two
-/// clouds' sizes.
+/// Where a window's registration time went, seconds.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct StageSeconds {
+    /// The window registration (ICP from the chained guess, else global registration + ICP).
+    pub window: f64,
+    /// The 3D-lidar refinement: local maps, their ICP, the uniqueness test.
+    pub refine: crate::refine::RefineSeconds,
+    /// The recording and the progress line.
+    pub log: f64,
+}
+
+/// What `export_result` needs of a window beyond its result: registration seconds (in all and
+/// per stage) and the two clouds' sizes.
 #[derive(Clone, Copy, Debug)]
 pub struct Exported {
     pub seconds: f64,
+    pub stages: StageSeconds,
     pub reference_points: usize,
     pub query_points: usize,
 }
@@ -128,6 +142,7 @@ pub fn export_result(
         path: r.solution.path.name(),
         reason: &r.solution.reason,
         seconds: x.seconds,
+        stage_seconds: x.stages,
         reference_points: x.reference_points,
         query_points: x.query_points,
         pose: pose.map(|p| to_row_major(&p).to_vec()),
