@@ -23,7 +23,8 @@ use nalgebra::{Isometry3, Matrix2, Point3, Translation3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::grid::{Grid, voxel_downsample};
-use crate::icp::{IcpConfig, icp};
+use crate::icp::{IcpConfig, IcpResult, icp};
+use rayon::prelude::*;
 
 /// The uniqueness test of a solution along its weakest direction.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -135,24 +136,31 @@ fn weakest_direction(
     t: &Isometry3<f64>,
     radius: f64,
 ) -> Vector3<f64> {
+    // Each point's term in parallel, summed in order (the same sum on any number of threads).
+    let terms: Vec<Option<Matrix2<f64>>> = source
+        .par_iter()
+        .map(|p| {
+            let q = (t * Point3::from(*p)).coords;
+            let near = target.within(&q, 2.0 * radius);
+            if near.len() < 5 {
+                return None;
+            }
+            let pts: Vec<Vector3<f64>> = near.iter().map(|(i, _)| target.points()[*i]).collect();
+            let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+            let cov = pts
+                .iter()
+                .map(|x| (x - mean) * (x - mean).transpose())
+                .sum::<nalgebra::Matrix3<f64>>();
+            let e = nalgebra::SymmetricEigen::new(cov);
+            let k = e.eigenvalues.imin();
+            let n = e.eigenvectors.column(k).into_owned();
+            let nxy = Vector2::new(n.x, n.y);
+            Some(nxy * nxy.transpose())
+        })
+        .collect();
     let mut info = Matrix2::zeros();
-    for p in source {
-        let q = (t * Point3::from(*p)).coords;
-        let near = target.within(&q, 2.0 * radius);
-        if near.len() < 5 {
-            continue;
-        }
-        let pts: Vec<Vector3<f64>> = near.iter().map(|(i, _)| target.points()[*i]).collect();
-        let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
-        let cov = pts
-            .iter()
-            .map(|x| (x - mean) * (x - mean).transpose())
-            .sum::<nalgebra::Matrix3<f64>>();
-        let e = nalgebra::SymmetricEigen::new(cov);
-        let k = e.eigenvalues.imin();
-        let n = e.eigenvectors.column(k).into_owned();
-        let nxy = Vector2::new(n.x, n.y);
-        info += nxy * nxy.transpose();
+    for m in terms.into_iter().flatten() {
+        info += m;
     }
     let e = nalgebra::SymmetricEigen::new(info);
     let k = e.eigenvalues.imin();
@@ -190,6 +198,24 @@ pub fn probe(
     icp_cfg: &IcpConfig,
     cfg: &AmbiguityConfig,
 ) -> Probe {
+    probe_with(
+        source,
+        target,
+        t,
+        &|start| icp(source, target, start, icp_cfg),
+        cfg,
+    )
+}
+
+/// `probe` with the other minima refined by `refine` (the ICP from a start, e.g. on clouds
+/// already prepared for it).
+pub fn probe_with(
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    t: &Isometry3<f64>,
+    refine: &(dyn Fn(&Isometry3<f64>) -> IcpResult + Sync),
+    cfg: &AmbiguityConfig,
+) -> Probe {
     let mut src = voxel_downsample(source, cfg.voxel_m);
     if src.len() > cfg.max_points {
         let stride = src.len().div_ceil(cfg.max_points);
@@ -202,7 +228,7 @@ pub fn probe(
     let n = (cfg.range_m / cfg.step_m).floor() as i64;
     let offsets: Vec<f64> = (-n..=n).map(|k| k as f64 * cfg.step_m).collect();
     let costs: Vec<f64> = offsets
-        .iter()
+        .par_iter()
         .map(|&s| cost(&src, &grid, &shifted(s), cfg.radius_m))
         .collect();
     let here = cost(&src, &grid, t, cfg.radius_m);
@@ -221,17 +247,25 @@ pub fn probe(
         .map(|k| (offsets[k], costs[k]))
         .collect();
     minima.sort_by(|a, b| a.1.total_cmp(&b.1));
+    minima.truncate(cfg.max_candidates);
+    // Each at its own optimum (the profile holds the other five degrees of freedom at the
+    // solution's, which a second minimum need not share exactly), the candidates at once.
+    let refined: Vec<Option<(f64, f64)>> = minima
+        .par_iter()
+        .map(|&(s, _)| {
+            let r = refine(&shifted(s));
+            let moved = r.target_from_source.translation.vector - t.translation.vector;
+            let along = moved.dot(&direction);
+            (along.abs() >= cfg.min_separation_m).then(|| {
+                (
+                    along,
+                    cost(&src, &grid, &r.target_from_source, cfg.radius_m),
+                )
+            })
+        })
+        .collect();
     let mut other: Option<(f64, f64)> = None;
-    for &(s, _) in minima.iter().take(cfg.max_candidates) {
-        // Each at its own optimum: the profile holds the other five degrees of freedom at the
-        // solution's, which a second minimum need not share exactly.
-        let r = icp(source, target, &shifted(s), icp_cfg);
-        let moved = r.target_from_source.translation.vector - t.translation.vector;
-        let along = moved.dot(&direction);
-        if along.abs() < cfg.min_separation_m {
-            continue;
-        }
-        let c = cost(&src, &grid, &r.target_from_source, cfg.radius_m);
+    for (along, c) in refined.into_iter().flatten() {
         if other.is_none_or(|(_, oc)| c < oc) {
             other = Some((along, c));
         }

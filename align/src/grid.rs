@@ -144,27 +144,76 @@ impl CellTable {
     }
 }
 
+/// The centroids of the voxels of the points added so far: `voxel_downsample` of everything
+/// added, kept up to date point by point (a growing map's downsampled copy without
+/// downsampling it again after each addition; the sums run in the order of addition, so the
+/// centroids are exactly `voxel_downsample`'s of the concatenation).
+pub struct VoxelCentroids {
+    size: f64,
+    table: CellTable,
+    cells: Vec<(u64, Vector3<f64>, u32)>,
+}
+
+impl VoxelCentroids {
+    pub fn new(size: f64, capacity: usize) -> Self {
+        VoxelCentroids {
+            size,
+            table: CellTable::with_capacity(capacity),
+            cells: Vec::new(),
+        }
+    }
+
+    pub fn extend(&mut self, points: &[Vector3<f64>]) {
+        if 2 * (self.table.len + points.len()) > self.table.keys.len() {
+            self.rehash(self.table.len + points.len());
+        }
+        for p in points {
+            let k = packed(p, self.size);
+            let (s, new) = self.table.slot_or_insert(k);
+            if new {
+                self.cells.push((k, *p, 1));
+            } else {
+                let c = &mut self.cells[s as usize];
+                c.1 += p;
+                c.2 += 1;
+            }
+        }
+    }
+
+    /// A table for at least `n` voxels holding the present ones at their slots.
+    fn rehash(&mut self, n: usize) {
+        let mut table = CellTable::with_capacity(2 * n);
+        for (k, _, _) in &self.cells {
+            table.slot_or_insert(*k);
+        }
+        self.table = table;
+    }
+
+    /// The centroids in the voxels' lexicographic order.
+    pub fn centroids(&self) -> Vec<Vector3<f64>> {
+        let mut order: Vec<(u64, u32)> = self
+            .cells
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.0, i as u32))
+            .collect();
+        order.sort_unstable_by_key(|c| c.0);
+        order
+            .into_iter()
+            .map(|(_, i)| {
+                let (_, s, n) = &self.cells[i as usize];
+                s / f64::from(*n)
+            })
+            .collect()
+    }
+}
+
 /// Voxel downsampling: one point per occupied voxel (the centroid), in a deterministic order
 /// (the voxels' lexicographic order).
 pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>> {
-    let mut table = CellTable::with_capacity(points.len());
-    let mut cells: Vec<(u64, Vector3<f64>, u32)> = Vec::new();
-    for p in points {
-        let k = packed(p, size);
-        let (s, new) = table.slot_or_insert(k);
-        if new {
-            cells.push((k, *p, 1));
-        } else {
-            let c = &mut cells[s as usize];
-            c.1 += p;
-            c.2 += 1;
-        }
-    }
-    cells.sort_unstable_by_key(|c| c.0);
-    cells
-        .into_iter()
-        .map(|(_, s, n)| s / f64::from(n))
-        .collect()
+    let mut c = VoxelCentroids::new(size, points.len());
+    c.extend(points);
+    c.centroids()
 }
 
 /// A spatial index over a point set: the point indices grouped by voxel (ascending within

@@ -139,10 +139,76 @@ fn prepare(points: &[Vector3<f64>], voxel: f64) -> Vec<Vector3<f64>> {
     }
 }
 
+/// A cloud at each stage's voxel size (a source's at most `max_source_points` of them): the
+/// preparation `icp` does, done once for several registrations of the same clouds.
+pub struct Levels {
+    points: Vec<Vec<Vector3<f64>>>,
+}
+
+impl Levels {
+    /// The source side: each stage's downsampled cloud, strided to `max_source_points`.
+    pub fn source(cloud: &[Vector3<f64>], cfg: &IcpConfig) -> Levels {
+        Levels {
+            points: (cfg.stages.iter())
+                .map(|stage| {
+                    let mut src = prepare(cloud, stage.voxel_m);
+                    if cfg.max_source_points > 0 && src.len() > cfg.max_source_points {
+                        let stride = src.len().div_ceil(cfg.max_source_points);
+                        src = src.into_iter().step_by(stride).collect();
+                    }
+                    src
+                })
+                .collect(),
+        }
+    }
+
+    /// The target side: each stage's downsampled cloud.
+    pub fn target(cloud: &[Vector3<f64>], cfg: &IcpConfig) -> Levels {
+        Levels {
+            points: (cfg.stages.iter())
+                .map(|stage| prepare(cloud, stage.voxel_m))
+                .collect(),
+        }
+    }
+}
+
+/// A target's levels indexed for the stages (normals estimated as they are first asked for):
+/// shared by several registrations onto it, from several threads.
+pub struct Prepared<'a> {
+    stages: Vec<(Target<'a>, Grid<'a>)>,
+}
+
+impl<'a> Prepared<'a> {
+    pub fn new(levels: &'a Levels, cfg: &IcpConfig) -> Prepared<'a> {
+        Prepared {
+            stages: (cfg.stages.iter().zip(&levels.points))
+                .map(|(stage, pts)| {
+                    (
+                        Target::new(pts, (2.5 * stage.voxel_m).max(0.3)),
+                        Grid::new(pts, stage.max_correspondence_m),
+                    )
+                })
+                .collect(),
+        }
+    }
+}
+
 /// Registers `source` to `target` starting from `init` (`target_from_source`).
 pub fn icp(
     source: &[Vector3<f64>],
     target: &[Vector3<f64>],
+    init: &Isometry3<f64>,
+    cfg: &IcpConfig,
+) -> IcpResult {
+    let src = Levels::source(source, cfg);
+    let tgt = Levels::target(target, cfg);
+    icp_prepared(&src, &Prepared::new(&tgt, cfg), init, cfg)
+}
+
+/// `icp` on clouds prepared for `cfg` (`Levels::source`, `Prepared::new`).
+pub fn icp_prepared(
+    source: &Levels,
+    target: &Prepared,
     init: &Isometry3<f64>,
     cfg: &IcpConfig,
 ) -> IcpResult {
@@ -155,25 +221,17 @@ pub fn icp(
         translation_constraint: 0.0,
         covariance: None,
     };
-    for stage in &cfg.stages {
-        let mut src = prepare(source, stage.voxel_m);
-        if cfg.max_source_points > 0 && src.len() > cfg.max_source_points {
-            let stride = src.len().div_ceil(cfg.max_source_points);
-            src = src.into_iter().step_by(stride).collect();
-        }
-        let tgt_pts = prepare(target, stage.voxel_m);
-        let tgt = Target::new(&tgt_pts, (2.5 * stage.voxel_m).max(0.3));
-        let grid = Grid::new(&tgt_pts, stage.max_correspondence_m);
+    for ((stage, src), (tgt, grid)) in cfg.stages.iter().zip(&source.points).zip(&target.stages) {
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
         for _ in 0..stage.iterations {
             iterations += 1;
             let d = stage.max_correspondence_m;
             let delta = if cfg.translation_only {
-                step::<3>(&src, &tgt, &grid, &t, scale, d, kernel)
+                step::<3>(src, tgt, grid, &t, scale, d, kernel)
             } else if cfg.estimate_scale {
-                step::<7>(&src, &tgt, &grid, &t, scale, d, kernel)
+                step::<7>(src, tgt, grid, &t, scale, d, kernel)
             } else {
-                step::<6>(&src, &tgt, &grid, &t, scale, d, kernel)
+                step::<6>(src, tgt, grid, &t, scale, d, kernel)
             };
             let Some(delta) = delta else { break };
             let d6: Vector6<f64> = delta.fixed_rows::<6>(0).into_owned();
@@ -183,7 +241,7 @@ pub fn icp(
                 break;
             }
         }
-        last = evaluate(&src, &tgt, &grid, &t, scale, stage.max_correspondence_m);
+        last = evaluate(src, tgt, grid, &t, scale, stage.max_correspondence_m);
     }
     IcpResult {
         target_from_source: t,

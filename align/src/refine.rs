@@ -15,8 +15,8 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::accumulate::SequenceScans;
-use crate::grid::voxel_downsample;
-use crate::icp::{IcpConfig, IcpResult, IcpStage, icp};
+use crate::grid::{VoxelCentroids, voxel_downsample};
+use crate::icp::{IcpConfig, IcpResult, IcpStage, Levels, Prepared, icp, icp_prepared};
 use crate::verdict::{FrameResult, Limits, judge};
 use relockit_core::outputs::alignment::AlignPath;
 
@@ -203,33 +203,64 @@ impl<'a> LocalMaps<'a> {
                 .collect();
             voxel_downsample(&pts, self.cfg.voxel_m)
         };
-        let mut map: Vec<Vector3<f64>> = Vec::new();
+        // The map so far, downsampled (the scan ICP's target). When the scan ICP's voxels are
+        // the map's, its inputs are already downsampled and go in as given; else it is given
+        // the map's scans as they were added.
+        let mut map = VoxelCentroids::new(self.cfg.voxel_m, 0);
+        let as_given = self
+            .cfg
+            .scan_icp
+            .stages
+            .iter()
+            .all(|st| st.voxel_m == self.cfg.voxel_m);
+        let scan_icp = if as_given {
+            IcpConfig {
+                stages: (self.cfg.scan_icp.stages.iter())
+                    .map(|st| IcpStage {
+                        voxel_m: 0.0,
+                        ..st.clone()
+                    })
+                    .collect(),
+                ..self.cfg.scan_icp.clone()
+            }
+        } else {
+            self.cfg.scan_icp.clone()
+        };
+        let mut added: Vec<Vector3<f64>> = Vec::new();
         for (i, &k) in order.iter().enumerate() {
             let scan = place(k);
-            if i == 0 {
-                map = scan;
+            if i == 0 || scan_icp.stages.is_empty() {
+                // The frame's own scan; or, without a scan ICP, placed by odometry alone (over
+                // a short span it is off by millimetres).
+                map.extend(&scan);
+                if !as_given {
+                    added.extend(&scan);
+                }
                 continue;
             }
-            if self.cfg.scan_icp.stages.is_empty() {
-                // Placed by odometry alone (over a short span it is off by millimetres).
-                map.extend(scan);
-                continue;
-            }
-            let r = icp(&scan, &map, &Isometry3::identity(), &self.cfg.scan_icp);
+            let target = if as_given {
+                map.centroids()
+            } else {
+                added.clone()
+            };
+            let r = icp(&scan, &target, &Isometry3::identity(), &scan_icp);
             // A scan ICP cannot place (too little overlap, or a scan that sees mostly ground,
             // which leaves the translation unconstrained) keeps its odometry placement, off by
             // a centimetre or two over the span: dropping it left such places a single sparse
             // scan, whose rings the other sequence's scans do not meet within the ICP's reach.
-            if judge(&r, &self.cfg.limits(), None).is_ok() {
-                map.extend(
-                    scan.iter()
-                        .map(|p| (r.target_from_source * Point3::from(*p)).coords),
-                );
+            let placed: Vec<Vector3<f64>> = if judge(&r, &self.cfg.limits(), None).is_ok() {
+                scan.iter()
+                    .map(|p| (r.target_from_source * Point3::from(*p)).coords)
+                    .collect()
             } else {
-                map.extend(scan);
+                scan
+            };
+            map.extend(&placed);
+            if !as_given {
+                added.extend(placed);
             }
         }
-        voxel_downsample(&map, self.cfg.voxel_m)
+        map.centroids()
     }
 }
 
@@ -242,19 +273,22 @@ pub fn refine(
     unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, String> {
-    refine_with_candidate(reference, query, window, unconstrained, cfg).map_err(|(why, _)| why)
+    let (src, tgt) = (
+        Levels::source(query, &cfg.icp),
+        Levels::target(reference, &cfg.icp),
+    );
+    let raw = icp_prepared(&src, &Prepared::new(&tgt, &cfg.icp), window, &cfg.icp);
+    refine_with_candidate(raw, window, unconstrained, cfg).map_err(|(why, _)| why)
 }
 
-/// `refine`, and for a refinement that failed only its fitness or translation-constraint check,
+/// `refine` from the local maps' ICP result `raw`, and for a refinement that failed only its fitness or translation-constraint check,
 /// the result as a candidate for the sequence-level solution (`graph::Candidate`).
 fn refine_with_candidate(
-    reference: &[Vector3<f64>],
-    query: &[Vector3<f64>],
+    raw: IcpResult,
     window: &Isometry3<f64>,
     unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, (String, Option<Box<crate::graph::Candidate>>)> {
-    let raw = icp(query, reference, window, &cfg.icp);
     // Scaled by 1/fitness^exponent (see `sigma_fitness_exponent`); a failed ICP's fitness may
     // be 0, and its result is refused below anyway.
     let inflate = raw.fitness.max(0.05).powf(-cfg.sigma_fitness_exponent);
@@ -335,10 +369,20 @@ pub fn apply(
         (None, None, None) => return seconds,
     };
     let clock = std::time::Instant::now();
-    let (rm, qm) = (reference.around(r.ref_frame), query.around(r.query_frame));
+    let (rm, qm) = rayon::join(
+        || reference.around(r.ref_frame),
+        || query.around(r.query_frame),
+    );
     seconds.local_maps = clock.elapsed().as_secs_f64();
     let clock = std::time::Instant::now();
-    let refined = refine_with_candidate(&rm, &qm, &start, corridor.is_some(), cfg);
+    // The local maps prepared once for the refinement's ICP and the uniqueness test's.
+    let (src, tgt) = rayon::join(
+        || Levels::source(&qm, &cfg.icp),
+        || Levels::target(&rm, &cfg.icp),
+    );
+    let prepared = Prepared::new(&tgt, &cfg.icp);
+    let run = |from: &Isometry3<f64>| icp_prepared(&src, &prepared, from, &cfg.icp);
+    let refined = refine_with_candidate(run(&start), &start, corridor.is_some(), cfg);
     seconds.icp = clock.elapsed().as_secs_f64();
     let clock = std::time::Instant::now();
     let refined = refined.map_err(|(why, candidate)| {
@@ -352,7 +396,7 @@ pub fn apply(
             return Ok(res);
         }
         let p =
-            crate::ambiguity::probe(&qm, &rm, &res.target_from_source, &cfg.icp, &cfg.ambiguity);
+            crate::ambiguity::probe_with(&qm, &rm, &res.target_from_source, &run, &cfg.ambiguity);
         match p.verdict(&cfg.ambiguity) {
             Some(why) => {
                 r.candidate = None;
