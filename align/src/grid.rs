@@ -87,6 +87,12 @@ struct CellTable {
     len: usize,
 }
 
+/// The first place of `key` in a table of `2^(64 - shift)` places (Fibonacci hashing).
+#[inline]
+fn home(key: u64, shift: u32) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> shift) as usize
+}
+
 /// No packed key has its top bit set.
 const EMPTY: u64 = u64::MAX;
 
@@ -103,7 +109,7 @@ impl CellTable {
 
     #[inline]
     fn home(&self, key: u64) -> usize {
-        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> self.shift) as usize
+        home(key, self.shift)
     }
 
     /// The slot of `key`, inserted as the next slot when absent (the table never fills: it
@@ -122,22 +128,6 @@ impl CellTable {
                 self.slots[i] = s;
                 self.len += 1;
                 return (s, true);
-            }
-            i = (i + 1) & mask;
-        }
-    }
-
-    #[inline]
-    fn get(&self, key: u64) -> Option<u32> {
-        let mask = self.keys.len() - 1;
-        let mut i = self.home(key);
-        loop {
-            let k = self.keys[i];
-            if k == key {
-                return Some(self.slots[i]);
-            }
-            if k == EMPTY {
-                return None;
             }
             i = (i + 1) & mask;
         }
@@ -221,10 +211,14 @@ pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>>
 pub struct Grid<'a> {
     points: &'a [Vector3<f64>],
     size: f64,
-    table: CellTable,
-    /// Voxel `s`'s points are `ids[start[s]..start[s + 1]]`.
-    start: Vec<u32>,
+    /// The packed-key table's slots as `(key, start, end)`: voxel `key`'s points are
+    /// `ids[start..end]` and `sorted[start..end]` (one memory access finds a voxel's range).
+    ranges: Vec<(u64, u32, u32)>,
+    shift: u32,
+    /// The point indices grouped by voxel, and the points in that order (a voxel's points
+    /// side by side in memory).
     ids: Vec<u32>,
+    sorted: Vec<Vector3<f64>>,
 }
 
 impl<'a> Grid<'a> {
@@ -251,17 +245,46 @@ impl<'a> Grid<'a> {
         }
         let mut fill: Vec<u32> = start[..count.len()].to_vec();
         let mut ids = vec![0u32; points.len()];
+        let mut sorted = vec![Vector3::zeros(); points.len()];
         for (i, s) in of_point.into_iter().enumerate() {
             let f = &mut fill[s as usize];
             ids[*f as usize] = i as u32;
+            sorted[*f as usize] = points[i];
             *f += 1;
         }
+        let ranges = (table.keys.iter().zip(&table.slots))
+            .map(|(&k, &s)| {
+                if k == EMPTY {
+                    (EMPTY, 0, 0)
+                } else {
+                    (k, start[s as usize], start[s as usize + 1])
+                }
+            })
+            .collect();
         Grid {
             points,
             size,
-            table,
-            start,
+            ranges,
+            shift: table.shift,
             ids,
+            sorted,
+        }
+    }
+
+    /// The range of voxel `key` in `ids` and `sorted` (empty when it holds no point).
+    #[inline]
+    fn range(&self, key: u64) -> (usize, usize) {
+        let mask = self.ranges.len() - 1;
+        let mut i = home(key, self.shift);
+        loop {
+            let (k, a, b) = self.ranges[i];
+            if k == key {
+                return (a as usize, b as usize);
+            }
+            if k == EMPTY {
+                return (0, 0);
+            }
+            i = (i + 1) & mask;
         }
     }
 
@@ -279,13 +302,11 @@ impl<'a> Grid<'a> {
         for x in lo.0..=hi.0 {
             for y in lo.1..=hi.1 {
                 for z in lo.2..=hi.2 {
-                    if let Some(s) = self.table.get(pack(x, y, z)) {
-                        let (a, b) = (self.start[s as usize], self.start[s as usize + 1]);
-                        for &i in &self.ids[a as usize..b as usize] {
-                            let d2 = (self.points[i as usize] - q).norm_squared();
-                            if d2 <= r2 {
-                                f(i, d2);
-                            }
+                    let (a, b) = self.range(pack(x, y, z));
+                    for (&i, p) in self.ids[a..b].iter().zip(&self.sorted[a..b]) {
+                        let d2 = (p - q).norm_squared();
+                        if d2 <= r2 {
+                            f(i, d2);
                         }
                     }
                 }
