@@ -179,6 +179,15 @@ impl VoxelCentroids {
         self.table = table;
     }
 
+    /// The centroids in the order their voxels were first met (no sort: for a cloud whose order
+    /// does not matter, such as an ICP target, which only ties between equidistant points see).
+    pub fn centroids_as_met(&self) -> Vec<Vector3<f64>> {
+        self.cells
+            .iter()
+            .map(|(_, s, n)| s / f64::from(*n))
+            .collect()
+    }
+
     /// The centroids in the voxels' lexicographic order.
     pub fn centroids(&self) -> Vec<Vector3<f64>> {
         let mut order: Vec<(u64, u32)> = self

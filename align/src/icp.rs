@@ -103,16 +103,18 @@ pub struct IcpResult {
 /// `estimate_normals` gives, so the result does not depend on which are asked for).
 struct Target<'a> {
     points: &'a [Vector3<f64>],
-    normal_grid: Grid<'a>,
+    /// One index for the normals' radius searches and the partners' nearest-neighbour
+    /// searches (both exact at any cell size; cells of the larger reach).
+    grid: Grid<'a>,
     normal_radius: f64,
     normals: Vec<OnceLock<Option<Vector3<f64>>>>,
 }
 
 impl<'a> Target<'a> {
-    fn new(points: &'a [Vector3<f64>], normal_radius: f64) -> Self {
+    fn new(points: &'a [Vector3<f64>], normal_radius: f64, max_correspondence: f64) -> Self {
         Target {
             points,
-            normal_grid: Grid::new(points, normal_radius),
+            grid: Grid::new(points, normal_radius.max(max_correspondence)),
             normal_radius,
             normals: (0..points.len()).map(|_| OnceLock::new()).collect(),
         }
@@ -121,7 +123,7 @@ impl<'a> Target<'a> {
     fn normal(&self, j: usize) -> Option<Vector3<f64>> {
         *self.normals[j].get_or_init(|| {
             normal_at(
-                &self.normal_grid,
+                &self.grid,
                 &self.points[j],
                 self.normal_radius,
                 30,
@@ -175,7 +177,7 @@ impl Levels {
 /// A target's levels indexed for the stages (normals estimated as they are first asked for):
 /// shared by several registrations onto it, from several threads.
 pub struct Prepared<'a> {
-    stages: Vec<(Target<'a>, Grid<'a>)>,
+    stages: Vec<Target<'a>>,
 }
 
 impl<'a> Prepared<'a> {
@@ -183,9 +185,10 @@ impl<'a> Prepared<'a> {
         Prepared {
             stages: (cfg.stages.iter().zip(&levels.points))
                 .map(|(stage, pts)| {
-                    (
-                        Target::new(pts, (2.5 * stage.voxel_m).max(0.3)),
-                        Grid::new(pts, stage.max_correspondence_m),
+                    Target::new(
+                        pts,
+                        (2.5 * stage.voxel_m).max(0.3),
+                        stage.max_correspondence_m,
                     )
                 })
                 .collect(),
@@ -221,17 +224,26 @@ pub fn icp_prepared(
         translation_constraint: 0.0,
         covariance: None,
     };
-    for ((stage, src), (tgt, grid)) in cfg.stages.iter().zip(&source.points).zip(&target.stages) {
+    for ((stage, src), tgt) in cfg.stages.iter().zip(&source.points).zip(&target.stages) {
+        let grid = &tgt.grid;
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
+        let d = stage.max_correspondence_m;
+        let mut partners = Partners::new(src.len());
         for _ in 0..stage.iterations {
             iterations += 1;
-            let d = stage.max_correspondence_m;
+            let m = Matcher {
+                tgt,
+                grid,
+                t: &t,
+                scale,
+                max_d: d,
+            };
             let delta = if cfg.translation_only {
-                step::<3>(src, tgt, grid, &t, scale, d, kernel)
+                step::<3>(src, &m, &mut partners, kernel)
             } else if cfg.estimate_scale {
-                step::<7>(src, tgt, grid, &t, scale, d, kernel)
+                step::<7>(src, &m, &mut partners, kernel)
             } else {
-                step::<6>(src, tgt, grid, &t, scale, d, kernel)
+                step::<6>(src, &m, &mut partners, kernel)
             };
             let Some(delta) = delta else { break };
             let d6: Vector6<f64> = delta.fixed_rows::<6>(0).into_owned();
@@ -241,7 +253,14 @@ pub fn icp_prepared(
                 break;
             }
         }
-        last = evaluate(src, tgt, grid, &t, scale, stage.max_correspondence_m);
+        let m = Matcher {
+            tgt,
+            grid,
+            t: &t,
+            scale,
+            max_d: d,
+        };
+        last = evaluate(src, &m, &mut partners);
     }
     IcpResult {
         target_from_source: t,
@@ -254,18 +273,59 @@ pub fn icp_prepared(
     }
 }
 
+/// Each source point's partner of the previous iteration (`u32::MAX`: none): where the
+/// transform moved little, the old partner is near, and the nearest neighbour is searched only
+/// within its distance (the same answer in a cell or two instead of the whole reach).
+struct Partners(Vec<u32>);
+
+impl Partners {
+    fn new(n: usize) -> Self {
+        Partners(vec![u32::MAX; n])
+    }
+}
+
+/// Finds source points' partners in a target level under the current transform.
+struct Matcher<'a, 'b> {
+    tgt: &'a Target<'b>,
+    grid: &'a Grid<'b>,
+    t: &'a Isometry3<f64>,
+    scale: f64,
+    max_d: f64,
+}
+
+impl Matcher<'_, '_> {
+    /// The moved source point `p` and its partner with a normal, `(moved, partner index, normal)`;
+    /// `last` is its previous partner, updated.
+    #[inline]
+    fn partner(
+        &self,
+        p: &Vector3<f64>,
+        last: &mut u32,
+    ) -> Option<(Vector3<f64>, usize, Vector3<f64>)> {
+        let pt = (self.t * nalgebra::Point3::from(p * self.scale)).coords;
+        // The previous partner bounds the nearest one's distance (a hair more, so that the
+        // partner itself stays inside the search after rounding).
+        let reach = match *last {
+            u32::MAX => self.max_d,
+            j => ((pt - self.tgt.points[j as usize]).norm() * (1.0 + 1e-9) + 1e-12).min(self.max_d),
+        };
+        let found = self.grid.nearest(&pt, reach);
+        *last = found.map_or(u32::MAX, |(j, _)| j as u32);
+        let (j, _) = found?;
+        let n = self.tgt.normal(j)?;
+        Some((pt, j, n))
+    }
+}
+
 /// One Gauss-Newton step on the `N`-parameter system (3: translation; 6: rigid; 7: with the
 /// log-scale), as the 7 numbers `[delta; log-scale]` (the parameters not estimated are 0); `None` with fewer than `N` correspondences or no step.
 fn step<const N: usize>(
     src: &[Vector3<f64>],
-    tgt: &Target,
-    grid: &Grid,
-    t: &Isometry3<f64>,
-    scale: f64,
-    max_d: f64,
+    m: &Matcher,
+    partners: &mut Partners,
     kernel: Kernel,
 ) -> Option<SVector<f64, 7>> {
-    let eq = build_system::<N>(src, tgt, grid, t, scale, max_d, kernel);
+    let eq = build_system::<N>(src, m, partners, kernel);
     if eq.count < N {
         return None;
     }
@@ -279,27 +339,22 @@ fn step<const N: usize>(
 /// `N = 3`) and, for `N = 7`, the log-scale, whose Jacobian is `n . (p' - t)`.
 fn build_system<const N: usize>(
     src: &[Vector3<f64>],
-    tgt: &Target,
-    grid: &Grid,
-    t: &Isometry3<f64>,
-    scale: f64,
-    max_d: f64,
+    m: &Matcher,
+    partners: &mut Partners,
     kernel: Kernel,
 ) -> NormalEquationsN<N> {
     src.par_iter()
-        .fold(NormalEquationsN::<N>::default, |mut eq, p| {
-            let pt = t * nalgebra::Point3::from(p * scale);
-            if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
-                && let Some(n) = tgt.normal(j)
-            {
-                let r = n.dot(&(pt.coords - tgt.points[j]));
+        .zip(partners.0.par_iter_mut())
+        .fold(NormalEquationsN::<N>::default, |mut eq, (p, last)| {
+            if let Some((pt, j, n)) = m.partner(p, last) {
+                let r = n.dot(&(pt - m.tgt.points[j]));
                 let mut jac = SVector::<f64, N>::zeros();
-                let full = point_jacobian_along(&pt.coords, &n);
+                let full = point_jacobian_along(&pt, &n);
                 for (k, v) in jac.iter_mut().zip(full.iter()) {
                     *k = *v;
                 }
                 if N == 7 {
-                    jac[6] = n.dot(&(pt.coords - t.translation.vector));
+                    jac[6] = n.dot(&(pt - m.t.translation.vector));
                 }
                 eq.add(&jac, r, kernel);
             }
@@ -316,26 +371,16 @@ struct Quality {
     covariance: Option<Matrix6<f64>>,
 }
 
-/// Fitness, inlier RMSE, translation constraint and covariance at `t`.
-fn evaluate(
-    src: &[Vector3<f64>],
-    tgt: &Target,
-    grid: &Grid,
-    t: &Isometry3<f64>,
-    scale: f64,
-    max_d: f64,
-) -> Quality {
+/// Fitness, inlier RMSE, translation constraint and covariance at `m`'s transform.
+fn evaluate(src: &[Vector3<f64>], m: &Matcher, partners: &mut Partners) -> Quality {
     let mut n = 0usize;
     let mut se = 0.0;
     let mut info = Matrix6::zeros();
-    for p in src {
-        let pt = t * nalgebra::Point3::from(p * scale);
-        if let Some((j, _)) = grid.nearest(&pt.coords, max_d)
-            && let Some(nq) = tgt.normal(j)
-        {
-            let r = nq.dot(&(pt.coords - tgt.points[j]));
+    for (p, last) in src.iter().zip(partners.0.iter_mut()) {
+        if let Some((pt, j, nq)) = m.partner(p, last) {
+            let r = nq.dot(&(pt - m.tgt.points[j]));
             se += r * r;
-            let jac = point_jacobian_along(&pt.coords, &nq);
+            let jac = point_jacobian_along(&pt, &nq);
             info += jac * jac.transpose();
             n += 1;
         }

@@ -239,7 +239,7 @@ impl<'a> LocalMaps<'a> {
                 continue;
             }
             let target = if as_given {
-                map.centroids()
+                map.centroids_as_met()
             } else {
                 added.clone()
             };
