@@ -189,6 +189,46 @@ fn cost(source: &[Vector3<f64>], target: &Grid, t: &Isometry3<f64>, radius: f64)
     sum / (source.len() as f64 * r2)
 }
 
+/// `cost` at each of `offsets` (ascending) of `t_at(offset)`. Point by point along the
+/// offsets, each nearest neighbour searched within the distance of the previous offset's
+/// (it bounds the new one, the step apart: on a wall along the direction the partner stays
+/// near), then summed per offset in the points' order, as `cost` sums: the same costs.
+fn profile(
+    source: &[Vector3<f64>],
+    target: &Grid,
+    offsets: &[f64],
+    t_at: &(dyn Fn(f64) -> Isometry3<f64> + Sync),
+    radius: f64,
+) -> Vec<f64> {
+    if source.is_empty() {
+        return vec![1.0; offsets.len()];
+    }
+    let r2 = radius * radius;
+    let poses: Vec<Isometry3<f64>> = offsets.iter().map(|&s| t_at(s)).collect();
+    // Squared distances (truncated), one row of offsets per point.
+    let rows: Vec<Vec<f64>> = source
+        .par_iter()
+        .map(|p| {
+            let mut last: Option<usize> = None;
+            poses
+                .iter()
+                .map(|t| {
+                    let q = (t * Point3::from(*p)).coords;
+                    let reach = last.map_or(radius, |j| {
+                        ((q - target.points()[j]).norm() * (1.0 + 1e-9) + 1e-12).min(radius)
+                    });
+                    let found = target.nearest(&q, reach);
+                    last = found.map(|(j, _)| j);
+                    found.map_or(r2, |(_, d)| d * d)
+                })
+                .collect()
+        })
+        .collect();
+    (0..offsets.len())
+        .map(|k| rows.iter().map(|row| row[k]).sum::<f64>() / (source.len() as f64 * r2))
+        .collect()
+}
+
 /// Probes the solution `t` (`target_from_source`) of `source` onto `target` along its weakest
 /// direction; `icp_cfg` refines the other minima.
 pub fn probe(
@@ -227,10 +267,7 @@ pub fn probe_with(
     let shifted = |s: f64| Translation3::from(direction * s) * t;
     let n = (cfg.range_m / cfg.step_m).floor() as i64;
     let offsets: Vec<f64> = (-n..=n).map(|k| k as f64 * cfg.step_m).collect();
-    let costs: Vec<f64> = offsets
-        .par_iter()
-        .map(|&s| cost(&src, &grid, &shifted(s), cfg.radius_m))
-        .collect();
+    let costs = profile(&src, &grid, &offsets, &shifted, cfg.radius_m);
     let here = cost(&src, &grid, t, cfg.radius_m);
     // The other minima of the profile, the lowest first: offsets whose cost is the lowest within
     // `min_separation_m` on either side (a dip of its own, not a ripple on a slope: the probe
