@@ -13,7 +13,8 @@ very windows `align-sequences` registered.
 With `--windows`, each `window_NNNN/` (reference.ply, query.ply, truth.txt, relockit.json) is
 registered by Open3D from scratch (global registration + ICP: the paper's procedure) and its
 error against the truth is printed beside relockit's on the same clouds, with the time per window
-of both, and the fraction of windows where relockit's translation error is the lower. Open3D's
+of both (relockit's also per stage, the line before the last), and the fraction of windows where
+relockit's translation error is the lower. Open3D's
 result per window is kept in `window_NNNN/open3d.json` (keyed by the clouds' SHA-1) and reused
 by a later run on the same clouds, when only relockit's result changed.
 
@@ -156,6 +157,14 @@ def windows(folder):
         fmt = lambda v, p: "failed" if v is None else f"{v:.{p}f}"
         print(f"| {d.name} | {o['ref_frame']}, {o['query_frame']} | {te:.3f} | {rerr:.3f} | {seconds:.2f} | "
               f"{fmt(rt, 3)} | {fmt(rr, 3)} | {o['seconds']:.2f} | {o['path']} |")
+    stages = [json.loads((d / "relockit.json").read_text()).get("stage_seconds") for d in dirs]
+    if all(stages):
+        med = lambda f: np.median([f(x) for x in stages])
+        print(f"relockit's median seconds per stage: window registration {med(lambda x: x['window']):.3f}, "
+              f"local maps {med(lambda x: x['refine']['local_maps']):.3f}, "
+              f"their ICP {med(lambda x: x['refine']['icp']):.3f}, "
+              f"uniqueness test {med(lambda x: x['refine']['ambiguity']):.3f}, "
+              f"recording {med(lambda x: x['log']):.3f}")
     print(f"relockit's translation error is the lower in {ours_better} of {len(dirs)} windows; "
           f"median error Open3D {np.median(o3d_t):.3f} m, relockit {np.median(our_t):.3f} m; "
           f"median time per window Open3D {np.median(o3d_s):.2f} s, relockit {np.median(our_s):.2f} s")

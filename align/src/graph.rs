@@ -418,6 +418,7 @@ mod tests {
             unconstrained: None,
             covariance: pose.map(|_| Matrix6::identity() * 1e-6),
             candidate: None,
+            unmodelled: None,
         }
     }
 

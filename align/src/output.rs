@@ -158,6 +158,7 @@ pub fn write_benchmark_pair(
         }
         let sigma = r
             .covariance
+            .map(|c| r.unmodelled.map_or(c, |u| c + u))
             .zip(est)
             .map(|(c, e)| camera_sigma(&c, &rc.vehicle_from_cam.inverse(), &e));
         if error.is_some() {

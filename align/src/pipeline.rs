@@ -52,6 +52,7 @@ fn solve_frame_pair(
         unconstrained,
         covariance,
         candidate: None,
+        unmodelled: None,
     };
     let mut seconds = StageSeconds {
         window: clock.elapsed().as_secs_f64(),
@@ -291,6 +292,7 @@ fn labels_from_truth(
             unconstrained: None,
             covariance: None,
             candidate: None,
+            unmodelled: None,
         });
     }
     let contents = crate::recording::Contents {

@@ -11,7 +11,7 @@
 //! from the window's solution. The window's solution is kept where the local maps cannot pin it
 //! (too few matches, or a direction the local geometry does not constrain).
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix6, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::accumulate::SequenceScans;
@@ -67,6 +67,21 @@ pub struct RefineConfig {
     /// 1/fitness) was chosen on the random towns 1001-1004, whose pairs beyond 5 sigma were
     /// low-fitness 3D-lidar pins; `docs/benchmarks/towns.md` has the towns measured with it.
     pub sigma_fitness_exponent: f64,
+    /// The written sigma's translation floor is at least this fraction of the refined pose's
+    /// inlier RMSE: on random towns 1005-1006 the refined pairs with an RMSE above 0.025 m (18
+    /// camera pairs, a turn's distorted local maps) were 0.04-0.05 m off at 0.009 m sigma, the
+    /// others 0.005 m (median) at 0.009 m. This and the next term are added to the sigma in
+    /// `poses.csv` only: the sequence solution weighs the pairs by the ICP covariance and the
+    /// floor above, so that they do not move a pose.
+    pub sigma_floor_rmse_fraction: f64,
+    /// The written sigma's share of the ICP's covariance is this many times the covariance: it
+    /// counts each of its thousands of correspondences as an independent measurement, while the
+    /// local maps' errors are shared by neighbouring points over metres. Where the geometry
+    /// constrains a direction well the floor still dominates; along a weak one (a corridor the
+    /// 3D lidar pinned) this term is what grows. 16 (those sigmas times 4) was chosen on towns
+    /// 1005-1006, whose corridor pin beyond 5 sigma had an RMSE and fitness like the pins that
+    /// were covered.
+    pub sigma_correlation_factor: f64,
     /// A refined pose is accepted only when it is the only minimum of the local maps' cost along
     /// their weakest direction (a street that repeats along itself has several).
     pub ambiguity: crate::ambiguity::AmbiguityConfig,
@@ -117,6 +132,8 @@ impl Default for RefineConfig {
             sigma_floor_m: 0.004,
             sigma_floor_deg: 0.04,
             sigma_fitness_exponent: 2.0,
+            sigma_floor_rmse_fraction: 0.25,
+            sigma_correlation_factor: 16.0,
             ambiguity: crate::ambiguity::AmbiguityConfig::default(),
         }
     }
@@ -152,6 +169,18 @@ impl RefineConfig {
                 self.sigma_fitness_exponent,
                 0.0,
                 4.0,
+            ),
+            (
+                "refine.sigma_floor_rmse_fraction",
+                self.sigma_floor_rmse_fraction,
+                0.0,
+                10.0,
+            ),
+            (
+                "refine.sigma_correlation_factor",
+                self.sigma_correlation_factor,
+                1.0,
+                1e6,
             ),
             (
                 "refine.max_move_unconstrained_m",
@@ -278,17 +307,23 @@ pub fn refine(
         Levels::target(reference, &cfg.icp),
     );
     let raw = icp_prepared(&src, &Prepared::new(&tgt, &cfg.icp), window, &cfg.icp);
-    refine_with_candidate(raw, window, unconstrained, cfg).map_err(|(why, _)| why)
+    refine_with_candidate(raw, window, unconstrained, cfg)
+        .map(|(r, _)| r)
+        .map_err(|(why, _)| why)
 }
 
+/// Why a refinement was refused, and its result as a candidate for the sequence solution.
+type Refused = (String, Option<Box<crate::graph::Candidate>>);
+
 /// `refine` from the local maps' ICP result `raw`, and for a refinement that failed only its fitness or translation-constraint check,
-/// the result as a candidate for the sequence-level solution (`graph::Candidate`).
+/// the result as a candidate for the sequence-level solution (`graph::Candidate`); an accepted
+/// one with the variance its written sigma adds (`FrameResult::unmodelled`).
 fn refine_with_candidate(
     raw: IcpResult,
     window: &Isometry3<f64>,
     unconstrained: bool,
     cfg: &RefineConfig,
-) -> Result<IcpResult, (String, Option<Box<crate::graph::Candidate>>)> {
+) -> Result<(IcpResult, Matrix6<f64>), Refused> {
     // Scaled by 1/fitness^exponent (see `sigma_fitness_exponent`); a failed ICP's fitness may
     // be 0, and its result is refused below anyway.
     let inflate = raw.fitness.max(0.05).powf(-cfg.sigma_fitness_exponent);
@@ -304,6 +339,18 @@ fn refine_with_candidate(
         covariance: raw.covariance.map(|c| c + floor),
         ..raw.clone()
     };
+    // What the written sigma adds (`sigma_correlation_factor`, `sigma_floor_rmse_fraction`); a
+    // failed ICP's RMSE may be infinite, and its result is refused below anyway.
+    let rmse = if raw.inlier_rmse.is_finite() {
+        raw.inlier_rmse
+    } else {
+        0.0
+    };
+    let floor_excess =
+        ((cfg.sigma_floor_rmse_fraction * rmse).powi(2) - cfg.sigma_floor_m.powi(2)).max(0.0);
+    let unmodelled = raw.covariance.map_or(Matrix6::zeros(), |c| {
+        c * (cfg.sigma_correlation_factor - 1.0)
+    }) + crate::graph::diagonal(floor_excess, 0.0) * inflate;
     let max_move_m = if unconstrained {
         cfg.max_move_unconstrained_m
     } else {
@@ -330,7 +377,7 @@ fn refine_with_candidate(
             .map(Box::new);
         (why, candidate)
     })?;
-    Ok(r)
+    Ok((r, unmodelled))
 }
 
 /// Where a refinement's time went, seconds (`window_NNNN/relockit.json`, `bench/open3d_align.py`).
@@ -391,9 +438,9 @@ pub fn apply(
     });
     // A pose that is one of several minima along the street is no answer, and no candidate for
     // the sequence solution either.
-    let refined = refined.and_then(|res| {
+    let refined = refined.and_then(|(res, unmodelled)| {
         if !cfg.ambiguity.enabled {
-            return Ok(res);
+            return Ok((res, unmodelled));
         }
         let p =
             crate::ambiguity::probe_with(&qm, &rm, &res.target_from_source, &run, &cfg.ambiguity);
@@ -402,23 +449,25 @@ pub fn apply(
                 r.candidate = None;
                 Err(why)
             }
-            None => Ok(res),
+            None => Ok((res, unmodelled)),
         }
     });
     seconds.ambiguity = clock.elapsed().as_secs_f64();
     match (refined, corridor) {
-        (Ok(res), None) => {
+        (Ok((res, unmodelled)), None) => {
             r.solution.pose = Some(res.target_from_source);
             r.covariance = res.covariance;
+            r.unmodelled = Some(unmodelled);
             r.solution.reason = format!(
                 "refined with the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
                 res.fitness, res.inlier_rmse
             );
         }
-        (Ok(res), Some(path)) => {
+        (Ok((res, unmodelled)), Some(path)) => {
             r.solution.path = path;
             r.solution.pose = Some(res.target_from_source);
             r.covariance = res.covariance;
+            r.unmodelled = Some(unmodelled);
             r.solution.reason = format!(
                 "{}, pinned by the 3D lidar (fitness {:.2}, RMSE {:.3} m)",
                 if from_guess {
@@ -437,6 +486,7 @@ pub fn apply(
             r.solution.path = AlignPath::Failed;
             r.solution.pose = None;
             r.covariance = None;
+            r.unmodelled = None;
             r.solution.reason = format!(
                 "window solution not confirmed: the 3D lidar refinement {why}: could not align"
             );

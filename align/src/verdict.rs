@@ -23,6 +23,10 @@ pub struct FrameResult {
     /// A refinement that failed only its fitness or translation-constraint check: a measurement
     /// the sequence-level solution may use where it agrees with its neighbours (`graph`).
     pub candidate: Option<Candidate>,
+    /// Variance the written sigma adds to `covariance` (same frame): the local maps' error
+    /// shared by neighbouring correspondences, which neither the ICP's covariance nor the
+    /// sequence solution holds (`RefineConfig::sigma_correlation_factor`).
+    pub unmodelled: Option<Matrix6<f64>>,
 }
 
 /// A refinement that failed only its fitness or translation-constraint check: its pose and
