@@ -472,7 +472,7 @@ pub(super) fn write_report(
     md.push_str(
         "## Alignment accuracy (lidar ground truth against the renderer's exact truth)\n\n",
     );
-    md.push_str("Per sequence pair: camera pairs, aligned (of them bridged: pinned by the sequence-level solution from their neighbours), the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; a registered pair's sigma is its ICP covariance, which counts every correspondence as independent, plus `[refine] sigma_floor_m` / `sigma_floor_deg`; a bridged pair's is the pose graph's marginal).\n\n");
+    md.push_str("Per sequence pair: camera pairs, aligned (of them bridged: pinned by the sequence-level solution from their neighbours), the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; a registered pair's sigma is its ICP covariance, which counts every correspondence as independent, times `[refine] sigma_correlation_factor`, plus the floor `sigma_floor_m` (at least `sigma_floor_rmse_fraction` of the RMSE) / `sigma_floor_deg`; a bridged pair's is the pose graph's marginal).\n\n");
     md.push_str("| reference | query | camera pairs | aligned | bridged | refused as ambiguous | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
     md.push_str(
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
