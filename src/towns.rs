@@ -27,6 +27,10 @@ pub struct TownRow {
     /// Of the accepted pairs with a sigma: within 2 sigma, and beyond 5 sigma (translation).
     pub within_2_sigma: Option<f64>,
     pub beyond_5_sigma: usize,
+    /// Of the same pairs: the median sigma (how sharp the sigmas are, beside how well they
+    /// cover) and the largest error in sigmas, metres and a ratio.
+    pub median_sigma_m: Option<f64>,
+    pub max_error_in_sigmas: Option<f64>,
     /// The worst accepted pair: its sequence pair and reason.
     pub worst: String,
     pub seconds: f64,
@@ -83,6 +87,12 @@ impl TownRow {
                 sig.iter().filter(|(e, s)| *e <= 2.0 * s).count() as f64 / sig.len() as f64
             }),
             beyond_5_sigma: sig.iter().filter(|(e, s)| *e > 5.0 * s).count(),
+            median_sigma_m: (!sig.is_empty()).then(|| {
+                let mut s: Vec<f64> = sig.iter().map(|x| x.1).collect();
+                s.sort_by(f64::total_cmp);
+                relockit_core::stats::quantile_sorted(&s, 0.5)
+            }),
+            max_error_in_sigmas: sig.iter().map(|(e, s)| e / s).reduce(f64::max),
             worst,
             seconds,
         }
@@ -154,7 +164,7 @@ fn fmt(v: f64) -> String {
 /// The table of `rows` as Markdown.
 fn markdown(rows: &[TownRow], total: &TownRow) -> String {
     let mut md = String::from(
-        "| town (seed) | sequence pairs | camera pairs | aligned | ambiguous | median [m] | p95 [m] | max [m] | accepted > 0.1 m | within 2 sigma | beyond 5 sigma | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| town (seed) | sequence pairs | camera pairs | aligned | ambiguous | median [m] | p95 [m] | max [m] | accepted > 0.1 m | within 2 sigma | beyond 5 sigma | median sigma [m] | max error / sigma | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for r in rows.iter().chain(std::iter::once(total)) {
         let name = if std::ptr::eq(r, total) {
@@ -163,7 +173,7 @@ fn markdown(rows: &[TownRow], total: &TownRow) -> String {
             r.seed.to_string()
         };
         md.push_str(&format!(
-            "| {name} | {} | {} | {} ({:.1} %) | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
+            "| {name} | {} | {} | {} ({:.1} %) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
             r.sequence_pairs,
             r.camera_pairs,
             r.aligned,
@@ -176,6 +186,9 @@ fn markdown(rows: &[TownRow], total: &TownRow) -> String {
             r.within_2_sigma
                 .map_or("-".into(), |f| format!("{:.0} %", 100.0 * f)),
             r.beyond_5_sigma,
+            r.median_sigma_m.map_or("-".into(), fmt),
+            r.max_error_in_sigmas
+                .map_or("-".into(), |z| format!("{z:.1}")),
             r.seconds
         ));
     }
