@@ -546,6 +546,68 @@ mod tests {
         );
     }
 
+    /// The written sigma's terms: none with a factor of 1 and no RMSE floor; with the defaults,
+    /// the ICP's share 16 times and at least a quarter of the RMSE per axis; the pose and the
+    /// covariance the sequence solution weighs by are the same either way.
+    #[test]
+    fn the_written_sigma_terms_leave_the_pose_alone() {
+        let reference = street_cloud(30.0, 0.2, 4, 1);
+        let truth = Isometry3::translation(0.3, 0.1, 0.0);
+        // A second noisy copy: a residual of a few millimetres, so that the ICP has a covariance.
+        let query: Vec<Vector3<f64>> = street_cloud(30.0, 0.2, 4, 2)
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let jitter = 0.004 * ((i as f64 * 0.73).sin());
+                (truth.inverse() * Point3::from(*p)).coords + Vector3::new(0.0, jitter, jitter)
+            })
+            .collect();
+        let run = |cfg: &RefineConfig| {
+            let (src, tgt) = (
+                Levels::source(&query, &cfg.icp),
+                Levels::target(&reference, &cfg.icp),
+            );
+            let raw = icp_prepared(&src, &Prepared::new(&tgt, &cfg.icp), &truth, &cfg.icp);
+            refine_with_candidate(raw, &truth, false, cfg).expect("refined")
+        };
+        let plain = RefineConfig {
+            sigma_correlation_factor: 1.0,
+            sigma_floor_rmse_fraction: 0.0,
+            ..RefineConfig::default()
+        };
+        let (a, none) = run(&plain);
+        assert!(
+            none.norm() <= 1e-9 * a.covariance.map_or(1.0, |c| c.norm()),
+            "{none}"
+        );
+        let cfg = RefineConfig::default();
+        let (b, extra) = run(&cfg);
+        // The same pose and covariance (to the rounding of the ICP's parallel sums).
+        let moved = (a.target_from_source.inverse() * b.target_from_source)
+            .translation
+            .vector
+            .norm();
+        assert!(moved < 1e-12, "{moved} m");
+        let cov = b.covariance.expect("a covariance");
+        assert!((a.covariance.expect("a covariance") - cov).norm() <= 1e-9 * cov.norm());
+        let floor = cfg.sigma_floor_m.powi(2) * b.fitness.powf(-cfg.sigma_fitness_exponent);
+        for k in 0..3 {
+            // The ICP's share (the covariance less its floor) enters 15 more times, and the
+            // RMSE floor's excess over the fixed one on top.
+            let share = cov[(k, k)] - floor;
+            let rmse_floor = (cfg.sigma_floor_rmse_fraction * b.inlier_rmse).powi(2);
+            let excess = (rmse_floor - cfg.sigma_floor_m.powi(2)).max(0.0)
+                * b.fitness.powf(-cfg.sigma_fitness_exponent);
+            let want = 15.0 * share + excess;
+            assert!(
+                (extra[(k, k)] - want).abs() <= 1e-9 * want.max(1e-12),
+                "axis {k}: {} against {want}",
+                extra[(k, k)]
+            );
+        }
+        assert!(extra[(0, 0)] > 0.0);
+    }
+
     /// A window 0.7 m off along the street: beyond a 0.5 m limit for a window that was accepted,
     /// within reach for one whose translation was unconstrained, and the refined pose is the truth.
     #[test]
