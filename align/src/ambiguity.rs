@@ -22,7 +22,7 @@
 use nalgebra::{Isometry3, Matrix2, Point3, Translation3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::grid::{Grid, voxel_downsample};
+use crate::grid::{Grid, reach_beyond, voxel_downsample};
 use crate::icp::{IcpConfig, IcpResult, icp};
 use rayon::prelude::*;
 
@@ -215,7 +215,7 @@ fn profile(
                 .map(|t| {
                     let q = (t * Point3::from(*p)).coords;
                     let reach = last.map_or(radius, |j| {
-                        ((q - target.points()[j]).norm() * (1.0 + 1e-9) + 1e-12).min(radius)
+                        reach_beyond((q - target.points()[j]).norm(), radius)
                     });
                     let found = target.nearest(&q, reach);
                     last = found.map(|(j, _)| j);

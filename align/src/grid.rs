@@ -215,6 +215,13 @@ pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>>
     c.centroids()
 }
 
+/// The reach of a nearest-neighbour search whose answer is known to be at most `d` away (a point
+/// at that distance is a candidate): a hair more than `d`, so that the point stays inside after
+/// rounding, and never more than `max`.
+pub fn reach_beyond(d: f64, max: f64) -> f64 {
+    (d * (1.0 + 1e-9) + 1e-12).min(max)
+}
+
 /// A spatial index over a point set: the point indices grouped by voxel (ascending within
 /// each), found through a packed-key table.
 pub struct Grid<'a> {

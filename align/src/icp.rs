@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian_along};
 use serde::{Deserialize, Serialize};
 
-use crate::grid::{Grid, voxel_downsample};
+use crate::grid::{Grid, reach_beyond, voxel_downsample};
 use crate::normals::normal_at;
 
 /// One resolution of the coarse-to-fine schedule.
@@ -225,19 +225,12 @@ pub fn icp_prepared(
         covariance: None,
     };
     for ((stage, src), tgt) in cfg.stages.iter().zip(&source.points).zip(&target.stages) {
-        let grid = &tgt.grid;
         let kernel = Kernel::Huber(cfg.huber_fraction * stage.max_correspondence_m);
         let d = stage.max_correspondence_m;
         let mut partners = Partners::new(src.len());
         for _ in 0..stage.iterations {
             iterations += 1;
-            let m = Matcher {
-                tgt,
-                grid,
-                t: &t,
-                scale,
-                max_d: d,
-            };
+            let m = Matcher::new(tgt, &t, scale, d);
             let delta = if cfg.translation_only {
                 step::<3>(src, &m, &mut partners, kernel)
             } else if cfg.estimate_scale {
@@ -253,14 +246,7 @@ pub fn icp_prepared(
                 break;
             }
         }
-        let m = Matcher {
-            tgt,
-            grid,
-            t: &t,
-            scale,
-            max_d: d,
-        };
-        last = evaluate(src, &m, &mut partners);
+        last = evaluate(src, &Matcher::new(tgt, &t, scale, d), &mut partners);
     }
     IcpResult {
         target_from_source: t,
@@ -287,13 +273,21 @@ impl Partners {
 /// Finds source points' partners in a target level under the current transform.
 struct Matcher<'a, 'b> {
     tgt: &'a Target<'b>,
-    grid: &'a Grid<'b>,
     t: &'a Isometry3<f64>,
     scale: f64,
     max_d: f64,
 }
 
-impl Matcher<'_, '_> {
+impl<'a, 'b> Matcher<'a, 'b> {
+    fn new(tgt: &'a Target<'b>, t: &'a Isometry3<f64>, scale: f64, max_d: f64) -> Self {
+        Matcher {
+            tgt,
+            t,
+            scale,
+            max_d,
+        }
+    }
+
     /// The moved source point `p` and its partner with a normal, `(moved, partner index, normal)`;
     /// `last` is its previous partner, updated.
     #[inline]
@@ -303,13 +297,12 @@ impl Matcher<'_, '_> {
         last: &mut u32,
     ) -> Option<(Vector3<f64>, usize, Vector3<f64>)> {
         let pt = (self.t * nalgebra::Point3::from(p * self.scale)).coords;
-        // The previous partner bounds the nearest one's distance (a hair more, so that the
-        // partner itself stays inside the search after rounding).
+        // The previous partner bounds the nearest one's distance.
         let reach = match *last {
             u32::MAX => self.max_d,
-            j => ((pt - self.tgt.points[j as usize]).norm() * (1.0 + 1e-9) + 1e-12).min(self.max_d),
+            j => reach_beyond((pt - self.tgt.points[j as usize]).norm(), self.max_d),
         };
-        let found = self.grid.nearest(&pt, reach);
+        let found = self.tgt.grid.nearest(&pt, reach);
         *last = found.map_or(u32::MAX, |(j, _)| j as u32);
         let (j, _) = found?;
         let n = self.tgt.normal(j)?;
