@@ -22,7 +22,7 @@
 use nalgebra::{Isometry3, Matrix2, Point3, Translation3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::grid::{Grid, reach_beyond, voxel_downsample};
+use crate::grid::{Grid, reach_beyond, thin, voxel_downsample};
 use crate::icp::{IcpConfig, IcpResult, icp};
 use rayon::prelude::*;
 
@@ -256,11 +256,7 @@ pub fn probe_with(
     refine: &(dyn Fn(&Isometry3<f64>) -> IcpResult + Sync),
     cfg: &AmbiguityConfig,
 ) -> Probe {
-    let mut src = voxel_downsample(source, cfg.voxel_m);
-    if src.len() > cfg.max_points {
-        let stride = src.len().div_ceil(cfg.max_points);
-        src = src.into_iter().step_by(stride).collect();
-    }
+    let src = thin(voxel_downsample(source, cfg.voxel_m), cfg.max_points);
     let tgt = voxel_downsample(target, cfg.voxel_m);
     let grid = Grid::new(&tgt, cfg.radius_m);
     let direction = weakest_direction(&src, &grid, t, cfg.radius_m);

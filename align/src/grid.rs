@@ -215,6 +215,15 @@ pub fn voxel_downsample(points: &[Vector3<f64>], size: f64) -> Vec<Vector3<f64>>
     c.centroids()
 }
 
+/// At most `max` of `points` (0 = all), an even stride through them.
+pub fn thin(points: Vec<Vector3<f64>>, max: usize) -> Vec<Vector3<f64>> {
+    if max == 0 || points.len() <= max {
+        return points;
+    }
+    let stride = points.len().div_ceil(max);
+    points.into_iter().step_by(stride).collect()
+}
+
 /// The reach of a nearest-neighbour search whose answer is known to be at most `d` away (a point
 /// at that distance is a candidate): a hair more than `d`, so that the point stays inside after
 /// rounding, and never more than `max`.

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use relockit_core::solver::{Kernel, NormalEquationsN, apply_left, lm_step, point_jacobian_along};
 use serde::{Deserialize, Serialize};
 
-use crate::grid::{Grid, reach_beyond, voxel_downsample};
+use crate::grid::{Grid, reach_beyond, thin, voxel_downsample};
 use crate::normals::normal_at;
 
 /// One resolution of the coarse-to-fine schedule.
@@ -152,14 +152,7 @@ impl Levels {
     pub fn source(cloud: &[Vector3<f64>], cfg: &IcpConfig) -> Levels {
         Levels {
             points: (cfg.stages.iter())
-                .map(|stage| {
-                    let mut src = prepare(cloud, stage.voxel_m);
-                    if cfg.max_source_points > 0 && src.len() > cfg.max_source_points {
-                        let stride = src.len().div_ceil(cfg.max_source_points);
-                        src = src.into_iter().step_by(stride).collect();
-                    }
-                    src
-                })
+                .map(|stage| thin(prepare(cloud, stage.voxel_m), cfg.max_source_points))
                 .collect(),
         }
     }

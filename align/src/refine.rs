@@ -302,11 +302,7 @@ pub fn refine(
     unconstrained: bool,
     cfg: &RefineConfig,
 ) -> Result<IcpResult, String> {
-    let (src, tgt) = (
-        Levels::source(query, &cfg.icp),
-        Levels::target(reference, &cfg.icp),
-    );
-    let raw = icp_prepared(&src, &Prepared::new(&tgt, &cfg.icp), window, &cfg.icp);
+    let raw = icp(query, reference, window, &cfg.icp);
     refine_with_candidate(raw, window, unconstrained, cfg)
         .map(|(r, _)| r)
         .map_err(|(why, _)| why)

@@ -184,11 +184,14 @@ pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
             verdict(slo, shi)
         );
     };
-    let gn_runs = rows
-        .iter()
-        .filter(|t| model_of(&t.run) == "gn")
-        .map(|t| t.run.clone());
-    for gn in gn_runs {
+    // The runs of one model, every seed (`gn`, `gn-seed1`, ...).
+    let runs_of = |model: &str| -> Vec<String> {
+        rows.iter()
+            .filter(|t| model_of(&t.run) == model)
+            .map(|t| t.run.clone())
+            .collect()
+    };
+    for gn in runs_of("gn") {
         let suffix = gn.strip_prefix("gn").unwrap_or("");
         let a = format!("features-{gn}");
         let mut claims = vec![
@@ -207,11 +210,7 @@ pub(super) fn claims_table(rows: &[TrainRow], summary: &Summary) -> String {
     }
     // Beyond the paper: the pose-level loss (features trained through the tracker's steps)
     // against GN-Net of the same seed and against the best indirect baseline.
-    let pose_runs = rows
-        .iter()
-        .filter(|t| model_of(&t.run) == "pose")
-        .map(|t| t.run.clone());
-    for pose in pose_runs {
+    for pose in runs_of("pose") {
         let suffix = pose.strip_prefix("pose").unwrap_or("");
         let a = format!("features-{pose}");
         claim_row(
