@@ -263,6 +263,10 @@ impl Layout {
             || (name.starts_with("recording")
                 && (name.ends_with(".rrd") || name.ends_with(".rrd.partial")))
             || (name.starts_with('.') && name.contains(".tmp-"))
+            // A run claiming the folder writes its manifest under this name for an instant
+            // (`gen`'s `check_existing`): a run started beside it must not take it for a
+            // foreign file.
+            || name.starts_with("benchmark.json.claim-")
     }
 }
 
