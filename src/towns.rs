@@ -19,6 +19,8 @@ pub struct TownRow {
     pub aligned: usize,
     /// Refused as ambiguous along the street (a second minimum of the alignment cost).
     pub ambiguous: usize,
+    /// Refused because their sigma was above `[refine] max_sigma_m`.
+    pub uncertain: usize,
     pub median_m: f64,
     pub p95_m: f64,
     pub max_m: f64,
@@ -75,10 +77,8 @@ impl TownRow {
             sequence_pairs,
             camera_pairs: rows.len(),
             aligned: accepted.len(),
-            ambiguous: rows
-                .iter()
-                .filter(|r| r.path == AlignPath::Failed && r.reason.contains("ambiguous"))
-                .count(),
+            ambiguous: rows.iter().filter(|r| r.refused_as_ambiguous()).count(),
+            uncertain: rows.iter().filter(|r| r.refused_as_uncertain()).count(),
             median_m: q(0.5),
             p95_m: q(0.95),
             max_m: err.last().copied().unwrap_or(f64::NAN),
@@ -164,7 +164,7 @@ fn fmt(v: f64) -> String {
 /// The table of `rows` as Markdown.
 fn markdown(rows: &[TownRow], total: &TownRow) -> String {
     let mut md = String::from(
-        "| town (seed) | sequence pairs | camera pairs | aligned | ambiguous | median [m] | p95 [m] | max [m] | accepted > 0.1 m | within 2 sigma | beyond 5 sigma | median sigma [m] | max error / sigma | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| town (seed) | sequence pairs | camera pairs | aligned | ambiguous | sigma above limit | median [m] | p95 [m] | max [m] | accepted > 0.1 m | within 2 sigma | beyond 5 sigma | median sigma [m] | max error / sigma | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for r in rows.iter().chain(std::iter::once(total)) {
         let name = if std::ptr::eq(r, total) {
@@ -173,12 +173,13 @@ fn markdown(rows: &[TownRow], total: &TownRow) -> String {
             r.seed.to_string()
         };
         md.push_str(&format!(
-            "| {name} | {} | {} | {} ({:.1} %) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
+            "| {name} | {} | {} | {} ({:.1} %) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
             r.sequence_pairs,
             r.camera_pairs,
             r.aligned,
             100.0 * r.aligned as f64 / r.camera_pairs.max(1) as f64,
             r.ambiguous,
+            r.uncertain,
             fmt(r.median_m),
             fmt(r.p95_m),
             fmt(r.max_m),

@@ -46,6 +46,56 @@ pub(crate) fn camera_sigma(
     )
 }
 
+/// The largest translation sigma written for a frame pair's camera pairs (`poses.csv`): its
+/// covariance and unmodelled variance carried to each camera pair of `pairs` at its frames.
+/// `None` without a pose or a covariance.
+pub(crate) fn written_sigma_m(ds: &Dataset, r: &FrameResult, pairs: &[Pair]) -> Option<f64> {
+    let pose = r.solution.pose?;
+    let cov = r.covariance.map(|c| r.unmodelled.map_or(c, |u| c + u))?;
+    let rig = ds.manifest.rig();
+    pairs
+        .iter()
+        .filter(|p| (p.ref_frame, p.query_frame) == (r.ref_frame, r.query_frame))
+        .filter_map(|p| {
+            let (rc, qc) = (rig.camera(&p.ref_camera)?, rig.camera(&p.query_camera)?);
+            let est = rc.vehicle_from_cam.inverse() * pose * qc.vehicle_from_cam;
+            Some(camera_sigma(&cov, &rc.vehicle_from_cam.inverse(), &est).0)
+        })
+        .reduce(f64::max)
+}
+
+/// Refuses the frame pairs whose written translation sigma (`written_sigma_m`) is above `max_sigma_m`
+/// (`RefineConfig::max_sigma_m`): "could not align: sigma X m above ...", with why it had been
+/// accepted. Runs after the sequence solution, so no other pair's pose changes. The number
+/// refused.
+pub(crate) fn refuse_uncertain(
+    results: &mut [FrameResult],
+    max_sigma_m: f64,
+    written_sigma_m: impl Fn(&FrameResult) -> Option<f64>,
+) -> usize {
+    let mut refused = 0;
+    for r in results.iter_mut() {
+        let Some(s) = written_sigma_m(r).filter(|s| *s > max_sigma_m) else {
+            continue;
+        };
+        let before = if r.solution.reason.is_empty() {
+            String::new()
+        } else {
+            format!("; it was {}", r.solution.reason)
+        };
+        r.solution.reason = format!(
+            "could not align: sigma {s:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m{before}"
+        );
+        r.solution.path = AlignPath::Failed;
+        r.solution.pose = None;
+        r.solution.sigma = None;
+        r.covariance = None;
+        r.unmodelled = None;
+        refused += 1;
+    }
+    refused
+}
+
 /// What an alignment did.
 #[derive(Clone, Debug, Serialize)]
 pub struct AlignSummary {
@@ -357,5 +407,52 @@ mod tests {
             assert!((st - dt).abs() < 1e-4 * dt.max(1.0), "{i}: {st} vs {dt}");
             assert!((sr - dr).abs() < 1e-3 * dr.max(1.0), "{i}: {sr} vs {dr}");
         }
+    }
+
+    /// A pair whose written sigma is above the limit is refused with the sigma and why it had
+    /// been accepted; one below it, and a failed one, are left as they were.
+    #[test]
+    fn a_pair_above_the_sigma_limit_is_refused_and_says_why() {
+        let result = |k: usize, sigma: f64| FrameResult {
+            ref_frame: k,
+            query_frame: k,
+            solution: Solution {
+                path: AlignPath::Chained,
+                fitness: 0.5,
+                inlier_rmse_m: 0.02,
+                iterations: 10,
+                pose: Some(Pose::identity()),
+                sigma: None,
+                reason: "pinned by the 3D lidar".into(),
+            },
+            unconstrained: None,
+            // Translation variance per axis: sigma^2 / 3, so the RMS norm is `sigma`.
+            covariance: Some(crate::graph::diagonal(sigma * sigma / 3.0, 0.0)),
+            candidate: None,
+            unmodelled: None,
+        };
+        let mut failed = result(2, 0.1);
+        failed.solution.path = AlignPath::Failed;
+        failed.solution.pose = None;
+        let mut results = vec![result(0, 0.01), result(1, 0.03), failed];
+        let sigma_of = |r: &FrameResult| {
+            let c = r.covariance?;
+            r.solution.pose?;
+            Some(c.fixed_view::<3, 3>(0, 0).trace().sqrt())
+        };
+        assert_eq!(refuse_uncertain(&mut results, 0.025, sigma_of), 1);
+        assert_eq!(results[0].solution.path, AlignPath::Chained);
+        assert!(results[0].solution.pose.is_some());
+        let r = &results[1].solution;
+        assert_eq!(r.path, AlignPath::Failed);
+        assert!(r.pose.is_none() && results[1].covariance.is_none());
+        assert!(
+            r.reason
+                .contains("sigma 0.030 m above [refine] max_sigma_m 0.025 m")
+                && r.reason.contains("pinned by the 3D lidar"),
+            "{}",
+            r.reason
+        );
+        assert_eq!(results[2].solution.reason, "pinned by the 3D lidar");
     }
 }

@@ -239,6 +239,16 @@ pub fn align_sequences(
                 g.bridged, g.candidates_used, g.still_failed, g.open_ends
             ));
         }
+        let uncertain =
+            crate::output::refuse_uncertain(&mut results, cfg.refine.max_sigma_m, |r| {
+                crate::output::written_sigma_m(ds, r, &pairs)
+            });
+        if uncertain > 0 {
+            say(&format!(
+                "{uncertain} pairs refused: their sigma is above [refine] max_sigma_m ({} m)",
+                cfg.refine.max_sigma_m
+            ));
+        }
         for r in &results {
             if let (AlignPath::Bridged, Some(p)) = (r.solution.path, &r.solution.pose) {
                 let qc = qs.accumulate(r.query_frame, cfg.window_m, cfg.accumulate_voxel_m);

@@ -82,6 +82,12 @@ pub struct RefineConfig {
     /// 1005-1006, whose corridor pin beyond 5 sigma had an RMSE and fitness like the pins that
     /// were covered.
     pub sigma_correlation_factor: f64,
+    /// A pair whose written translation sigma (`poses.csv`, the largest of its camera pairs) is
+    /// above this is refused, after the sequence solution: the largest error measured on the
+    /// random towns 1005-1016 was 3.7 of its sigmas, so a pair at 0.025 m is within 0.1 m at 4
+    /// sigmas. On those towns it refused 1.4 % of the camera pairs (5.6 % of the worst town),
+    /// among them a corridor pin 0.108 m off at a sigma of 0.031 m.
+    pub max_sigma_m: f64,
     /// A refined pose is accepted only when it is the only minimum of the local maps' cost along
     /// their weakest direction (a street that repeats along itself has several).
     pub ambiguity: crate::ambiguity::AmbiguityConfig,
@@ -134,6 +140,7 @@ impl Default for RefineConfig {
             sigma_fitness_exponent: 2.0,
             sigma_floor_rmse_fraction: 0.25,
             sigma_correlation_factor: 16.0,
+            max_sigma_m: 0.025,
             ambiguity: crate::ambiguity::AmbiguityConfig::default(),
         }
     }
@@ -182,6 +189,7 @@ impl RefineConfig {
                 1.0,
                 1e6,
             ),
+            ("refine.max_sigma_m", self.max_sigma_m, 0.0, 100.0),
             (
                 "refine.max_move_unconstrained_m",
                 self.max_move_unconstrained_m,

@@ -39,18 +39,16 @@ pub(super) struct AlignRow {
     /// Camera pairs refused as ambiguous along the street (a second minimum of the alignment
     /// cost, `relockit_align::ambiguity`).
     pub(super) ambiguous: usize,
+    /// Camera pairs refused because their sigma was above `[refine] max_sigma_m`.
+    pub(super) uncertain: usize,
 }
 
 pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
     let dir = bench.join("alignment").join(format!("{r}__{q}"));
     let e = relockit_core::outputs::alignment::read_errors(&dir)?;
-    let ambiguous = relockit_core::outputs::alignment::read_poses(&dir)?
-        .iter()
-        .filter(|p| {
-            p.path == relockit_core::outputs::alignment::AlignPath::Failed
-                && p.reason.contains("ambiguous")
-        })
-        .count();
+    let rows = relockit_core::outputs::alignment::read_poses(&dir)?;
+    let ambiguous = rows.iter().filter(|p| p.refused_as_ambiguous()).count();
+    let uncertain = rows.iter().filter(|p| p.refused_as_uncertain()).count();
     // Nothing aligned: no statistics (NaN, null in report.json), not zeros.
     let stat = |v: f64| if e.aligned == 0 { f64::NAN } else { v };
     Ok(AlignRow {
@@ -68,6 +66,7 @@ pub(super) fn align_row(bench: &Path, r: &str, q: &str) -> Result<AlignRow> {
         rotation_within_2_sigma: e.rotation_within_2_sigma,
         bridged: e.bridged,
         ambiguous,
+        uncertain,
     })
 }
 
@@ -471,30 +470,31 @@ pub(super) fn write_report(
     md.push_str(
         "## Alignment accuracy (lidar ground truth against the renderer's exact truth)\n\n",
     );
-    md.push_str("Per sequence pair: camera pairs, aligned (of them bridged: pinned by the sequence-level solution from their neighbours), the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; a registered pair's sigma is its ICP covariance, which counts every correspondence as independent, times `[refine] sigma_correlation_factor`, plus the floor `sigma_floor_m` (at least `sigma_floor_rmse_fraction` of the RMSE) / `sigma_floor_deg`; a bridged pair's is the pose graph's marginal).\n\n");
-    md.push_str("| reference | query | camera pairs | aligned | bridged | refused as ambiguous | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
+    md.push_str("Per sequence pair: camera pairs, aligned (of them bridged: pinned by the sequence-level solution from their neighbours), the error of the aligned `refcam_from_querycam`, and the calibration of the per-pair sigmas in `poses.csv` (the share of aligned pairs whose error is within 2 sigma; a registered pair's sigma is its ICP covariance, which counts every correspondence as independent, times `[refine] sigma_correlation_factor`, plus the floor `sigma_floor_m` (at least `sigma_floor_rmse_fraction` of the RMSE) / `sigma_floor_deg`; a bridged pair's is the pose graph's marginal). Refused: a pair whose alignment cost has a second minimum along the street (ambiguous), or whose sigma is above `[refine] max_sigma_m`.\n\n");
+    md.push_str("| reference | query | camera pairs | aligned | bridged | refused as ambiguous | refused: sigma above limit | t median [m] | t p95 [m] | t max [m] | r median [deg] | r p95 [deg] | r max [deg] | t within 2 sigma | r within 2 sigma |\n");
     md.push_str(
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for a in &align_rows {
         if a.aligned == 0 {
             // No error statistics without an aligned pair (not zeros).
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | 0 | 0 | {} | - | - | - | - | - | - | - | - |",
-                a.reference, a.query, a.camera_pairs, a.ambiguous
+                "| {} | {} | {} | 0 | 0 | {} | {} | - | - | - | - | - | - | - | - |",
+                a.reference, a.query, a.camera_pairs, a.ambiguous, a.uncertain
             );
             continue;
         }
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |",
             a.reference,
             a.query,
             a.camera_pairs,
             a.aligned,
             a.bridged,
             a.ambiguous,
+            a.uncertain,
             a.translation_median_m,
             a.translation_p95_m,
             a.translation_max_m,

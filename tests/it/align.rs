@@ -455,6 +455,14 @@ length_m = 28.0
             r.query_frame,
             r.reason
         );
+        // No accepted pair's written sigma is above `[refine] max_sigma_m` (0.025 m).
+        let sigma = r.sigma_translation_m.expect("an accepted pair's sigma");
+        assert!(
+            sigma <= 0.025,
+            "frames {} / {}: accepted at sigma {sigma:.3} m",
+            r.ref_frame,
+            r.query_frame
+        );
     }
     eprintln!(
         "{accepted} of {} camera pairs accepted, none over 0.1 m",

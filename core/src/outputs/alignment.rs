@@ -255,6 +255,18 @@ pub struct Solution {
 }
 
 impl PoseRow {
+    /// Refused because its written sigma was above `[refine] max_sigma_m`.
+    pub fn refused_as_uncertain(&self) -> bool {
+        self.path == AlignPath::Failed && self.reason.contains("max_sigma_m")
+    }
+
+    /// Refused as ambiguous along the street (a second minimum of the alignment cost).
+    pub fn refused_as_ambiguous(&self) -> bool {
+        self.path == AlignPath::Failed
+            && self.reason.contains("ambiguous")
+            && !self.refused_as_uncertain()
+    }
+
     /// A camera pair's row: its ids, the solution (its pose `refcam_from_querycam`) and its error
     /// against the truth (`(translation m, rotation deg)`) when known.
     pub fn new(p: &Pair, s: &Solution, error: Option<(f64, f64)>) -> Self {
