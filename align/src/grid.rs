@@ -320,7 +320,7 @@ impl<'a> Grid<'a> {
     /// Calls `f` for every point within `radius` of `q`, visiting only the cells the sphere's
     /// bounding box overlaps (with cells as large as the radius, 8 instead of 27).
     #[inline]
-    fn visit(&self, q: &Vector3<f64>, radius: f64, mut f: impl FnMut(u32, f64)) {
+    fn visit(&self, q: &Vector3<f64>, radius: f64, mut f: impl FnMut(u32, f64, &Vector3<f64>)) {
         let r = Vector3::repeat(radius);
         let (lo, hi) = (key(&(q - r), self.size), key(&(q + r), self.size));
         let r2 = radius * radius;
@@ -331,7 +331,7 @@ impl<'a> Grid<'a> {
                     for (&i, p) in self.ids[a..b].iter().zip(&self.sorted[a..b]) {
                         let d2 = (p - q).norm_squared();
                         if d2 <= r2 {
-                            f(i, d2);
+                            f(i, d2, p);
                         }
                     }
                 }
@@ -342,7 +342,7 @@ impl<'a> Grid<'a> {
     /// The nearest point within `max_dist`: `(index, distance)`.
     pub fn nearest(&self, q: &Vector3<f64>, max_dist: f64) -> Option<(usize, f64)> {
         let mut best: Option<(u32, f64)> = None;
-        self.visit(q, max_dist, |i, d2| {
+        self.visit(q, max_dist, |i, d2, _| {
             if best.is_none_or(|(bi, bd)| d2 < bd || (d2 == bd && i < bi)) {
                 best = Some((i, d2));
             }
@@ -353,9 +353,33 @@ impl<'a> Grid<'a> {
     /// Indices of all points within `radius`, nearest first (ties by index).
     pub fn within(&self, q: &Vector3<f64>, radius: f64) -> Vec<(usize, f64)> {
         let mut out = Vec::new();
-        self.visit(q, radius, |i, d2| out.push((i as usize, d2)));
+        self.visit(q, radius, |i, d2, _| out.push((i as usize, d2)));
         out.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         out.into_iter().map(|(i, d2)| (i, d2.sqrt())).collect()
+    }
+
+    /// The first `k` of `within(q, radius)` into `out` (cleared first) as `(squared distance,
+    /// index, point)`, in the same order: the `k` nearest are selected before only they are
+    /// sorted, and the buffer is the caller's (one per thread in `normals`).
+    pub fn nearest_k(
+        &self,
+        q: &Vector3<f64>,
+        radius: f64,
+        k: usize,
+        out: &mut Vec<(f64, u32, Vector3<f64>)>,
+    ) {
+        out.clear();
+        self.visit(q, radius, |i, d2, p| out.push((d2, i, *p)));
+        let order = |a: &(f64, u32, Vector3<f64>), b: &(f64, u32, Vector3<f64>)| {
+            a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
+        };
+        if k == 0 {
+            out.clear();
+        } else if out.len() > k {
+            out.select_nth_unstable_by(k - 1, order);
+            out.truncate(k);
+        }
+        out.sort_unstable_by(order);
     }
 }
 
@@ -386,7 +410,17 @@ mod tests {
                 .min_by(|a, b| a.1.total_cmp(&b.1));
             assert_eq!(grid.nearest(&q, 1.5).map(|x| x.0), brute.map(|x| x.0));
             let n = pts.iter().filter(|p| (*p - q).norm() <= 1.2).count();
-            assert_eq!(grid.within(&q, 1.2).len(), n);
+            let all = grid.within(&q, 1.2);
+            assert_eq!(all.len(), n);
+            let mut first = Vec::new();
+            for k in [0, 1, 7, n, n + 3] {
+                grid.nearest_k(&q, 1.2, k, &mut first);
+                let ids: Vec<usize> = first.iter().map(|x| x.1 as usize).collect();
+                let want: Vec<usize> = all.iter().take(k).map(|x| x.0).collect();
+                assert_eq!(ids, want, "k = {k}");
+                assert!(first.iter().all(|(d2, i, p)| *p == pts[*i as usize]
+                    && (d2.sqrt() - (p - q).norm()).abs() < 1e-12));
+            }
         }
         let down = voxel_downsample(&pts, 1.0);
         assert!(down.len() < pts.len() && !down.is_empty());

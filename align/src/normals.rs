@@ -34,18 +34,23 @@ pub fn normal_at(
     max_neighbours: usize,
     viewpoint: &Vector3<f64>,
 ) -> Option<Vector3<f64>> {
-    let pts = grid.points();
-    let nb = grid.within(p, radius);
-    if nb.len() < 3 {
-        return None;
+    thread_local! {
+        static NEIGHBOURS: std::cell::RefCell<Vec<(f64, u32, Vector3<f64>)>> =
+            const { std::cell::RefCell::new(Vec::new()) };
     }
-    let nb = &nb[..nb.len().min(max_neighbours)];
-    let mean = nb.iter().map(|(i, _)| pts[*i]).sum::<Vector3<f64>>() / nb.len() as f64;
-    let mut cov = Matrix3::zeros();
-    for (i, _) in nb {
-        let d = pts[*i] - mean;
-        cov += d * d.transpose();
-    }
+    let cov = NEIGHBOURS.with_borrow_mut(|nb| {
+        grid.nearest_k(p, radius, max_neighbours, nb);
+        if nb.len() < 3 {
+            return None;
+        }
+        let mean = nb.iter().map(|x| x.2).sum::<Vector3<f64>>() / nb.len() as f64;
+        let mut cov = Matrix3::zeros();
+        for x in nb.iter() {
+            let d = x.2 - mean;
+            cov += d * d.transpose();
+        }
+        Some(cov)
+    })?;
     let eig = SymmetricEigen::new(cov);
     let k = eig.eigenvalues.imin();
     // A neighbourhood along a line (one ring of a spinning lidar, one scan line) has no
