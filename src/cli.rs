@@ -515,6 +515,11 @@ pub enum BenchCommand {
         /// Where the towns and the table go (a town already there is reused).
         #[arg(long, default_value = "bench-out/towns")]
         out: PathBuf,
+        /// Count the accepted pairs whose sigma is above this (metres) as refused, as
+        /// `[refine] max_sigma_m` would: to choose that limit on towns already aligned (a limit
+        /// above the one they were aligned with cannot give back what it refused).
+        #[arg(long)]
+        max_sigma: Option<f64>,
         /// No progress bars.
         #[arg(long)]
         no_progress: bool,

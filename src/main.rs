@@ -293,9 +293,10 @@ fn run(cli: &Cli) -> Result<()> {
                 BenchCommand::Towns {
                     seeds,
                     out,
+                    max_sigma,
                     no_progress,
                 },
-        } => towns::bench_towns(out, seeds.clone(), !no_progress),
+        } => towns::bench_towns(out, seeds.clone(), *max_sigma, !no_progress),
         Command::Bench {
             what:
                 BenchCommand::Render {

@@ -197,7 +197,32 @@ fn markdown(rows: &[TownRow], total: &TownRow) -> String {
 }
 
 /// Aligns the random towns of `seeds` under `out` and prints their table.
-pub fn bench_towns(out: &Path, seeds: std::ops::Range<u64>, progress: bool) -> Result<()> {
+/// The accepted rows whose sigma is above `max_sigma_m`, refused as the alignment's
+/// `[refine] max_sigma_m` refuses them (`--max-sigma`: a limit chosen on towns already aligned).
+fn refuse_above(rows: &mut [PoseRow], max_sigma_m: f64) {
+    for r in rows.iter_mut() {
+        if let Some(s) = r
+            .sigma_translation_m
+            .filter(|s| r.path != AlignPath::Failed && *s > max_sigma_m)
+        {
+            r.path = AlignPath::Failed;
+            r.reason = format!(
+                "could not align: sigma {s:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m (--max-sigma); it was {}",
+                r.reason
+            );
+        }
+    }
+}
+
+pub fn bench_towns(
+    out: &Path,
+    seeds: std::ops::Range<u64>,
+    max_sigma_m: Option<f64>,
+    progress: bool,
+) -> Result<()> {
+    if let Some(m) = max_sigma_m.filter(|m| !(m.is_finite() && *m > 0.0)) {
+        anyhow::bail!("--max-sigma {m}: must be a positive number of metres");
+    }
     std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
     let mut rows = Vec::new();
     let mut all = Vec::new();
@@ -205,7 +230,10 @@ pub fn bench_towns(out: &Path, seeds: std::ops::Range<u64>, progress: bool) -> R
     let t_all = std::time::Instant::now();
     for seed in seeds.clone() {
         let t0 = std::time::Instant::now();
-        let (n, r) = town(out, seed, progress)?;
+        let (n, mut r) = town(out, seed, progress)?;
+        if let Some(m) = max_sigma_m {
+            refuse_above(&mut r, m);
+        }
         let row = TownRow::of(seed, n, &r, t0.elapsed().as_secs_f64());
         eprintln!(
             "town {seed}: {} of {} camera pairs aligned, median {} m, max {} m, {} over 0.1 m ({:.0} s)",
@@ -228,8 +256,15 @@ pub fn bench_towns(out: &Path, seeds: std::ops::Range<u64>, progress: bool) -> R
             f(a).total_cmp(&f(b))
         })
         .map(|r| r.seed);
+    let (flag, settings) = match max_sigma_m {
+        Some(m) => (
+            format!(" --max-sigma {m}"),
+            format!("default settings but pairs with a sigma above {m} m refused"),
+        ),
+        None => (String::new(), "default settings".to_string()),
+    };
     let mut md = format!(
-        "Lidar alignment over the random towns {}..{} (`relockit bench towns --seeds {}..{}`), default settings, every sequence pair of every route; translation error of the accepted camera pairs against the exact truth.\n\n",
+        "Lidar alignment over the random towns {}..{} (`relockit bench towns --seeds {}..{}{flag}`), {settings}, every sequence pair of every route; translation error of the accepted camera pairs against the exact truth.\n\n",
         seeds.start, seeds.end, seeds.start, seeds.end
     );
     md.push_str(&markdown(&rows, &total));
@@ -247,4 +282,48 @@ pub fn bench_towns(out: &Path, seeds: std::ops::Range<u64>, progress: bool) -> R
         serde_json::to_string_pretty(&serde_json::json!({"towns": rows, "all": total}))?.as_bytes(),
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(sigma: Option<f64>, path: AlignPath) -> PoseRow {
+        let pair = relockit_core::pairs::Pair {
+            ref_sequence: "a".into(),
+            ref_frame: 0,
+            ref_camera: "front".into(),
+            query_sequence: "b".into(),
+            query_frame: 0,
+            query_camera: "front".into(),
+            refcam_from_querycam: None,
+        };
+        let solution = relockit_core::outputs::alignment::Solution {
+            path,
+            fitness: 0.5,
+            inlier_rmse_m: 0.02,
+            iterations: 10,
+            pose: (path != AlignPath::Failed).then(relockit_core::pose::Pose::identity),
+            sigma: sigma.map(|s| (s, 0.1)),
+            reason: "pinned by the 3D lidar".into(),
+        };
+        PoseRow::new(&pair, &solution, Some((0.01, 0.05)))
+    }
+
+    /// `--max-sigma` refuses the accepted rows above it as the alignment's limit does, and the
+    /// table counts them apart from the ambiguous ones and leaves them out of the errors.
+    #[test]
+    fn a_sigma_limit_refuses_the_rows_above_it() {
+        let mut rows = vec![
+            row(Some(0.01), AlignPath::Chained),
+            row(Some(0.04), AlignPath::Chained),
+            row(None, AlignPath::Failed),
+        ];
+        refuse_above(&mut rows, 0.025);
+        assert!(rows[1].refused_as_uncertain() && !rows[1].refused_as_ambiguous());
+        assert!(!rows[0].refused_as_uncertain() && !rows[2].refused_as_uncertain());
+        let t = TownRow::of(1, 1, &rows, 0.0);
+        assert_eq!((t.aligned, t.uncertain, t.ambiguous), (1, 1, 0));
+        assert_eq!(t.median_sigma_m, Some(0.01));
+    }
 }
