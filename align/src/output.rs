@@ -64,17 +64,17 @@ pub(crate) fn written_sigma_m(ds: &Dataset, r: &FrameResult, pairs: &[Pair]) -> 
         .reduce(f64::max)
 }
 
-/// Refuses the frame pairs whose written translation sigma (`written_sigma_m`) is above `max_sigma_m`
-/// (`RefineConfig::max_sigma_m`): "could not align: sigma X m above ...", with why it had been
-/// accepted. Runs after the sequence solution, so no other pair's pose changes. The number
-/// refused.
+/// Refuses the frame pairs whose written translation sigma (`written_sigma_m`) is above
+/// `max_sigma_m` (`RefineConfig::max_sigma_m`): "could not align: sigma X m above ...", with why
+/// it had been accepted. Runs after the sequence solution, so no other pair's pose changes. The
+/// indices of the pairs refused.
 pub(crate) fn refuse_uncertain(
     results: &mut [FrameResult],
     max_sigma_m: f64,
     written_sigma_m: impl Fn(&FrameResult) -> Option<f64>,
-) -> usize {
-    let mut refused = 0;
-    for r in results.iter_mut() {
+) -> Vec<usize> {
+    let mut refused = Vec::new();
+    for (k, r) in results.iter_mut().enumerate() {
         let Some(s) = written_sigma_m(r).filter(|s| *s > max_sigma_m) else {
             continue;
         };
@@ -91,7 +91,7 @@ pub(crate) fn refuse_uncertain(
         r.solution.sigma = None;
         r.covariance = None;
         r.unmodelled = None;
-        refused += 1;
+        refused.push(k);
     }
     refused
 }
@@ -440,7 +440,7 @@ mod tests {
             r.solution.pose?;
             Some(c.fixed_view::<3, 3>(0, 0).trace().sqrt())
         };
-        assert_eq!(refuse_uncertain(&mut results, 0.025, sigma_of), 1);
+        assert_eq!(refuse_uncertain(&mut results, 0.025, sigma_of), [1]);
         assert_eq!(results[0].solution.path, AlignPath::Chained);
         assert!(results[0].solution.pose.is_some());
         let r = &results[1].solution;

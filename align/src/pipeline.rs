@@ -243,11 +243,16 @@ pub fn align_sequences(
             crate::output::refuse_uncertain(&mut results, cfg.refine.max_sigma_m, |r| {
                 crate::output::written_sigma_m(ds, r, &pairs)
             });
-        if uncertain > 0 {
+        if !uncertain.is_empty() {
             say(&format!(
-                "{uncertain} pairs refused: their sigma is above [refine] max_sigma_m ({} m)",
+                "{} pairs refused: their sigma is above [refine] max_sigma_m ({} m)",
+                uncertain.len(),
                 cfg.refine.max_sigma_m
             ));
+        }
+        for &k in &uncertain {
+            let r = &results[k];
+            recorder.log_refused(r.query_frame, &r.solution.reason)?;
         }
         for r in &results {
             if let (AlignPath::Bridged, Some(p)) = (r.solution.path, &r.solution.pose) {

@@ -235,6 +235,26 @@ impl AlignRecorder {
         self.log_cloud("query_after", query, Some(pose), AFTER_RGB)
     }
 
+    /// A pair refused after it was logged (its sigma above `[refine] max_sigma_m`): the new
+    /// decision, and its aligned cloud cleared.
+    pub fn log_refused(&mut self, query_frame: usize, decision: &str) -> Result<()> {
+        viz::set_frame(&self.rec.rec, query_frame, 0.0);
+        self.rec
+            .rec
+            .log(
+                format!("{}/decision", self.base),
+                &re_sdk_types::archetypes::TextLog::new(decision.to_owned()),
+            )
+            .map_err(err)?;
+        self.rec
+            .rec
+            .log(
+                format!("{}/query_after", self.base),
+                &re_sdk_types::archetypes::Clear::flat(),
+            )
+            .map_err(err)
+    }
+
     /// Per pair: fitness, and the vehicle-level translation error against the truth when known.
     pub fn log_series(&mut self, results: &[FrameResult], errors: &[Option<f64>]) -> Result<()> {
         for (r, e) in results.iter().zip(errors) {

@@ -468,4 +468,53 @@ length_m = 28.0
         "{accepted} of {} camera pairs accepted, none over 0.1 m",
         rows.len()
     );
+
+    // A sigma limit at the median of these sigmas refuses the pairs above it, each saying its
+    // sigma and why it had been accepted, and keeps the others as they were.
+    let mut sigmas: Vec<f64> = rows.iter().filter_map(|r| r.sigma_translation_m).collect();
+    sigmas.sort_by(f64::total_cmp);
+    let limit = sigmas[sigmas.len() / 2];
+    let config = dir.path().join("limit.toml");
+    std::fs::write(&config, format!("[refine]\nmax_sigma_m = {limit}\n")).expect("write");
+    let out = dir.path().join("limited");
+    common::assert_ok(&align(
+        &bench,
+        &[
+            "--all",
+            "--config",
+            config.to_str().expect("utf-8 path"),
+            "--out",
+            out.to_str().expect("utf-8 path"),
+        ],
+    ));
+    let pair = out.join("edge__clear_noon__edge__wet_noon");
+    let limited = alignment::read_poses(&pair).expect("poses");
+    let mut refused = 0;
+    for (before, after) in rows.iter().zip(&limited) {
+        if after.refused_as_uncertain() {
+            refused += 1;
+            assert!(
+                after.reason.contains("; it was") && after.pose().expect("pose").is_none(),
+                "{}",
+                after.reason
+            );
+        } else if after.path != alignment::AlignPath::Failed {
+            let sigma = after.sigma_translation_m.expect("sigma");
+            assert!(
+                sigma <= limit * (1.0 + 1e-9),
+                "accepted at {sigma} > {limit}"
+            );
+            let moved = (after.tx.zip(before.tx)).map(|(a, b)| (a - b).abs());
+            assert!(
+                moved.is_some_and(|m| m < 1e-9),
+                "an accepted pose moved: {moved:?}"
+            );
+        }
+    }
+    assert!(
+        refused > 0 && refused < limited.len(),
+        "{refused} of {} refused at {limit} m",
+        limited.len()
+    );
+    common::rrd_verify(&pair.join("recording.rrd"));
 }
