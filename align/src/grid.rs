@@ -38,10 +38,19 @@ pub(crate) type CellMap<V> = HashMap<Key, V, BuildHasherDefault<KeyHasher>>;
 /// The voxel of `p` at cell size `size`.
 pub(crate) fn key(p: &Vector3<f64>, size: f64) -> Key {
     (
-        (p.x / size).floor() as i64,
-        (p.y / size).floor() as i64,
-        (p.z / size).floor() as i64,
+        floor_i64(p.x / size),
+        floor_i64(p.y / size),
+        floor_i64(p.z / size),
     )
+}
+
+/// `v.floor() as i64` without the call into libm that `floor` is on the baseline x86-64 (no
+/// SSE4.1 rounding instruction): the truncation, one less where it rounded up. The same value for
+/// every input, NaN (0) and the saturated ends included.
+#[inline]
+fn floor_i64(v: f64) -> i64 {
+    let t = v as i64;
+    t.saturating_sub(i64::from(t as f64 > v))
 }
 
 /// The 27 voxels around and including `k` (KISS-ICP's nearest-neighbour search), as an array so
@@ -386,6 +395,30 @@ impl<'a> Grid<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_i64_is_floor_as_i64() {
+        let mut v = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            -1.0,
+            1.0,
+            -1e-300,
+            2f64.powi(53) + 2.0,
+            -(2f64.powi(53)) - 2.0,
+            1e300,
+            -1e300,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        v.extend((0..2000).map(|i| ((i as f64) * 0.7331).sin() * 10f64.powi(i % 12 - 4)));
+        for x in v {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+    }
 
     #[test]
     fn nearest_and_within_agree_with_brute_force() {
