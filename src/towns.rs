@@ -196,24 +196,40 @@ fn markdown(rows: &[TownRow], total: &TownRow) -> String {
     md
 }
 
-/// Aligns the random towns of `seeds` under `out` and prints their table.
-/// The accepted rows whose sigma is above `max_sigma_m`, refused as the alignment's
-/// `[refine] max_sigma_m` refuses them (`--max-sigma`: a limit chosen on towns already aligned).
+/// The accepted rows of each frame pair whose largest sigma (over its camera pairs) is above
+/// `max_sigma_m`, refused as the alignment's `[refine] max_sigma_m` refuses a frame pair
+/// (`--max-sigma`: a limit chosen on towns already aligned).
 fn refuse_above(rows: &mut [PoseRow], max_sigma_m: f64) {
-    for r in rows.iter_mut() {
-        if let Some(s) = r
-            .sigma_translation_m
-            .filter(|s| r.path != AlignPath::Failed && *s > max_sigma_m)
-        {
-            r.path = AlignPath::Failed;
-            r.reason = format!(
-                "could not align: sigma {s:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m (--max-sigma); it was {}",
-                r.reason
-            );
+    type FramePair = (String, String, usize, usize);
+    let frame_pair = |r: &PoseRow| -> FramePair {
+        (
+            r.ref_sequence.clone(),
+            r.query_sequence.clone(),
+            r.ref_frame,
+            r.query_frame,
+        )
+    };
+    let mut largest: std::collections::HashMap<FramePair, f64> = Default::default();
+    for r in rows.iter().filter(|r| r.path != AlignPath::Failed) {
+        if let Some(s) = r.sigma_translation_m {
+            let e = largest.entry(frame_pair(r)).or_insert(s);
+            *e = e.max(s);
         }
+    }
+    for r in rows.iter_mut().filter(|r| r.path != AlignPath::Failed) {
+        let Some(&s) = largest.get(&frame_pair(r)).filter(|s| **s > max_sigma_m) else {
+            continue;
+        };
+        r.path = AlignPath::Failed;
+        r.reason = format!(
+            "could not align: sigma {s:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m (--max-sigma); it was {}",
+            r.reason
+        );
     }
 }
 
+/// Aligns the random towns of `seeds` under `out` and prints their table; with `max_sigma_m`,
+/// the pairs above that sigma counted as refused.
 pub fn bench_towns(
     out: &Path,
     seeds: std::ops::Range<u64>,
@@ -288,14 +304,14 @@ pub fn bench_towns(
 mod tests {
     use super::*;
 
-    fn row(sigma: Option<f64>, path: AlignPath) -> PoseRow {
+    fn row(frame: usize, camera: &str, sigma: Option<f64>, path: AlignPath) -> PoseRow {
         let pair = relockit_core::pairs::Pair {
             ref_sequence: "a".into(),
-            ref_frame: 0,
-            ref_camera: "front".into(),
+            ref_frame: frame,
+            ref_camera: camera.into(),
             query_sequence: "b".into(),
-            query_frame: 0,
-            query_camera: "front".into(),
+            query_frame: frame,
+            query_camera: camera.into(),
             refcam_from_querycam: None,
         };
         let solution = relockit_core::outputs::alignment::Solution {
@@ -310,20 +326,32 @@ mod tests {
         PoseRow::new(&pair, &solution, Some((0.01, 0.05)))
     }
 
-    /// `--max-sigma` refuses the accepted rows above it as the alignment's limit does, and the
-    /// table counts them apart from the ambiguous ones and leaves them out of the errors.
+    /// `--max-sigma` refuses a frame pair's camera pairs together when the largest of their
+    /// sigmas is above it, as the alignment's limit does; the table counts them apart from the
+    /// ambiguous ones and leaves them out of the errors.
     #[test]
-    fn a_sigma_limit_refuses_the_rows_above_it() {
+    fn a_sigma_limit_refuses_the_frame_pairs_above_it() {
         let mut rows = vec![
-            row(Some(0.01), AlignPath::Chained),
-            row(Some(0.04), AlignPath::Chained),
-            row(None, AlignPath::Failed),
+            row(0, "front", Some(0.01), AlignPath::Chained),
+            row(0, "left", Some(0.012), AlignPath::Chained),
+            row(1, "front", Some(0.02), AlignPath::Chained),
+            row(1, "left", Some(0.04), AlignPath::Chained),
+            row(2, "front", None, AlignPath::Failed),
         ];
         refuse_above(&mut rows, 0.025);
-        assert!(rows[1].refused_as_uncertain() && !rows[1].refused_as_ambiguous());
-        assert!(!rows[0].refused_as_uncertain() && !rows[2].refused_as_uncertain());
+        for k in [2, 3] {
+            assert!(rows[k].refused_as_uncertain() && !rows[k].refused_as_ambiguous());
+            assert!(
+                rows[k].reason.contains("sigma 0.040 m"),
+                "{}",
+                rows[k].reason
+            );
+        }
+        for k in [0, 1, 4] {
+            assert!(!rows[k].refused_as_uncertain());
+        }
         let t = TownRow::of(1, 1, &rows, 0.0);
-        assert_eq!((t.aligned, t.uncertain, t.ambiguous), (1, 1, 0));
-        assert_eq!(t.median_sigma_m, Some(0.01));
+        assert_eq!((t.aligned, t.uncertain, t.ambiguous), (2, 2, 0));
+        assert_eq!(t.median_sigma_m, Some(0.012));
     }
 }

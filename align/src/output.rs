@@ -52,6 +52,10 @@ pub(crate) fn camera_sigma(
 pub(crate) fn written_sigma_m(ds: &Dataset, r: &FrameResult, pairs: &[Pair]) -> Option<f64> {
     let pose = r.solution.pose?;
     let cov = r.covariance.map(|c| r.unmodelled.map_or(c, |u| c + u))?;
+    if cov.iter().any(|v| !v.is_finite()) {
+        // `camera_sigma` would take a NaN trace for 0: no sigma is known, so none is small.
+        return Some(f64::INFINITY);
+    }
     let rig = ds.manifest.rig();
     pairs
         .iter()
@@ -75,7 +79,7 @@ pub(crate) fn refuse_uncertain(
 ) -> Vec<usize> {
     let mut refused = Vec::new();
     for (k, r) in results.iter_mut().enumerate() {
-        let Some(s) = written_sigma_m(r).filter(|s| *s > max_sigma_m) else {
+        let Some(s) = written_sigma_m(r).filter(|s| !(*s <= max_sigma_m)) else {
             continue;
         };
         let before = if r.solution.reason.is_empty() {
@@ -434,13 +438,19 @@ mod tests {
         let mut failed = result(2, 0.1);
         failed.solution.path = AlignPath::Failed;
         failed.solution.pose = None;
-        let mut results = vec![result(0, 0.01), result(1, 0.03), failed];
+        // A NaN sigma (a broken covariance) is no small sigma.
+        let mut results = vec![
+            result(0, 0.01),
+            result(1, 0.03),
+            failed,
+            result(3, f64::NAN),
+        ];
         let sigma_of = |r: &FrameResult| {
             let c = r.covariance?;
             r.solution.pose?;
             Some(c.fixed_view::<3, 3>(0, 0).trace().sqrt())
         };
-        assert_eq!(refuse_uncertain(&mut results, 0.025, sigma_of), [1]);
+        assert_eq!(refuse_uncertain(&mut results, 0.025, sigma_of), [1, 3]);
         assert_eq!(results[0].solution.path, AlignPath::Chained);
         assert!(results[0].solution.pose.is_some());
         let r = &results[1].solution;

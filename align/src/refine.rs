@@ -83,7 +83,8 @@ pub struct RefineConfig {
     /// were covered.
     pub sigma_correlation_factor: f64,
     /// A pair whose written translation sigma (`poses.csv`, the largest of its camera pairs) is
-    /// above this is refused, after the sequence solution: the largest error measured on the
+    /// above this (or not a number) is refused after the sequence solution, which runs with the
+    /// refinement (without it, the window ICP's sigma is written unchecked): the largest error measured on the
     /// random towns 1005-1016 was 3.7 of its sigmas, so a pair at 0.025 m is within 0.1 m at 4
     /// sigmas. On towns 1007-1016 it refused 1.4 % of the camera pairs (5.6 % of town 1011's),
     /// among them a corridor pin 0.108 m off at a sigma of 0.031 m (`bench towns --max-sigma`).

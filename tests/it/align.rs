@@ -492,6 +492,12 @@ length_m = 28.0
     let mut refused = 0;
     for (before, after) in rows.iter().zip(&limited) {
         if after.refused_as_uncertain() {
+            assert_ne!(
+                before.path,
+                alignment::AlignPath::Failed,
+                "{}",
+                after.reason
+            );
             refused += 1;
             assert!(
                 after.reason.contains("; it was") && after.pose().expect("pose").is_none(),

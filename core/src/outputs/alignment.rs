@@ -260,10 +260,11 @@ impl PoseRow {
         self.path == AlignPath::Failed && self.reason.contains("max_sigma_m")
     }
 
-    /// Refused as ambiguous along the street (a second minimum of the alignment cost).
+    /// Refused as ambiguous along the street (a second minimum of the alignment cost), not for
+    /// a global registration whose best match was not unique.
     pub fn refused_as_ambiguous(&self) -> bool {
         self.path == AlignPath::Failed
-            && self.reason.contains("ambiguous")
+            && self.reason.contains("ambiguous along the street")
             && !self.refused_as_uncertain()
     }
 
