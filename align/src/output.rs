@@ -79,7 +79,7 @@ pub(crate) fn refuse_uncertain(
 ) -> Vec<usize> {
     let mut refused = Vec::new();
     for (k, r) in results.iter_mut().enumerate() {
-        let Some(s) = written_sigma_m(r).filter(|s| !(*s <= max_sigma_m)) else {
+        let Some(s) = written_sigma_m(r).filter(|s| s.is_nan() || *s > max_sigma_m) else {
             continue;
         };
         let before = if r.solution.reason.is_empty() {
