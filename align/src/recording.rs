@@ -198,29 +198,36 @@ impl AlignRecorder {
         decision: &str,
     ) -> Result<()> {
         viz::set_frame(&self.rec.rec, query_frame, 0.0);
-        // Why the pair was accepted or refused (as `poses.csv`'s path and reason).
+        self.log_decision(decision)?;
+        self.log_cloud("reference", reference, None, REFERENCE_RGB)?;
+        self.log_cloud("query_before", query, guess.as_ref(), BEFORE_RGB)?;
+        if solution.is_some() {
+            self.log_cloud("query_after", query, solution.as_ref(), AFTER_RGB)
+        } else {
+            self.clear_after()
+        }
+    }
+
+    /// Why the pair was accepted or refused (as `poses.csv`'s path and reason).
+    fn log_decision(&mut self, decision: &str) -> Result<()> {
         self.rec
             .rec
             .log(
                 format!("{}/decision", self.base),
                 &re_sdk_types::archetypes::TextLog::new(decision.to_owned()),
             )
-            .map_err(err)?;
-        self.log_cloud("reference", reference, None, REFERENCE_RGB)?;
-        self.log_cloud("query_before", query, guess.as_ref(), BEFORE_RGB)?;
-        if solution.is_some() {
-            self.log_cloud("query_after", query, solution.as_ref(), AFTER_RGB)?;
-        } else {
-            // No solution for this pair: the previous pair's aligned cloud must not linger.
-            self.rec
-                .rec
-                .log(
-                    format!("{}/query_after", self.base),
-                    &re_sdk_types::archetypes::Clear::flat(),
-                )
-                .map_err(err)?;
-        }
-        Ok(())
+            .map_err(err)
+    }
+
+    /// No solution for this pair: the previous pair's aligned cloud must not linger.
+    fn clear_after(&mut self) -> Result<()> {
+        self.rec
+            .rec
+            .log(
+                format!("{}/query_after", self.base),
+                &re_sdk_types::archetypes::Clear::flat(),
+            )
+            .map_err(err)
     }
 
     /// A pair the sequence solution bridged: its query cloud at the bridged pose (replacing the
@@ -239,20 +246,8 @@ impl AlignRecorder {
     /// decision, and its aligned cloud cleared.
     pub fn log_refused(&mut self, query_frame: usize, decision: &str) -> Result<()> {
         viz::set_frame(&self.rec.rec, query_frame, 0.0);
-        self.rec
-            .rec
-            .log(
-                format!("{}/decision", self.base),
-                &re_sdk_types::archetypes::TextLog::new(decision.to_owned()),
-            )
-            .map_err(err)?;
-        self.rec
-            .rec
-            .log(
-                format!("{}/query_after", self.base),
-                &re_sdk_types::archetypes::Clear::flat(),
-            )
-            .map_err(err)
+        self.log_decision(decision)?;
+        self.clear_after()
     }
 
     /// Per pair: fitness, and the vehicle-level translation error against the truth when known.
