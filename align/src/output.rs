@@ -15,6 +15,7 @@ use relockit_core::outputs::alignment::{
 use relockit_core::outputs::table::write_json;
 use relockit_core::pairs::Pair;
 use relockit_core::pose::{Pose, rotation_error_deg, translation_error};
+use relockit_core::rig::RigCamera;
 use serde::Serialize;
 
 use crate::Result;
@@ -50,9 +51,9 @@ pub(crate) fn camera_sigma(
 /// covariance and unmodelled variance carried to each camera pair of `pairs` at its frames.
 /// `None` without a pose or a covariance.
 pub(crate) fn written_sigma_m(ds: &Dataset, r: &FrameResult, pairs: &[Pair]) -> Option<f64> {
-    let pose = r.solution.pose?;
-    let cov = r.covariance.map(|c| r.unmodelled.map_or(c, |u| c + u))?;
-    if cov.iter().any(|v| !v.is_finite()) {
+    r.solution.pose?;
+    let broken = |m: &Matrix6<f64>| m.iter().any(|v| !v.is_finite());
+    if broken(&r.covariance?) || r.unmodelled.as_ref().is_some_and(broken) {
         // `camera_sigma` would take a NaN trace for 0: no sigma is known, so none is small.
         return Some(f64::INFINITY);
     }
@@ -62,10 +63,28 @@ pub(crate) fn written_sigma_m(ds: &Dataset, r: &FrameResult, pairs: &[Pair]) -> 
         .filter(|p| (p.ref_frame, p.query_frame) == (r.ref_frame, r.query_frame))
         .filter_map(|p| {
             let (rc, qc) = (rig.camera(&p.ref_camera)?, rig.camera(&p.query_camera)?);
-            let est = rc.vehicle_from_cam.inverse() * pose * qc.vehicle_from_cam;
-            Some(camera_sigma(&cov, &rc.vehicle_from_cam.inverse(), &est).0)
+            Some(camera_pair(r, rc, qc).1?.0)
         })
         .reduce(f64::max)
+}
+
+/// A frame pair's result carried to one camera pair: its `refcam_from_querycam` and the sigma
+/// `poses.csv` gets for it (the covariance with the unmodelled variance, `camera_sigma`).
+fn camera_pair(
+    r: &FrameResult,
+    rc: &RigCamera,
+    qc: &RigCamera,
+) -> (Option<Pose>, Option<(f64, f64)>) {
+    let est = r
+        .solution
+        .pose
+        .map(|t| rc.vehicle_from_cam.inverse() * t * qc.vehicle_from_cam);
+    let sigma = r
+        .covariance
+        .map(|c| r.unmodelled.map_or(c, |u| c + u))
+        .zip(est)
+        .map(|(c, e)| camera_sigma(&c, &rc.vehicle_from_cam.inverse(), &e));
+    (est, sigma)
 }
 
 /// Refuses the frame pairs whose written translation sigma (`written_sigma_m`) is above
@@ -191,10 +210,7 @@ pub fn write_benchmark_pair(
         let (Some(rc), Some(qc)) = (rig.camera(&p.ref_camera), rig.camera(&p.query_camera)) else {
             continue;
         };
-        let est = r
-            .solution
-            .pose
-            .map(|t| rc.vehicle_from_cam.inverse() * t * qc.vehicle_from_cam);
+        let (est, sigma) = camera_pair(r, rc, qc);
         let gt = match (&gt_ref, &gt_query) {
             (Some(a), Some(b)) => Some(
                 (a[p.ref_frame].pose * rc.vehicle_from_cam).inverse()
@@ -210,11 +226,6 @@ pub fn write_benchmark_pair(
         if r.solution.path == AlignPath::Bridged {
             bridged.extend(error.map(|e| e.0));
         }
-        let sigma = r
-            .covariance
-            .map(|c| r.unmodelled.map_or(c, |u| c + u))
-            .zip(est)
-            .map(|(c, e)| camera_sigma(&c, &rc.vehicle_from_cam.inverse(), &e));
         if error.is_some() {
             sigmas.push(sigma);
         }
