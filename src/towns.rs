@@ -221,10 +221,7 @@ fn refuse_above(rows: &mut [PoseRow], max_sigma_m: f64) {
             continue;
         };
         r.path = AlignPath::Failed;
-        r.reason = format!(
-            "could not align: sigma {s:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m (--max-sigma); it was {}",
-            r.reason
-        );
+        r.reason = relockit_core::outputs::alignment::uncertain_reason(s, max_sigma_m, &r.reason);
     }
 }
 

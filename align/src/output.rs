@@ -101,14 +101,8 @@ pub(crate) fn refuse_uncertain(
         let Some(s) = written_sigma_m(r).filter(|s| s.is_nan() || *s > max_sigma_m) else {
             continue;
         };
-        let before = if r.solution.reason.is_empty() {
-            String::new()
-        } else {
-            format!("; it was {}", r.solution.reason)
-        };
-        r.solution.reason = format!(
-            "could not align: sigma {s:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m{before}"
-        );
+        r.solution.reason =
+            relockit_core::outputs::alignment::uncertain_reason(s, max_sigma_m, &r.solution.reason);
         r.solution.path = AlignPath::Failed;
         r.solution.pose = None;
         r.solution.sigma = None;

@@ -254,8 +254,22 @@ pub struct Solution {
     pub reason: String,
 }
 
+/// The reason of a pair refused because its written sigma `sigma_m` is above `[refine]
+/// max_sigma_m` (what [`PoseRow::refused_as_uncertain`] recognises), with why it had been
+/// accepted (`was`, may be empty).
+pub fn uncertain_reason(sigma_m: f64, max_sigma_m: f64, was: &str) -> String {
+    let was = if was.is_empty() {
+        String::new()
+    } else {
+        format!("; it was {was}")
+    };
+    format!(
+        "could not align: sigma {sigma_m:.3} m above [refine] max_sigma_m {max_sigma_m:.3} m{was}"
+    )
+}
+
 impl PoseRow {
-    /// Refused because its written sigma was above `[refine] max_sigma_m`.
+    /// Refused because its written sigma was above `[refine] max_sigma_m` ([`uncertain_reason`]).
     pub fn refused_as_uncertain(&self) -> bool {
         self.path == AlignPath::Failed && self.reason.contains("max_sigma_m")
     }
