@@ -512,9 +512,15 @@ pub enum BenchCommand {
         /// Seeds, `A..B` (B excluded); the presets use seeds below 1000.
         #[arg(long, default_value = "1000..1020", value_parser = parse_seeds)]
         seeds: std::ops::Range<u64>,
-        /// Where the towns and the table go (a town already there is reused).
+        /// Where the towns and the table go (a town already there is reused, and a sequence
+        /// pair already aligned with these settings is kept).
         #[arg(long, default_value = "bench-out/towns")]
         out: PathBuf,
+        /// Alignment settings, as `align-sequences --config` takes them (e.g. `[refine]
+        /// max_sigma_m = 100` to align without the sigma limit and choose one with
+        /// --max-sigma); default: the defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Count the accepted pairs whose sigma is above this (metres) as refused, as
         /// `[refine] max_sigma_m` would: to choose that limit on towns already aligned (a limit
         /// above the one they were aligned with cannot give back what it refused).

@@ -293,10 +293,17 @@ fn run(cli: &Cli) -> Result<()> {
                 BenchCommand::Towns {
                     seeds,
                     out,
+                    config,
                     max_sigma,
                     no_progress,
                 },
-        } => towns::bench_towns(out, seeds.clone(), *max_sigma, !no_progress),
+        } => towns::bench_towns(
+            out,
+            seeds.clone(),
+            config.as_deref(),
+            *max_sigma,
+            !no_progress,
+        ),
         Command::Bench {
             what:
                 BenchCommand::Render {

@@ -110,7 +110,12 @@ fn weather_dir() -> Result<PathBuf> {
 }
 
 /// Generates (or reuses) town `seed` under `out` and aligns every sequence pair; its rows.
-fn town(out: &Path, seed: u64, progress: bool) -> Result<(usize, Vec<PoseRow>)> {
+fn town(
+    out: &Path,
+    seed: u64,
+    cfg: &relockit_align::config::AlignConfig,
+    progress: bool,
+) -> Result<(usize, Vec<PoseRow>)> {
     let dir = out.join(format!("town-{seed}"));
     let wdir = dir.join("weather");
     std::fs::create_dir_all(&wdir).with_context(|| wdir.display().to_string())?;
@@ -133,19 +138,10 @@ fn town(out: &Path, seed: u64, progress: bool) -> Result<(usize, Vec<PoseRow>)> 
     let ds = relockit_core::dataset::Dataset::open(&bench)?;
     let pairs = crate::align::all_alignment_pairs(&ds);
     let root = bench.join("alignment");
-    // An alignment already written with this version is reused (the towns are deterministic).
-    let todo: Vec<(String, String)> = pairs
-        .iter()
-        .filter(|(r, q)| read_poses(&root.join(format!("{r}__{q}"))).is_err())
-        .cloned()
-        .collect();
-    if !todo.is_empty() {
-        crate::align::align_quiet(
-            &bench,
-            &todo,
-            &relockit_align::config::AlignConfig::default(),
-        )?;
-    }
+    // A sequence pair already aligned with this version and `cfg` is kept (the towns are
+    // deterministic); one aligned with other settings, or left incomplete, is aligned again
+    // (`align_quiet` makes the same check as `align-sequences`' resume).
+    crate::align::align_quiet(&bench, &pairs, cfg)?;
     let mut rows = Vec::new();
     for (r, q) in &pairs {
         rows.extend(read_poses(&root.join(format!("{r}__{q}")))?);
@@ -230,9 +226,11 @@ fn refuse_above(rows: &mut [PoseRow], max_sigma_m: f64) {
 pub fn bench_towns(
     out: &Path,
     seeds: std::ops::Range<u64>,
+    config: Option<&Path>,
     max_sigma_m: Option<f64>,
     progress: bool,
 ) -> Result<()> {
+    let cfg = &crate::align::config(config, None, None)?;
     if let Some(m) = max_sigma_m.filter(|m| !(m.is_finite() && *m > 0.0)) {
         anyhow::bail!("--max-sigma {m}: must be a positive number of metres");
     }
@@ -243,7 +241,7 @@ pub fn bench_towns(
     let t_all = std::time::Instant::now();
     for seed in seeds.clone() {
         let t0 = std::time::Instant::now();
-        let (n, mut r) = town(out, seed, progress)?;
+        let (n, mut r) = town(out, seed, cfg, progress)?;
         if let Some(m) = max_sigma_m {
             refuse_above(&mut r, m);
         }
@@ -269,13 +267,17 @@ pub fn bench_towns(
             f(a).total_cmp(&f(b))
         })
         .map(|r| r.seed);
-    let (flag, settings) = match max_sigma_m {
-        Some(m) => (
-            format!(" --max-sigma {m}"),
-            format!("default settings but pairs with a sigma above {m} m refused"),
+    let (mut flag, mut settings) = match config {
+        Some(c) => (
+            format!(" --config {}", c.display()),
+            format!("the settings of {}", c.display()),
         ),
         None => (String::new(), "default settings".to_string()),
     };
+    if let Some(m) = max_sigma_m {
+        flag.push_str(&format!(" --max-sigma {m}"));
+        settings.push_str(&format!(" but pairs with a sigma above {m} m refused"));
+    }
     let mut md = format!(
         "Lidar alignment over the random towns {}..{} (`relockit bench towns --seeds {}..{}{flag}`), {settings}, every sequence pair of every route; translation error of the accepted camera pairs against the exact truth.\n\n",
         seeds.start, seeds.end, seeds.start, seeds.end
