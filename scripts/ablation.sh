@@ -124,6 +124,11 @@ VARIANTS=(
   # The pose-level loss (beyond the paper: features trained through the tracker's own steps).
   "pose-steps-1500|pose|0|1500|[loss]\npose_weight = 0.1"
   "pose-weight-1-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0"
+  # The default pose loss with seed 1, with the per-pixel GN term beside it (at the preset's
+  # gn_weight), and with twice the Gauss-Newton steps per level.
+  "pose-weight-1-steps-1500-seed1|pose|1|1500|[loss]\npose_weight = 1.0"
+  "pose-plus-gn-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1"
+  "pose-iterations-8-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_iterations = 8"
 )
 for v in "${VARIANTS[@]}"; do
   IFS='|' read -r name loss seed steps body <<<"$v"
