@@ -130,6 +130,7 @@ VARIANTS=(
   "pose-plus-gn-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1"
   "pose-iterations-8-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_iterations = 8"
   "pose-plus-gn-steps-1500-seed1|pose|1|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1"
+  "pose-plus-gn-iterations-8-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1\npose_iterations = 8"
 )
 for v in "${VARIANTS[@]}"; do
   IFS='|' read -r name loss seed steps body <<<"$v"
