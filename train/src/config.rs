@@ -76,7 +76,7 @@ pub enum LossMode {
     Gn,
     /// Contrastive + `pose_weight` * the pose-level Gauss-Newton loss (`pose_loss.rs`: features
     /// trained through the tracker's own steps from identity), and the per-pixel Gauss-Newton
-    /// term at `pose_gn_weight` (0 by default).
+    /// term at `pose_gn_weight` (0.1 by default, as GN-Net's `gn_weight`).
     Pose,
 }
 
@@ -117,7 +117,10 @@ pub struct LossConfig {
     /// smoke's validation split: AUC 0.851 against 0.603 at 0.1, 1500 steps, seed 0;
     /// `scripts/ablation.sh runs/smoke 200 pose-steps-1500 pose-weight-1-steps-1500`).
     pub pose_weight: f32,
-    /// Mode `pose`: weight of the per-pixel Gauss-Newton term beside it (0: left out).
+    /// Mode `pose`: weight of the per-pixel Gauss-Newton term beside it (0: left out). 0.1,
+    /// chosen on smoke's validation split: it raised both seeds (0.851 -> 0.880, 0.853 -> 0.861
+    /// AUC, 1500 steps; `scripts/ablation.sh runs/smoke 200 pose-plus-gn-steps-1500
+    /// pose-plus-gn-steps-1500-seed1`).
     pub pose_gn_weight: f32,
     /// Mode `pose`: points per pair, drawn from its correspondences where image a's depth is
     /// smooth (its 2x2 neighbourhood within 5 %).
@@ -152,7 +155,7 @@ impl Default for LossConfig {
             level_weights: vec![],
             negative_min_distance: 2.0,
             pose_weight: 1.0,
-            pose_gn_weight: 0.0,
+            pose_gn_weight: 0.1,
             pose_points: 256,
             pose_iterations: 4,
             pose_lambda: 0.1,
