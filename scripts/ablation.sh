@@ -121,14 +121,15 @@ VARIANTS=(
   "gn-weight-1-coarse-steps-1500-seed1|both|1|1500|[loss]\ngn_weight = 1.0\ngn_level_weights = [1.0, 1.0, 2.0, 4.0]"
   "steps-1500-seed1|both|1|1500|"
   "contrastive-steps-1500-seed1|contrastive|1|1500|"
-  # The pose-level loss (beyond the paper: features trained through the tracker's own steps).
-  "pose-steps-1500|pose|0|1500|[loss]\npose_weight = 0.1"
-  "pose-weight-1-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0"
+  # The pose-level loss (beyond the paper: features trained through the tracker's own steps);
+  # the rows without the per-pixel GN term pin it at 0 (the default was 0 until they chose 0.1).
+  "pose-steps-1500|pose|0|1500|[loss]\npose_weight = 0.1\npose_gn_weight = 0.0"
+  "pose-weight-1-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.0"
   # The default pose loss with seed 1, with the per-pixel GN term beside it (at the preset's
   # gn_weight), and with twice the Gauss-Newton steps per level.
-  "pose-weight-1-steps-1500-seed1|pose|1|1500|[loss]\npose_weight = 1.0"
+  "pose-weight-1-steps-1500-seed1|pose|1|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.0"
   "pose-plus-gn-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1"
-  "pose-iterations-8-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_iterations = 8"
+  "pose-iterations-8-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_iterations = 8\npose_gn_weight = 0.0"
   "pose-plus-gn-steps-1500-seed1|pose|1|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1"
   "pose-plus-gn-iterations-8-steps-1500|pose|0|1500|[loss]\npose_weight = 1.0\npose_gn_weight = 0.1\npose_iterations = 8"
 )
