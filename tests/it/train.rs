@@ -562,3 +562,55 @@ fn bad_data_is_named() {
         "{e}"
     );
 }
+
+/// A sequence pair the alignment refuses entirely (here: every frame pair above a sigma limit no
+/// alignment can meet) is a complete alignment with no correspondence; training runs on what
+/// aligned (the routes' own intra-sequence pairs) and says how many inter pairs it has.
+#[test]
+fn a_sequence_pair_refused_entirely_is_trained_around() {
+    let bench = fixture();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let strict = write_config(
+        dir.path(),
+        "strict.toml",
+        "[refine]\nmax_sigma_m = 0.000001\n",
+    );
+    let align = dir.path().join("alignment");
+    let out = common::relockit()
+        .arg("align-sequences")
+        .arg(bench)
+        .args(["--all", "--config"])
+        .arg(&strict)
+        .arg("--out")
+        .arg(&align)
+        .output()
+        .expect("align");
+    common::assert_ok(&out);
+    let rows = relockit_core::outputs::alignment::read_poses(
+        &align.join("t__clear_noon__t__soft_rain_noon"),
+    )
+    .expect("poses.csv");
+    assert!(
+        !rows.is_empty()
+            && rows.iter().all(
+                |r| r.path == relockit_core::outputs::alignment::AlignPath::Failed
+                    && r.refused_as_uncertain()
+            ),
+        "every camera pair refused for its sigma"
+    );
+    let cfg = write_config(dir.path(), "small.toml", SMALL);
+    let out = common::relockit()
+        .args(["train", "--no-progress", "--no-recording", "--config"])
+        .arg(&cfg)
+        .arg(bench)
+        .arg("--alignment")
+        .arg(&align)
+        .arg("--out")
+        .arg(dir.path().join("run"))
+        .output()
+        .expect("train");
+    let e = format!("{}{}", String::from_utf8_lossy(&out.stdout), stderr(&out));
+    assert!(out.status.success(), "{e}");
+    assert!(e.contains("(0 inter, "), "{e}");
+    assert!(!losses(&dir.path().join("run")).is_empty(), "it trained");
+}
