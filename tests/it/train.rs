@@ -470,16 +470,16 @@ fn bad_data_is_named() {
             .collect();
         relockit_core::npy::write_npy_f32(&file, &rows).expect("write");
     }
-    let out = common::relockit()
-        .args(["train", "--no-progress", "--no-recording", "--config"])
-        .arg(&cfg)
-        .arg(bench)
-        .arg("--alignment")
-        .arg(&align)
-        .arg("--out")
-        .arg(dir.path().join("r1"))
-        .output()
-        .expect("train");
+    let out = train(
+        bench,
+        &dir.path().join("r1"),
+        &cfg,
+        &[
+            "--no-recording",
+            "--alignment",
+            align.to_str().expect("utf-8 path"),
+        ],
+    );
     assert!(!out.status.success());
     let e = stderr(&out);
     assert!(
@@ -533,16 +533,16 @@ fn bad_data_is_named() {
         .expect("train alignment");
     std::fs::remove_file(relockit_core::outputs::alignment::index_path(&tdir))
         .expect("remove index.csv");
-    let out = common::relockit()
-        .args(["train", "--no-progress", "--no-recording", "--config"])
-        .arg(&cfg)
-        .arg(bench)
-        .arg("--alignment")
-        .arg(&partial)
-        .arg("--out")
-        .arg(dir.path().join("r5"))
-        .output()
-        .expect("train");
+    let out = train(
+        bench,
+        &dir.path().join("r5"),
+        &cfg,
+        &[
+            "--no-recording",
+            "--alignment",
+            partial.to_str().expect("utf-8 path"),
+        ],
+    );
     let e = stderr(&out);
     let name = tdir
         .file_name()
@@ -599,16 +599,16 @@ fn a_sequence_pair_refused_entirely_is_trained_around() {
         "every camera pair refused for its sigma"
     );
     let cfg = write_config(dir.path(), "small.toml", SMALL);
-    let out = common::relockit()
-        .args(["train", "--no-progress", "--no-recording", "--config"])
-        .arg(&cfg)
-        .arg(bench)
-        .arg("--alignment")
-        .arg(&align)
-        .arg("--out")
-        .arg(dir.path().join("run"))
-        .output()
-        .expect("train");
+    let out = train(
+        bench,
+        &dir.path().join("run"),
+        &cfg,
+        &[
+            "--no-recording",
+            "--alignment",
+            align.to_str().expect("utf-8 path"),
+        ],
+    );
     let e = format!("{}{}", String::from_utf8_lossy(&out.stdout), stderr(&out));
     assert!(out.status.success(), "{e}");
     assert!(e.contains("(0 inter, "), "{e}");
